@@ -1,0 +1,48 @@
+"""Torch KNODE residuals as CasADi functions.
+
+The weighted ensemble ``sum_j alpha_j d_j`` is exactly one wide MLP: stack the hidden layers,
+scale model j's output layer by ``alpha_j``. ``wide_mlp`` builds those matrices; the CasADi
+residual takes them either as numeric constants or as symbolic parameters (so the NLP graph
+stays small and the same compiled problem serves every set of weights of the same widths).
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+
+def wide_mlp(ensemble, alpha=None, members=None):
+    """``(W1 (H, n_in), b1 (H,), W2 (nx, H), b2 (nx,))`` of ``sum_j alpha_j d_j`` over ``members``.
+
+    ``alpha`` defaults to equal weights over ``members`` (default: all models).
+    """
+    members = list(range(ensemble.L)) if members is None else list(members)
+    alpha = np.full(len(members), 1 / len(members)) if alpha is None else np.asarray(alpha, float)
+    if alpha.shape != (len(members),):
+        raise ValueError(f"alpha must have one weight per member ({len(members)}), got shape {alpha.shape}")
+    parts = [ensemble.numpy_weights(j) for j in members]
+    W1 = np.concatenate([p[0] for p in parts], axis=0)
+    b1 = np.concatenate([p[1] for p in parts])
+    W2 = np.concatenate([a * p[2] for a, p in zip(alpha, parts)], axis=1)
+    b2 = sum(a * p[3] for a, p in zip(alpha, parts))
+    return W1, b1, W2, b2
+
+
+def mlp_expr(z, W1, b1, W2, b2):
+    """``W2 tanh(W1 z + b1) + b2`` for CasADi z ``(n_in, 1)``; weights numeric or symbolic."""
+    return ca.mtimes(W2, ca.tanh(ca.mtimes(W1, z) + b1)) + b2
+
+
+def residual_function(nx, nu, weights, symbolic=False, name="d"):
+    """CasADi Function ``d(x, u[, W1, b1, W2, b2]) -> (nx, 1)``.
+
+    With ``symbolic=True`` the weights are inputs; otherwise they are inlined constants.
+    """
+    x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+    z = ca.vertcat(x, u)
+    if symbolic:
+        W = [ca.MX.sym(n, *np.atleast_2d(w).shape if w.ndim == 2 else (w.shape[0], 1))
+             for n, w in zip(("W1", "b1", "W2", "b2"), weights)]
+        return ca.Function(name, [x, u, *W], [mlp_expr(z, *W)])
+    W1, b1, W2, b2 = (ca.DM(w) for w in weights)
+    return ca.Function(name, [x, u], [mlp_expr(z, W1, b1, W2, b2)])

@@ -1,0 +1,149 @@
+"""KNODE: nominal model plus a learned residual ``d_theta(x, u)``, trained on one-step predictions.
+
+``KnodeEnsemble`` holds L one-hidden-layer tanh MLPs of different widths as one padded batch
+(``bmm``), so L models train in one loop with one optimiser. A padded hidden unit has a zero
+mask, so it never touches the output and never receives a gradient: the batch trains the same
+models as L separate runs (checked in ``tests/test_knode.py``). Everything is float64.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torchdiffeq import odeint
+
+from .progress import progress
+
+DTYPE = torch.float64
+
+
+class KnodeEnsemble(torch.nn.Module):
+    """L residual MLPs ``d_j(z) = W2_j tanh(W1_j zn + b1_j) + b2_j``, ``zn = (z - mean)/std``, ``z = [x, u]``.
+
+    Parameters: ``W1 (L, n_in, H)``, ``b1 (L, 1, H)``, ``W2 (L, H, nx)``, ``b2 (L, 1, nx)`` with
+    ``H = max(widths)``; model j uses the first ``widths[j]`` hidden units. ``seeds[j]`` fixes model
+    j's initialisation (PyTorch's ``nn.Linear`` rule), whatever else is in the batch.
+    """
+
+    def __init__(self, nx, nu, widths, seeds, in_mean=None, in_std=None):
+        super().__init__()
+        if len(widths) != len(seeds) or len(widths) == 0:
+            raise ValueError(f"need one seed per width, got widths={widths} seeds={seeds}")
+        self.nx, self.nu, self.widths, self.seeds = nx, nu, tuple(int(w) for w in widths), tuple(seeds)
+        n_in, H, L = nx + nu, max(self.widths), len(self.widths)
+        W1 = torch.zeros(L, n_in, H, dtype=DTYPE)
+        b1 = torch.zeros(L, 1, H, dtype=DTYPE)
+        W2 = torch.zeros(L, H, nx, dtype=DTYPE)
+        b2 = torch.zeros(L, 1, nx, dtype=DTYPE)
+        mask = torch.zeros(L, 1, H, dtype=DTYPE)
+        for j, (w, s) in enumerate(zip(self.widths, self.seeds)):
+            g = torch.Generator().manual_seed(int(s))
+            a1, a2 = 1 / math.sqrt(n_in), 1 / math.sqrt(w)
+            W1[j, :, :w] = (torch.rand(n_in, w, generator=g, dtype=DTYPE) * 2 - 1) * a1
+            b1[j, 0, :w] = (torch.rand(w, generator=g, dtype=DTYPE) * 2 - 1) * a1
+            W2[j, :w, :] = (torch.rand(w, nx, generator=g, dtype=DTYPE) * 2 - 1) * a2
+            b2[j, 0, :] = (torch.rand(nx, generator=g, dtype=DTYPE) * 2 - 1) * a2
+            mask[j, 0, :w] = 1
+        self.W1, self.b1 = torch.nn.Parameter(W1), torch.nn.Parameter(b1)
+        self.W2, self.b2 = torch.nn.Parameter(W2), torch.nn.Parameter(b2)
+        self.register_buffer("mask", mask)
+        self.register_buffer("in_mean", torch.zeros(n_in, dtype=DTYPE) if in_mean is None else torch.as_tensor(in_mean, dtype=DTYPE))
+        self.register_buffer("in_std", torch.ones(n_in, dtype=DTYPE) if in_std is None else torch.as_tensor(in_std, dtype=DTYPE))
+
+    @property
+    def L(self):
+        return len(self.widths)
+
+    def residual(self, x, u):
+        """Residuals of all models: x ``(L, B, nx)`` or ``(B, nx)``, u ``(B, nu)`` -> ``(L, B, nx)``."""
+        if x.dim() == 2:
+            x = x.expand(self.L, *x.shape)
+        z = torch.cat([x, u.expand(self.L, *u.shape)], dim=-1)
+        zn = (z - self.in_mean) / self.in_std
+        h = torch.tanh(torch.baddbmm(self.b1, zn, self.W1)) * self.mask
+        return torch.baddbmm(self.b2, h, self.W2)
+
+    def member(self, j):
+        """Model j alone, as a one-model ensemble with the same weights."""
+        m = KnodeEnsemble(self.nx, self.nu, [self.widths[j]], [self.seeds[j]], self.in_mean, self.in_std)
+        w = self.widths[j]
+        with torch.no_grad():
+            m.W1[0, :, :w] = self.W1[j, :, :w]
+            m.b1[0, 0, :w] = self.b1[j, 0, :w]
+            m.W2[0, :w] = self.W2[j, :w]
+            m.b2[0] = self.b2[j]
+        return m
+
+    def numpy_weights(self, j):
+        """Model j's weights with the input scaling folded in: ``d = W2 tanh(W1 z + b1) + b2``.
+
+        Shapes: ``W1 (w, n_in)``, ``b1 (w,)``, ``W2 (nx, w)``, ``b2 (nx,)`` (numpy float64).
+        """
+        w = self.widths[j]
+        W1 = self.W1[j, :, :w].detach().numpy().T / self.in_std.numpy()[None, :]
+        b1 = self.b1[j, 0, :w].detach().numpy() - W1 @ self.in_mean.numpy()
+        return W1, b1, self.W2[j, :w].detach().numpy().T.copy(), self.b2[j, 0].detach().numpy().copy()
+
+
+def one_step(system, ensemble, x, u, dt, alpha=None):
+    """One-step KNODE predictions by torchdiffeq RK4 (u held constant).
+
+    x ``(B, nx)``, u ``(B, nu)`` -> ``(L, B, nx)`` per model, or ``(B, nx)`` if ``alpha`` ``(L,)`` is given,
+    in which case the weighted residual ``sum_j alpha_j d_j`` is integrated (the MPC's model).
+    """
+    t = torch.tensor([0.0, dt], dtype=DTYPE)
+    if alpha is None:
+        def rhs(_, X):
+            return system.f(X, u) + ensemble.residual(X, u)
+        X0 = x.expand(ensemble.L, *x.shape)
+    else:
+        a = torch.as_tensor(alpha, dtype=DTYPE).reshape(-1, 1, 1)
+
+        def rhs(_, X):
+            return system.f(X, u) + (a * ensemble.residual(X, u)).sum(0)
+        X0 = x
+    return odeint(rhs, X0, t, method="rk4", options=dict(step_size=dt))[-1]
+
+
+def nominal_one_step(system, x, u, dt, which="nominal"):
+    t = torch.tensor([0.0, dt], dtype=DTYPE)
+    return odeint(lambda _, X: system.f(X, u, which), x, t, method="rk4", options=dict(step_size=dt))[-1]
+
+
+def make_ensemble(system, widths, seed, x, u):
+    """A fresh ensemble whose input scaling is the training data's mean and spread."""
+    z = np.concatenate([x, u], axis=1)
+    std = np.maximum(z.std(0), 1e-3)  # a constant input (std 0) must not divide by zero
+    seeds = [int(seed) * 1000 + j for j in range(len(widths))]
+    return KnodeEnsemble(system.nx, system.nu, widths, seeds, z.mean(0), std)
+
+
+def train(system, ensemble, x, u, x_next, dt, epochs, lr, weight_decay, batch_size, seed, desc="train"):
+    """Adam on the paper's loss, mean over samples of ``||x_hat_next - x_next||^2``, per model.
+
+    The batch loss is the *sum* of the L models' losses, so each model sees exactly its own gradient.
+    Returns the per-epoch loss of each model, ``(epochs, L)``.
+    """
+    for name, a in (("x", x), ("u", u), ("x_next", x_next)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"training data {name} holds NaN or inf: clean the data set before training")
+    if not (len(x) == len(u) == len(x_next)):
+        raise ValueError(f"x, u, x_next must have the same number of samples, got {len(x)}, {len(u)}, {len(x_next)}")
+    X, U, Y = (torch.as_tensor(a, dtype=DTYPE) for a in (x, u, x_next))
+    opt = torch.optim.Adam(ensemble.parameters(), lr=lr, weight_decay=weight_decay)
+    gen = torch.Generator().manual_seed(int(seed))
+    history = np.zeros((epochs, ensemble.L))
+    for ep in progress(range(epochs), desc=desc):
+        perm = torch.randperm(len(X), generator=gen)
+        tot = torch.zeros(ensemble.L, dtype=DTYPE)
+        for i in range(0, len(X), batch_size):
+            idx = perm[i:i + batch_size]
+            pred = one_step(system, ensemble, X[idx], U[idx], dt)
+            per_model = ((pred - Y[idx]) ** 2).sum(-1).mean(-1)  # (L,)
+            opt.zero_grad()
+            per_model.sum().backward()
+            opt.step()
+            tot += per_model.detach() * len(idx)
+        history[ep] = (tot / len(X)).numpy()
+    return history

@@ -1,0 +1,329 @@
+"""Nonlinear MPC with a (learned) prediction model, in error coordinates about a reference.
+
+Problem (paper eq. ``ftocp_knode_ensemble``, written for tracking): with ``e_k = x_k - r_k`` and
+``v_k = u_k - u_ref_k``
+
+    min   sum_k e_k'Q e_k + v_k'R v_k + e_N'P e_N + w s
+    s.t.  x_0 = x(k),  x_{k+1} = F(x_k, u_k),  u_min <= u_k <= u_max,
+          e_N'P e_N <= gamma + s,  s >= 0
+
+``F`` is one RK4 step of ``f_c_hat + sum_j alpha_j d_j`` over the MPC step. The terminal set is
+softened by an exact penalty (weight ``w``): when the hard problem is feasible and ``w`` exceeds
+the constraint's multiplier, the solution is the hard problem's; when it is not, the controller
+still acts and ``s > 0`` records it.
+
+Two formulations of the *same* problem:
+``method='opti'``  the paper-style reference: CasADi Opti, MX, weights inlined as constants.
+``method='fast'``  one RK4 step (with its first and second derivatives) generated as C by CasADi,
+                   compiled with gcc -O3 and mapped over the horizon; the MLP is written column by
+                   column so that gcc vectorises it; SQP (qrqp) with the exact Hessian, warm-started
+                   with primal and dual solution (IPOPT on the same compiled model with ``solver='ipopt'``).
+"""
+from __future__ import annotations
+
+import pathlib
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .casadi_bridge import mlp_expr
+from .systems import rk4
+
+
+@dataclass
+class PredictionModel:
+    """What an MPC predicts with: a nominal (or true) parameter set plus an optional residual.
+
+    ``weights`` is ``(W1, b1, W2, b2)`` of one (wide) MLP from :func:`kmpc.casadi_bridge.wide_mlp`.
+    """
+
+    name: str
+    params: object = "nominal"
+    weights: tuple | None = None
+
+    def continuous(self, system, x, u, W=None):
+        f = system.f(x, u, self.params)
+        if self.weights is None:
+            return f
+        W = self.weights if W is None else W
+        return f + mlp_expr(ca.vertcat(x, u), *W)
+
+    def step_function(self, system, dt, symbolic_weights=True):
+        """``F(x, u, *W) -> x_next`` (symbolic weights) or ``F(x, u)`` (weights inlined)."""
+        x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
+        if self.weights is None or not symbolic_weights:
+            W = None if self.weights is None else tuple(ca.DM(w) for w in self.weights)
+            fx = lambda xx, uu: self.continuous(system, xx, uu, W)
+            return ca.Function("F", [x, u], [rk4(fx, x, u, dt)]), []
+        Wsym = [ca.MX.sym(n, w.shape[0], w.shape[1] if w.ndim == 2 else 1)
+                for n, w in zip(("W1", "b1", "W2", "b2"), self.weights)]
+        fx = lambda xx, uu: self.continuous(system, xx, uu, Wsym)
+        return ca.Function("F", [x, u, *Wsym], [rk4(fx, x, u, dt)]), Wsym
+
+    def discrete_numpy(self, system, dt):
+        """Vectorised numpy one-step map ``(B, nx), (B, nu) -> (B, nx)`` of the same model."""
+        def fc(x, u):
+            f = system.f(x, u, self.params)
+            if self.weights is not None:
+                W1, b1, W2, b2 = self.weights
+                z = np.concatenate([x, u], axis=-1)
+                f = f + np.tanh(z @ W1.T + b1) @ W2.T + b2
+            return f
+        return lambda x, u: rk4(fc, x, u, dt)
+
+
+@dataclass
+class SolveInfo:
+    success: bool
+    status: str
+    slack: float
+    solve_time: float
+    iterations: int
+    fallback: bool = False
+
+
+@dataclass
+class Nmpc:
+    """A parametric NMPC problem, built once; :meth:`solve` warm-starts from the last solution."""
+
+    system: object
+    model: PredictionModel
+    N: int
+    Q: np.ndarray
+    R: np.ndarray
+    gamma: float
+    terminal_penalty: float
+    dt: float | None = None
+    method: str = "fast"
+    solver: str = "sqpmethod"
+    tol: float = 1e-10
+    stats: dict = field(default_factory=lambda: dict(solves=0, failures=0, fallbacks=0, slack_active=0, times=[]))
+
+    def __post_init__(self):
+        if self.method not in ("fast", "opti"):
+            raise ValueError(f"unknown NMPC method {self.method!r}: use 'fast' or 'opti'")
+        self.dt = self.system.dt if self.dt is None else self.dt
+        self.Q, self.R = np.atleast_2d(self.Q), np.atleast_2d(self.R)
+        nx, nu = self.system.nx, self.system.nu
+        if self.Q.shape != (nx, nx) or self.R.shape != (nu, nu):
+            raise ValueError(f"Q must be {nx}x{nx} and R {nu}x{nu}, got {self.Q.shape} and {self.R.shape}")
+        (self._build_opti if self.method == "opti" else self._build_fast)()
+        self._warm = None
+
+    # ---------------- the reference formulation ----------------
+    def _build_opti(self):
+        s, nx, nu, N = self.system, self.system.nx, self.system.nu, self.N
+        F, _ = self.model.step_function(s, self.dt, symbolic_weights=False)
+        opti = ca.Opti()
+        X, U, sl = opti.variable(nx, N + 1), opti.variable(nu, N), opti.variable()
+        x0, Xr, Ur, Pm = opti.parameter(nx), opti.parameter(nx, N + 1), opti.parameter(nu, N), opti.parameter(nx, nx)
+        J = 0
+        for k in range(N):
+            e, v = X[:, k] - Xr[:, k], U[:, k] - Ur[:, k]
+            J += ca.bilin(self.Q, e, e) + ca.bilin(self.R, v, v)
+            opti.subject_to(X[:, k + 1] == F(X[:, k], U[:, k]))
+            opti.subject_to(opti.bounded(s.u_min, U[:, k], s.u_max))
+        eN = X[:, N] - Xr[:, N]
+        pN = ca.bilin(Pm, eN, eN)
+        opti.minimize(J + pN + self.terminal_penalty * sl)
+        opti.subject_to(X[:, 0] == x0)
+        opti.subject_to(pN <= self.gamma + sl)
+        opti.subject_to(sl >= 0)
+        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": self.tol})
+        self._opti = dict(opti=opti, X=X, U=U, s=sl, x0=x0, Xr=Xr, Ur=Ur, P=Pm)
+
+    def _solve_opti(self, x0, Xr, Ur, P):
+        o = self._opti
+        opti = o["opti"]
+        opti.set_value(o["x0"], x0)
+        opti.set_value(o["Xr"], Xr.T)
+        opti.set_value(o["Ur"], Ur.T)
+        opti.set_value(o["P"], P)
+        Xg, Ug = self._guess(x0, Xr, Ur)
+        opti.set_initial(o["X"], Xg.T)
+        opti.set_initial(o["U"], Ug.T)
+        opti.set_initial(o["s"], 0.0)
+        try:
+            sol = opti.solve()
+            ok = True
+            stats = sol.stats()
+            X, U, sl = sol.value(o["X"]), sol.value(o["U"]), sol.value(o["s"])
+        except RuntimeError:
+            ok = False
+            stats = opti.stats()
+            X, U, sl = opti.debug.value(o["X"]), opti.debug.value(o["U"]), opti.debug.value(o["s"])
+        X = np.asarray(X).reshape(self.system.nx, -1).T
+        U = np.asarray(U).reshape(self.system.nu, -1).T
+        return ok, stats, X, U, float(sl), None
+
+    # ---------------- the fast formulation ----------------
+    def _build_fast(self):
+        s, nx, nu, N = self.system, self.system.nx, self.system.nu, self.N
+        Fe = compiled_step(self.system, self.model, self.dt)
+        # decision vector w = [x_0, ..., x_N, u_0, ..., u_{N-1}, s] (time-major, as numpy's ravel)
+        w = ca.MX.sym("w", nx * (N + 1) + nu * N + 1)
+        p = ca.MX.sym("p", nx + nx * (N + 1) + nu * N + nx * nx)
+        X = ca.reshape(w[: nx * (N + 1)], nx, N + 1)
+        U = ca.reshape(w[nx * (N + 1): -1], nu, N)
+        sl = w[-1]
+        x0, o = p[:nx], nx
+        Xr = ca.reshape(p[o: o + nx * (N + 1)], nx, N + 1)
+        o += nx * (N + 1)
+        Ur = ca.reshape(p[o: o + nu * N], nu, N)
+        o += nu * N
+        Pm = ca.reshape(p[o:], nx, nx)
+        Xn = Fe.map(N)(X[:, :N], U)
+        E, V = X[:, :N] - Xr[:, :N], U - Ur
+        eN = X[:, N] - Xr[:, N]
+        pN = ca.bilin(Pm, eN, eN)
+        J = ca.sumsqr(ca.mtimes(np.linalg.cholesky(self.Q).T, E)) + ca.sumsqr(ca.mtimes(np.linalg.cholesky(self.R).T, V)) \
+            + pN + self.terminal_penalty * sl
+        g = ca.vertcat(X[:, 0] - x0, ca.vec(Xn - X[:, 1:]), pN - sl)
+        opts = {"print_time": False}
+        if self.solver == "ipopt":
+            opts["ipopt"] = {"print_level": 0, "sb": "yes", "tol": self.tol, "warm_start_init_point": "yes",
+                             "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9,
+                             "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-6}
+        elif self.solver == "sqpmethod":
+            opts.update(qpsol="qrqp", qpsol_options={"print_iter": False, "print_header": False, "error_on_fail": False},
+                        print_header=False, print_iteration=False, print_status=False, tol_pr=self.tol, tol_du=self.tol,
+                        max_iter=100)
+        else:
+            raise ValueError(f"unknown solver {self.solver!r}: use 'sqpmethod' or 'ipopt'")
+        self._solver = ca.nlpsol("nmpc", self.solver, {"x": w, "p": p, "f": J, "g": g}, opts)
+        ng = nx * (N + 1) + 1
+        self._lbg = np.r_[np.zeros(ng - 1), -np.inf]
+        self._ubg = np.r_[np.zeros(ng - 1), self.gamma]
+        self._lbw = np.r_[np.full(nx * (N + 1), -np.inf), np.tile(s.u_min, N), 0.0]
+        self._ubw = np.r_[np.full(nx * (N + 1), np.inf), np.tile(s.u_max, N), np.inf]
+        self._lam = None
+
+    def _solve_fast(self, x0, Xr, Ur, P):
+        nx, nu, N = self.system.nx, self.system.nu, self.N
+        Xg, Ug = self._guess(x0, Xr, Ur)
+        w0 = np.r_[Xg.ravel(), Ug.ravel(), 0.0]
+        p = np.r_[x0, Xr.ravel(), Ur.ravel(), np.ravel(P, order="F")]
+        args = dict(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
+        if self._lam is not None:
+            args.update(lam_g0=self._lam[0], lam_x0=self._lam[1])
+        sol = self._solver(**args)
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        g = np.asarray(sol["g"]).ravel()
+        viol = max(np.max(np.abs(g[:-1])), g[-1] - self.gamma, 0.0)
+        # qrqp ends a converged solve with 'Search_Direction_Becomes_Too_Small'; accept it only if feasible
+        ok = bool(stats["success"]) or (stats["return_status"] == "Search_Direction_Becomes_Too_Small" and viol < 1e-7)
+        if ok:
+            self._lam = (np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel())
+        else:
+            self._lam = None
+        X = w[: nx * (N + 1)].reshape(N + 1, nx)
+        U = w[nx * (N + 1): nx * (N + 1) + nu * N].reshape(N, nu)
+        return ok, stats, X, U, float(w[-1]), None
+
+    # ---------------- shared ----------------
+    def _guess(self, x0, Xr, Ur):
+        """Warm start: the last solution shifted by one step; a cold start rolls the model at u_ref."""
+        if self._warm is not None:
+            X, U = self._warm
+            return np.vstack([x0, X[2:], X[-1]]), np.vstack([U[1:], U[-1]])
+        return np.vstack([x0] + [Xr[k] for k in range(1, self.N + 1)]), Ur.copy()
+
+    def reset(self):
+        self._warm, self._lam = None, None
+
+    def solve(self, x0, x_ref, u_ref, P):
+        """First input for state ``x0`` given references ``x_ref (N+1, nx)``, ``u_ref (N, nu)`` and terminal ``P``.
+
+        A failed solve is counted; the shifted previous plan's first input is applied instead
+        (or ``u_ref[0]`` clipped when there is none) and ``info.fallback`` is set.
+        """
+        x0 = np.asarray(x0, float)
+        nx, nu, N = self.system.nx, self.system.nu, self.N
+        if x0.shape != (nx,) or x_ref.shape != (N + 1, nx) or u_ref.shape != (N, nu) or np.shape(P) != (nx, nx):
+            raise ValueError(f"solve expects x0 ({nx},), x_ref ({N + 1},{nx}), u_ref ({N},{nu}), P ({nx},{nx}); "
+                             f"got {x0.shape}, {x_ref.shape}, {u_ref.shape}, {np.shape(P)}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"state x0 is not finite: {x0}")
+        t0 = time.perf_counter()
+        ok, stats, X, U, sl, _ = (self._solve_opti if self.method == "opti" else self._solve_fast)(x0, x_ref, u_ref, P)
+        dt = time.perf_counter() - t0
+        ok = bool(ok) and np.all(np.isfinite(U))
+        st = self.stats
+        st["solves"] += 1
+        st["times"].append(dt)
+        fallback = False
+        if ok:
+            self._warm = (X, U)
+            u0 = U[0]
+            if sl > 1e-6:
+                st["slack_active"] += 1
+        else:
+            st["failures"] += 1
+            fallback = True
+            st["fallbacks"] += 1
+            if self._warm is not None:
+                Xw, Uw = self._warm
+                u0 = Uw[1] if len(Uw) > 1 else Uw[0]
+                self._warm = (np.vstack([Xw[1:], Xw[-1]]), np.vstack([Uw[1:], Uw[-1]]))
+            else:
+                u0 = np.clip(u_ref[0], self.system.u_min, self.system.u_max)
+        return np.clip(u0, self.system.u_min, self.system.u_max), SolveInfo(
+            ok, str(stats.get("return_status", "")), sl, dt, int(stats.get("iter_count", -1)), fallback)
+
+
+def _mlp_columns(z, W1, b1, W2, b2):
+    """``W2 tanh(W1 z + b1) + b2`` as vector operations over the hidden units (vectorisable C)."""
+    a = ca.DM(b1)
+    for i in range(W1.shape[1]):
+        a = a + ca.DM(W1[:, i]) * z[i]
+    h = ca.tanh(a)
+    return ca.vertcat(*[ca.dot(ca.DM(W2[k]), h) for k in range(W2.shape[0])]) + ca.DM(b2)
+
+
+def compiled_step(system, model, dt):
+    """The RK4 step of ``model`` as a compiled CasADi external ``F(x, u)``, with ``jac_F``, ``jac_jac_F``.
+
+    Compiled once per model (keyed by a hash of system, parameters, weights and dt) into the
+    profile's cache folder; concurrent workers write to a temporary name and rename.
+    """
+    import hashlib
+    import os
+    import subprocess
+    import tempfile
+
+    from .profiles import ROOT
+
+    h = hashlib.sha1(repr((system.name, system.f.__qualname__, model.params, dt, ca.__version__)).encode())
+    for w in model.weights or ():
+        h.update(np.ascontiguousarray(w).tobytes())
+    folder = ROOT / "build" / "casadi"
+    folder.mkdir(parents=True, exist_ok=True)
+    lib = folder / f"step_{h.hexdigest()[:16]}.so"
+    if not lib.exists():
+        x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
+        if model.weights is None:
+            fx = lambda xx, uu: system.f(xx, uu, model.params)
+        else:
+            fx = lambda xx, uu: system.f(xx, uu, model.params) + _mlp_columns(ca.vertcat(xx, uu), *model.weights)
+        F = ca.Function("F", [x, u], [rk4(fx, x, u, dt)], ["x", "u"], ["xn"])
+        JF = F.jacobian()
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            cwd = os.getcwd()
+            try:
+                os.chdir(tmp)
+                cg = ca.CodeGenerator("step.c")
+                for fun in (F, JF, JF.jacobian()):
+                    cg.add(fun)
+                cg.generate()
+            finally:
+                os.chdir(cwd)
+            out = pathlib.Path(tmp) / "step.so"
+            res = subprocess.run(["gcc", "-fPIC", "-shared", "-O3", "-ffast-math", "-march=native",
+                                  str(pathlib.Path(tmp) / "step.c"), "-o", str(out), "-lm"], capture_output=True, text=True)
+            if res.returncode != 0:
+                raise RuntimeError(f"gcc failed to compile the MPC model (is gcc installed?):\n{res.stderr[-2000:]}")
+            os.replace(out, lib)
+    return ca.external("F", str(lib))

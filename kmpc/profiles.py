@@ -1,0 +1,53 @@
+"""The one profile switch: how heavy a run is.
+
+The profile is read from the environment variable ``KMPC_PROFILE`` here and nowhere else.
+``quick`` exercises every code path in minutes (CI); ``paper`` uses the paper's settings.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+from dataclasses import dataclass, field
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+ENV_VAR = "KMPC_PROFILE"
+DEFAULT = "quick"
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Sizes of every experiment; the paper's settings are in ``PROFILES['paper']``."""
+
+    name: str
+    epoch_scale: float          # fraction of the paper's training epochs
+    n_test: int                 # test trajectories for F1/F2
+    test_duration: float        # seconds per test trajectory
+    n_closed_loop: int          # closed-loop runs for F3/F4
+    closed_loop_duration: dict = field(default_factory=dict)  # seconds, per system
+    data_duration_scale: float = 1.0  # fraction of the paper's 20 s of training data
+    seed: int = 0
+
+    @property
+    def out_dir(self) -> pathlib.Path:
+        """Where figures and results go: committed ``figures/`` only for ``paper``."""
+        return ROOT / "figures" if self.name == "paper" else ROOT / "build" / self.name
+
+    @property
+    def cache_dir(self) -> pathlib.Path:
+        return ROOT / "build" / self.name / "cache"
+
+
+PROFILES = {
+    "paper": Profile("paper", epoch_scale=1.0, n_test=30, test_duration=10.0, n_closed_loop=30,
+                     closed_loop_duration={"pendulum": 10.0, "quadrotor": 10.0}),
+    "quick": Profile("quick", epoch_scale=0.1, n_test=4, test_duration=2.0, n_closed_loop=2,
+                     closed_loop_duration={"pendulum": 2.0, "quadrotor": 2.0}),
+}
+
+
+def get_profile(name: str | None = None) -> Profile:
+    """The active profile: ``name`` if given, else ``$KMPC_PROFILE``, else ``quick``."""
+    name = name if name is not None else os.environ.get(ENV_VAR, DEFAULT)
+    if name not in PROFILES:
+        raise ValueError(f"unknown profile {name!r}: {ENV_VAR} must be one of {sorted(PROFILES)}")
+    return PROFILES[name]

@@ -1,0 +1,38 @@
+"""``results.json``: every reported number, with the profile, seeds and package versions."""
+from __future__ import annotations
+
+import json
+import platform
+
+from .profiles import get_profile
+
+
+def versions():
+    import casadi, control, numpy, scipy, torch, torchdiffeq  # noqa: E401
+    return {m.__name__: m.__version__ for m in (casadi, control, numpy, scipy, torch, torchdiffeq)} | {
+        "python": platform.python_version()}
+
+
+def _clean(v):
+    import numpy as np
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _clean(v.tolist())
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        return v.item()
+    return v
+
+
+def record(section: str, values: dict, profile=None):
+    """Merge ``values`` under ``section`` into the profile's ``results.json``."""
+    prof = get_profile() if profile is None else profile
+    path = prof.out_dir / "results.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data["profile"], data["seed"], data["versions"] = prof.name, prof.seed, versions()
+    data[section] = _clean(values)
+    path.write_text(json.dumps(data, indent=1, sort_keys=True))
+    return path

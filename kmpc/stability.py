@@ -1,0 +1,114 @@
+"""Terminal ingredients (Proposition 1) and a numerical check of Theorem 1's conditions (a)-(e).
+
+Conventions (SPEC 1.5): the paper writes the local law as ``u = K x``; python-control's ``dlqr``
+returns ``K_pc`` for ``u = -K_pc x``, so ``K = -K_pc``. ``P`` solves
+``A_cl' P A_cl + rho (Q + K'RK) - P = 0``, i.e. ``control.dlyap(A_cl.T, rho (Q + K'RK))``.
+Everything is in error coordinates ``e = x - x_eq``, ``v = u - u_eq`` about an equilibrium of the
+*prediction model* (for the learned model, the learned equilibrium).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import control
+import numpy as np
+import scipy.optimize
+
+
+def steady_input(system, model, x_eq, u_guess=None):
+    """Input ``u_eq`` that makes ``x_eq`` an equilibrium of the model (least squares on ``f_c = 0``)."""
+    x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
+    W = None if model.weights is None else tuple(ca.DM(w) for w in model.weights)
+    f = ca.Function("f", [x, u], [model.continuous(system, x, u, W)])
+    J = ca.Function("J", [x, u], [ca.jacobian(f(x, u), u)])
+    u0 = np.zeros(system.nu) if u_guess is None else np.asarray(u_guess, float)
+    res = scipy.optimize.least_squares(lambda v: np.asarray(f(x_eq, v)).ravel(), u0,
+                                       jac=lambda v: np.asarray(J(x_eq, v)), xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    return res.x
+
+
+def linearise(system, model, x_eq, u_eq, dt=None):
+    """``A, B`` of the discrete (RK4) model at ``(x_eq, u_eq)``, exact by CasADi AD."""
+    dt = system.dt if dt is None else dt
+    F, _ = model.step_function(system, dt, symbolic_weights=False)
+    x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
+    jac = ca.Function("AB", [x, u], [ca.jacobian(F(x, u), x), ca.jacobian(F(x, u), u)])
+    A, B = jac(x_eq, u_eq)
+    return np.array(A), np.array(B)
+
+
+@dataclass
+class TerminalIngredients:
+    A: np.ndarray
+    B: np.ndarray
+    K: np.ndarray      # paper convention: v = K e
+    P: np.ndarray
+    A_cl: np.ndarray
+    rho: float
+
+    def residual(self, Q, R):
+        """``A_cl' P A_cl + rho (Q + K'RK) - P``: zero up to rounding when P is right."""
+        return self.A_cl.T @ self.P @ self.A_cl + self.rho * (Q + self.K.T @ R @ self.K) - self.P
+
+
+def terminal_ingredients(A, B, Q, R, rho):
+    """LQR gain and terminal cost of Proposition 1 for the pair ``(A, B)``; rho must exceed 1."""
+    if not rho > 1:
+        raise ValueError(f"rho must be greater than 1 (Proposition 1), got {rho}")
+    K_pc, _, _ = control.dlqr(A, B, Q, R)
+    K = -np.asarray(K_pc)
+    A_cl = A + B @ K
+    if np.max(np.abs(np.linalg.eigvals(A_cl))) >= 1:
+        raise ValueError("A + BK is not Schur stable: (A, B) is not stabilisable with these Q, R")
+    P = np.asarray(control.dlyap(A_cl.T, rho * (Q + K.T @ R @ K)))
+    return TerminalIngredients(A, B, K, 0.5 * (P + P.T), A_cl, rho)
+
+
+def sample_sublevel_set(P, gamma, n, rng):
+    """``n`` points of ``{e : e'Pe <= gamma}``: uniform inside, a quarter of them on the boundary."""
+    nx = P.shape[0]
+    z = rng.standard_normal((n, nx))
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    r = rng.uniform(size=(n, 1)) ** (1 / nx)
+    r[: n // 4] = 1.0
+    Linv_T = np.linalg.inv(np.linalg.cholesky(P)).T  # e = L^{-T} z has e'Pe = |z|^2
+    return np.sqrt(gamma) * (r * z) @ Linv_T.T
+
+
+def check_conditions(system, model, x_eq, u_eq, ing, Q, R, gamma, n=20000, seed=0, dt=None):
+    """Check (a)-(e) of Theorem 1 on ``n`` samples of X_f for the model's own discrete dynamics.
+
+    Returns a dict: a boolean per condition and the worst margin seen for (c), (d), (e).
+    (b) X_f is closed with the origin inside because P > 0 and gamma > 0; X = R^n here.
+    """
+    rng = np.random.default_rng(seed)
+    dt = system.dt if dt is None else dt
+    F = model.discrete_numpy(system, dt)
+    E = sample_sublevel_set(ing.P, gamma, n, rng)
+    V = E @ ing.K.T
+    X, U = x_eq + E, u_eq + V
+    En = F(X, U) - x_eq
+    p = lambda e: np.einsum("bi,ij,bj->b", e, ing.P, e)
+    q = np.einsum("bi,ij,bj->b", E, Q, E) + np.einsum("bi,ij,bj->b", V, R, V)
+    d_margin = p(En) - gamma                     # (d): <= 0
+    e_margin = p(En) - p(E) + q                  # (e): <= 0
+    c_margin = np.max(np.maximum(U - system.u_max, system.u_min - U), axis=1)  # (c): <= 0
+    pos = lambda M: bool(np.all(np.linalg.eigvalsh(0.5 * (M + M.T)) > 0))
+    return dict(
+        a=pos(Q) and pos(R) and pos(ing.P), b=bool(gamma > 0 and pos(ing.P)),
+        c=bool(np.all(c_margin <= 0)), d=bool(np.all(d_margin <= 1e-12)), e=bool(np.all(e_margin <= 1e-12)),
+        c_worst=float(c_margin.max()), d_worst=float(d_margin.max()), e_worst=float(e_margin.max()), samples=n)
+
+
+def largest_gamma(system, model, x_eq, u_eq, ing, Q, R, n=20000, seed=0, lo=1e-8, hi=1e4, iters=40, dt=None):
+    """Largest gamma (bisection in log scale) for which (d) and (e) hold on the samples of X_f."""
+    ok = lambda g: (lambda r: r["d"] and r["e"])(check_conditions(system, model, x_eq, u_eq, ing, Q, R, g, n, seed, dt))
+    if not ok(lo):
+        return 0.0
+    if ok(hi):
+        return hi
+    for _ in range(iters):
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
