@@ -5,7 +5,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from .mpc import Nmpc
-from .stability import linearise, steady_input, terminal_ingredients
+from .stability import linearise, model_equilibrium, terminal_ingredients
 
 
 def plant_step(system, x, u, dt=None):
@@ -18,8 +18,9 @@ def plant_step(system, x, u, dt=None):
 
 
 class TrackingController:
-    """NMPC about a moving reference: per reference point it finds the model's equilibrium input
-    ``u_ref`` and the terminal cost ``P`` of Proposition 1 (cached, so step references cost one each).
+    """NMPC about a reference: per reference point it finds the prediction model's nearest
+    equilibrium ``(x_eq, u_eq)`` and the terminal cost ``P`` of Proposition 1 there (cached, so a
+    step reference costs one each); the MPC then regulates ``x - x_eq`` and ``u - u_eq``.
     """
 
     def __init__(self, system, model, N, Q, R, rho, gamma, terminal_penalty, **nmpc_kwargs):
@@ -30,17 +31,17 @@ class TrackingController:
     def ingredients(self, x_ref):
         key = tuple(np.round(self.system.linearisation_state(x_ref), 12))
         if key not in self._cache:
-            x_eq = np.array(key)
-            u_eq = steady_input(self.system, self.model, x_eq)
+            x_eq, u_eq = model_equilibrium(self.system, self.model, np.array(key))
             A, B = linearise(self.system, self.model, x_eq, u_eq)
-            self._cache[key] = (u_eq, terminal_ingredients(A, B, self.Q, self.R, self.rho))
+            self._cache[key] = (x_eq, u_eq, terminal_ingredients(A, B, self.Q, self.R, self.rho))
         return self._cache[key]
 
     def __call__(self, x, x_ref_window):
         """Input for state ``x``; ``x_ref_window (N+1, nx)`` is the reference over the horizon."""
-        u_eq, ing = self.ingredients(x_ref_window[-1])
-        u_ref = np.tile(u_eq, (self.N, 1))
-        return self.nmpc.solve(x, x_ref_window, u_ref, ing.P)
+        eqs = [self.ingredients(r) for r in x_ref_window]
+        X_eq = np.array([e[0] for e in eqs])
+        U_eq = np.array([e[1] for e in eqs[:-1]])
+        return self.nmpc.solve(x, X_eq, U_eq, eqs[-1][2].P)
 
 
 def reference_window(x_ref, k, N):

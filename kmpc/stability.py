@@ -16,16 +16,22 @@ import numpy as np
 import scipy.optimize
 
 
-def steady_input(system, model, x_eq, u_guess=None):
-    """Input ``u_eq`` that makes ``x_eq`` an equilibrium of the model (least squares on ``f_c = 0``)."""
+def model_equilibrium(system, model, x_ref):
+    """The model's equilibrium nearest to ``x_ref``: ``min |x - x_ref|^2 s.t. f_c(x, u) = 0`` (IPOPT).
+
+    A learned residual is not exactly zero in every component, so ``x_ref`` with some input is in
+    general *not* an equilibrium of the learned model; the nearest one is. Returns ``(x_eq, u_eq)``.
+    """
     x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
     W = None if model.weights is None else tuple(ca.DM(w) for w in model.weights)
-    f = ca.Function("f", [x, u], [model.continuous(system, x, u, W)])
-    J = ca.Function("J", [x, u], [ca.jacobian(f(x, u), u)])
-    u0 = np.zeros(system.nu) if u_guess is None else np.asarray(u_guess, float)
-    res = scipy.optimize.least_squares(lambda v: np.asarray(f(x_eq, v)).ravel(), u0,
-                                       jac=lambda v: np.asarray(J(x_eq, v)), xtol=1e-14, ftol=1e-14, gtol=1e-14)
-    return res.x
+    x_ref = np.asarray(x_ref, float)
+    nlp = {"x": ca.vertcat(x, u), "f": ca.sumsqr(x - x_ref), "g": model.continuous(system, x, u, W)}
+    solver = ca.nlpsol("equilibrium", "ipopt", nlp, {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-14}})
+    sol = solver(x0=np.r_[x_ref, np.zeros(system.nu)], lbg=0, ubg=0)
+    z = np.asarray(sol["x"]).ravel()
+    if not solver.stats()["success"] or np.max(np.abs(np.asarray(sol["g"]))) > 1e-9:
+        raise RuntimeError(f"{model.name}: no equilibrium found near {x_ref} ({solver.stats()['return_status']})")
+    return z[: system.nx], z[system.nx:]
 
 
 def linearise(system, model, x_eq, u_eq, dt=None):
@@ -101,9 +107,13 @@ def check_conditions(system, model, x_eq, u_eq, ing, Q, R, gamma, n=20000, seed=
         c_worst=float(c_margin.max()), d_worst=float(d_margin.max()), e_worst=float(e_margin.max()), samples=n)
 
 
-def largest_gamma(system, model, x_eq, u_eq, ing, Q, R, n=20000, seed=0, lo=1e-8, hi=1e4, iters=40, dt=None):
-    """Largest gamma (bisection in log scale) for which (d) and (e) hold on the samples of X_f."""
-    ok = lambda g: (lambda r: r["d"] and r["e"])(check_conditions(system, model, x_eq, u_eq, ing, Q, R, g, n, seed, dt))
+def largest_gamma(system, model, x_eq, u_eq, ing, Q, R, conditions=("d", "e"), n=4000, seed=0, lo=1e-8, hi=1e4,
+                  iters=30, dt=None):
+    """Largest gamma in ``[lo, hi]`` (bisection in log scale) for which ``conditions`` hold on the samples of X_f.
+
+    Returns 0 if they fail already at ``lo`` and ``hi`` if they hold up to ``hi``.
+    """
+    ok = lambda g: (lambda r: all(r[c] for c in conditions))(check_conditions(system, model, x_eq, u_eq, ing, Q, R, g, n, seed, dt))
     if not ok(lo):
         return 0.0
     if ok(hi):

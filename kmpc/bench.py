@@ -1,0 +1,66 @@
+"""Benchmark: per-step NMPC solve time of the paper-style formulation against ours, in one run.
+
+Both solve the same problem at the same sequence of states (taken from a closed loop driven by
+the reference formulation); each warm-starts from its own previous solution. Times are only
+compared with each other (the machine is shared), never asserted in tests.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import pipeline as pl
+from .mpc import Nmpc
+from .simulation import TrackingController, plant_step, reference_window
+from .systems import make_system
+
+
+def run(system_name="pendulum", steps=200, profile=None):
+    system = make_system(system_name)
+    c = pl.config(system)
+    models = pl.prediction_models(system_name, profile)
+    model = models["EnKNODE Different"]
+    r = np.random.default_rng([0, 99])
+    x0 = system.sample_initial_state(r)
+    _, x_ref = system.sample_reference(r, steps * system.dt, x0)
+    variants = {"Opti/MX/IPOPT (reference)": dict(method="opti", solver="ipopt"),
+                "compiled model, IPOPT": dict(method="fast", solver="ipopt"),
+                "compiled model, SQP exact Hessian (ours)": dict(method="fast", solver="sqpmethod")}
+    ctrls, build = {}, {}
+    for name, kw in variants.items():
+        t0 = time.perf_counter()
+        ctrls[name] = pl.controller(system, model, **kw)
+        build[name] = time.perf_counter() - t0
+    ref_name = next(iter(variants))
+    X = [x0]
+    U = {n: [] for n in variants}
+    for k in range(steps):
+        win = reference_window(x_ref, k, c["N"])
+        for n, ctl in ctrls.items():
+            u, _ = ctl(X[-1], win)
+            U[n].append(u)
+        X.append(plant_step(system, X[-1], U[ref_name][-1]))
+    u_ref = np.array(U[ref_name])
+    scale = np.maximum(np.abs(u_ref), 1e-3 * system.u_max)
+    out = {}
+    for n, ctl in ctrls.items():
+        st = ctl.nmpc.stats
+        rel = np.max(np.abs(np.array(U[n]) - u_ref) / scale, axis=1)
+        out[n] = dict(median_ms=1e3 * float(np.median(st["times"])), p90_ms=1e3 * float(np.percentile(st["times"], 90)),
+                      max_rel_diff=float(rel.max()), steps_over_1e5=int(np.sum(rel > 1e-5)),
+                      failures=st["failures"], build_s=build[n])
+    return out
+
+
+def main(args):
+    out = run(args.system, args.steps)
+    ref = out["Opti/MX/IPOPT (reference)"]["median_ms"]
+    print(f"{args.system}: ensemble NMPC, {args.steps} steps, same state sequence, one run")
+    print(f"{'formulation':44s} {'median ms':>10s} {'p90 ms':>8s} {'speed-up':>9s} {'max rel du':>11s} {'>1e-5':>6s} {'fails':>6s}")
+    for n, r in out.items():
+        print(f"{n:44s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f} {ref / r['median_ms']:8.1f}x {r['max_rel_diff']:11.2e} "
+              f"{r['steps_over_1e5']:6d} {r['failures']:6d}")
+    from .results import record
+    record(f"bench_{args.system}", out)
+    return out
