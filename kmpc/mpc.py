@@ -98,8 +98,8 @@ class Nmpc:
     dt: float | None = None
     method: str = "fast"
     solver: str = "sqpmethod"
-    tol: float = 1e-10
-    stats: dict = field(default_factory=lambda: dict(solves=0, failures=0, fallbacks=0, slack_active=0, times=[]))
+    tol: float = 1e-12
+    stats: dict = field(default_factory=lambda: dict(solves=0, failures=0, fallbacks=0, retries=0, slack_active=0, times=[]))
 
     def __post_init__(self):
         if self.method not in ("fast", "opti"):
@@ -181,18 +181,22 @@ class Nmpc:
         J = ca.sumsqr(ca.mtimes(np.linalg.cholesky(self.Q).T, E)) + ca.sumsqr(ca.mtimes(np.linalg.cholesky(self.R).T, V)) \
             + pN + self.terminal_penalty * sl
         g = ca.vertcat(X[:, 0] - x0, ca.vec(Xn - X[:, 1:]), pN - sl)
-        opts = {"print_time": False}
-        if self.solver == "ipopt":
-            opts["ipopt"] = {"print_level": 0, "sb": "yes", "tol": self.tol, "warm_start_init_point": "yes",
-                             "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9,
-                             "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-6}
-        elif self.solver == "sqpmethod":
-            opts.update(qpsol="qrqp", qpsol_options={"print_iter": False, "print_header": False, "error_on_fail": False},
-                        print_header=False, print_iteration=False, print_status=False, tol_pr=self.tol, tol_du=self.tol,
-                        max_iter=100)
-        else:
+        if self.solver not in ("sqpmethod", "ipopt"):
             raise ValueError(f"unknown solver {self.solver!r}: use 'sqpmethod' or 'ipopt'")
-        self._solver = ca.nlpsol("nmpc", self.solver, {"x": w, "p": p, "f": J, "g": g}, opts)
+        nlp = {"x": w, "p": p, "f": J, "g": g}
+        ipopt = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, {"print_time": False, "ipopt": {
+            "print_level": 0, "sb": "yes", "tol": self.tol, "warm_start_init_point": "yes",
+            "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
+            "mu_init": 1e-6}})
+        if self.solver == "ipopt":
+            self._solvers = [ipopt]
+        else:
+            # SQP first; if it stops short of 'Solve_Succeeded', IPOPT re-solves from the same start
+            sqp = ca.nlpsol("nmpc_sqp", "sqpmethod", nlp, dict(
+                print_time=False, qpsol="qrqp", print_header=False, print_iteration=False, print_status=False,
+                qpsol_options={"print_iter": False, "print_header": False, "error_on_fail": False},
+                tol_pr=self.tol, tol_du=self.tol, max_iter=100))
+            self._solvers = [sqp, ipopt]
         ng = nx * (N + 1) + 1
         self._lbg = np.r_[np.zeros(ng - 1), -np.inf]
         self._ubg = np.r_[np.zeros(ng - 1), self.gamma]
@@ -208,13 +212,21 @@ class Nmpc:
         args = dict(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
         if self._lam is not None:
             args.update(lam_g0=self._lam[0], lam_x0=self._lam[1])
-        sol = self._solver(**args)
-        stats = self._solver.stats()
+        for attempt, solver in enumerate(self._solvers):
+            try:
+                sol = solver(**args)
+                stats = solver.stats()
+                # sqpmethod can report success while stopping short ('Search_Direction_Becomes_Too_Small')
+                ok = bool(stats["success"]) and stats["return_status"] != "Search_Direction_Becomes_Too_Small"
+            except RuntimeError as err:  # a solver that throws is a failed step, not a crash
+                sol, stats, ok = None, {"return_status": f"error: {err}"[:200]}, False
+            if ok:
+                break
+            if attempt + 1 < len(self._solvers):
+                self.stats["retries"] += 1
+        if sol is None:
+            return False, stats, np.full((N + 1, nx), np.nan), np.full((N, nu), np.nan), np.nan, None
         w = np.asarray(sol["x"]).ravel()
-        g = np.asarray(sol["g"]).ravel()
-        viol = max(np.max(np.abs(g[:-1])), g[-1] - self.gamma, 0.0)
-        # qrqp ends a converged solve with 'Search_Direction_Becomes_Too_Small'; accept it only if feasible
-        ok = bool(stats["success"]) or (stats["return_status"] == "Search_Direction_Becomes_Too_Small" and viol < 1e-7)
         if ok:
             self._lam = (np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel())
         else:

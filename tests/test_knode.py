@@ -1,0 +1,63 @@
+import numpy as np
+import pytest
+import torch
+
+from kmpc.knode import make_ensemble, nominal_one_step, one_step, train
+from kmpc.systems import make_system, rk4
+
+
+def random_transitions(system, n, seed):
+    """Random states and inputs, and the true next state (RK4 on the true model)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, (n, 2)) * [0.8, 3.0]
+    u = rng.uniform(-8, 8, (n, 1))
+    xn = rk4(lambda a, b: system.f(a, b, "true"), x, u, system.dt)
+    return x, u, xn
+
+
+def test_batch_training_equals_one_by_one():
+    s = make_system("pendulum")
+    x, u, xn = random_transitions(s, 256, 0)
+    batch = make_ensemble(s, [8, 24, 16], seed=5, x=x, u=u)
+    singles = [batch.member(j) for j in range(3)]
+    train(s, batch, x, u, xn, s.dt, 3, 2e-2, 1e-8, 64, seed=1)
+    for j, m in enumerate(singles):
+        train(s, m, x, u, xn, s.dt, 3, 2e-2, 1e-8, 64, seed=1)
+        got = batch.member(j)
+        for name in ("W1", "b1", "W2", "b2"):
+            assert torch.allclose(getattr(got, name), getattr(m, name), rtol=0, atol=1e-12), name
+
+
+def test_padded_units_stay_zero():
+    s = make_system("pendulum")
+    x, u, xn = random_transitions(s, 128, 2)
+    ens = make_ensemble(s, [4, 12], seed=0, x=x, u=u)
+    train(s, ens, x, u, xn, s.dt, 2, 2e-2, 1e-8, 64, seed=0)
+    assert torch.all(ens.W1[0, :, 4:] == 0) and torch.all(ens.W2[0, 4:] == 0)
+
+
+def test_trained_knode_beats_nominal_on_held_out_data():
+    s = make_system("pendulum")
+    x, u, xn = random_transitions(s, 1024, 3)
+    xv, uv, xnv = (torch.tensor(a) for a in random_transitions(s, 512, 4))
+    ens = make_ensemble(s, [32], seed=0, x=x, u=u)
+    train(s, ens, x, u, xn, s.dt, 30, 2e-2, 1e-8, 128, seed=0)
+    with torch.no_grad():
+        knode = float(((one_step(s, ens, xv, uv, s.dt)[0] - xnv) ** 2).sum(-1).mean())
+        nominal = float(((nominal_one_step(s, xv, uv, s.dt) - xnv) ** 2).sum(-1).mean())
+    assert knode < 0.05 * nominal, (knode, nominal)
+
+
+def test_nan_in_training_data_raises():
+    s = make_system("pendulum")
+    x, u, xn = random_transitions(s, 16, 0)
+    x[3, 1] = np.nan
+    ens = make_ensemble(s, [4], seed=0, x=np.nan_to_num(x), u=u)
+    with pytest.raises(ValueError, match="NaN"):
+        train(s, ens, x, u, xn, s.dt, 1, 1e-2, 0, 8, seed=0)
+
+
+def test_widths_and_seeds_must_match():
+    with pytest.raises(ValueError, match="one seed per width"):
+        from kmpc.knode import KnodeEnsemble
+        KnodeEnsemble(2, 1, [4, 8], [1])
