@@ -11,8 +11,7 @@ import time
 import numpy as np
 
 from . import pipeline as pl
-from .mpc import Nmpc
-from .simulation import TrackingController, plant_step, reference_window
+from .simulation import plant_hold, reference_window
 from .systems import make_system
 
 
@@ -22,11 +21,12 @@ def run(system_name="pendulum", steps=200, profile=None):
     models = pl.prediction_models(system_name, profile)
     model = models["EnKNODE Different"]
     r = np.random.default_rng([0, 99])
-    x0 = system.sample_initial_state(r)
-    _, x_ref = system.sample_reference(r, steps * system.dt, x0)
+    x0, x_ref = system.sample_task(r, steps * system.mpc_dt)
+    ours = c["solver"]
+    tag = lambda s: " (ours)" if s == ours else ""
     variants = {"Opti/MX/IPOPT (reference)": dict(method="opti", solver="ipopt"),
-                "compiled model, IPOPT": dict(method="fast", solver="ipopt"),
-                "compiled model, SQP exact Hessian (ours)": dict(method="fast", solver="sqpmethod")}
+                "compiled model, IPOPT" + tag("ipopt"): dict(method="fast", solver="ipopt"),
+                "compiled model, SQP + IPOPT fallback" + tag("sqpmethod"): dict(method="fast", solver="sqpmethod")}
     ctrls, build = {}, {}
     for name, kw in variants.items():
         t0 = time.perf_counter()
@@ -35,12 +35,13 @@ def run(system_name="pendulum", steps=200, profile=None):
     ref_name = next(iter(variants))
     X = [x0]
     U = {n: [] for n in variants}
+    every = system.control_every
     for k in range(steps):
-        win = reference_window(x_ref, k, c["N"])
+        win = reference_window(x_ref, k * every, c["N"], every)
         for n, ctl in ctrls.items():
             u, _ = ctl(X[-1], win)
             U[n].append(u)
-        X.append(plant_step(system, X[-1], U[ref_name][-1]))
+        X.append(plant_hold(system, X[-1], U[ref_name][-1], every)[-1])
     u_ref = np.array(U[ref_name])
     scale = np.maximum(np.abs(u_ref), 1e-3 * system.u_max)
     out = {}
@@ -49,14 +50,14 @@ def run(system_name="pendulum", steps=200, profile=None):
         rel = np.max(np.abs(np.array(U[n]) - u_ref) / scale, axis=1)
         out[n] = dict(median_ms=1e3 * float(np.median(st["times"])), p90_ms=1e3 * float(np.percentile(st["times"], 90)),
                       max_rel_diff=float(rel.max()), steps_over_1e5=int(np.sum(rel > 1e-5)),
-                      failures=st["failures"], build_s=build[n])
+                      failures=st["failures"], retries=st["retries"], build_s=build[n])
     return out
 
 
 def main(args):
     out = run(args.system, args.steps)
     ref = out["Opti/MX/IPOPT (reference)"]["median_ms"]
-    print(f"{args.system}: ensemble NMPC, {args.steps} steps, same state sequence, one run")
+    print(f"{args.system}: ensemble NMPC (EnKNODE Different), {args.steps} MPC steps, same state sequence, one run")
     print(f"{'formulation':44s} {'median ms':>10s} {'p90 ms':>8s} {'speed-up':>9s} {'max rel du':>11s} {'>1e-5':>6s} {'fails':>6s}")
     for n, r in out.items():
         print(f"{n:44s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f} {ref / r['median_ms']:8.1f}x {r['max_rel_diff']:11.2e} "

@@ -131,6 +131,9 @@ def train(system, ensemble, x, u, x_next, dt, epochs, lr, weight_decay, batch_si
     if not (len(x) == len(u) == len(x_next)):
         raise ValueError(f"x, u, x_next must have the same number of samples, got {len(x)}, {len(u)}, {len(x_next)}")
     X, U, Y = (torch.as_tensor(a, dtype=DTYPE) for a in (x, u, x_next))
+    # the batches are tiny: one thread is fastest, and threads contend badly with parallel work (measured 30x)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     opt = torch.optim.Adam(ensemble.parameters(), lr=lr, weight_decay=weight_decay)
     gen = torch.Generator().manual_seed(int(seed))
     history = np.zeros((epochs, ensemble.L))
@@ -146,4 +149,5 @@ def train(system, ensemble, x, u, x_next, dt, epochs, lr, weight_decay, batch_si
             opt.step()
             tot += per_model.detach() * len(idx)
         history[ep] = (tot / len(X)).numpy()
+    torch.set_num_threads(threads)
     return history

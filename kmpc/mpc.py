@@ -104,7 +104,7 @@ class Nmpc:
     def __post_init__(self):
         if self.method not in ("fast", "opti"):
             raise ValueError(f"unknown NMPC method {self.method!r}: use 'fast' or 'opti'")
-        self.dt = self.system.dt if self.dt is None else self.dt
+        self.dt = self.system.mpc_dt if self.dt is None else self.dt
         self.Q, self.R = np.atleast_2d(self.Q), np.atleast_2d(self.R)
         nx, nu = self.system.nx, self.system.nu
         if self.Q.shape != (nx, nx) or self.R.shape != (nu, nu):

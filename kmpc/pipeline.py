@@ -33,7 +33,9 @@ def rng(profile, stage, *more):
 
 
 def controller(system, model, **kw):
+    """The system's NMPC (paper parameters) around ``model``; ``kw`` overrides e.g. ``method``, ``solver``."""
     c = config(system)
+    kw = dict(solver=c["solver"]) | kw
     return TrackingController(system, model, c["N"], c["Q"], c["R"], c["rho"], c["gamma"], c["terminal_penalty"], **kw)
 
 
@@ -49,8 +51,7 @@ def _cached(profile, name, make):
 
 def run_task(system, model, r, duration):
     """One closed-loop run under ``model``'s MPC from a random initial state and reference."""
-    x0 = system.sample_initial_state(r)
-    _, x_ref = system.sample_reference(r, duration, x0)
+    x0, x_ref = system.sample_task(r, duration)
     return closed_loop(system, controller(system, model), x0, x_ref)
 
 
@@ -138,20 +139,22 @@ def test_trajectories(system_name, profile=None):
 
 
 def prediction_mse(system, model, traj, N):
-    """One-step MSE and N-step open-loop MSE (mean over start times and horizon steps) on one trajectory.
+    """One-step MSE and open-loop MSE over the MPC horizon (N MPC steps = ``N * control_every``
+    samples; mean over start times and samples) on one trajectory, the model stepped at the data's dt.
 
     MSE is ``mean ||x_hat - x||^2`` over samples, summed over state components, as in the loss.
     """
     F = model.discrete_numpy(system, system.dt)
     X, U = traj["x"], traj["u"]
     one = np.mean(np.sum((F(X[:-1], U) - X[1:]) ** 2, axis=1))
-    starts = np.arange(len(U) - N + 1)
+    H = N * system.control_every
+    starts = np.arange(0, len(U) - H + 1, system.control_every)
     Z = X[starts]
     err = 0.0
-    for i in range(N):
+    for i in range(H):
         Z = F(Z, U[starts + i])
         err += np.sum((Z - X[starts + i + 1]) ** 2, axis=1)
-    return float(one), float(np.mean(err / N))
+    return float(one), float(np.mean(err / H))
 
 
 def _worker(args):
@@ -181,3 +184,45 @@ def closed_loop_runs(system_name, names=None, profile=None, processes=2):
                 res[name][i] = out
         return res
     return _cached(prof, f"{system_name}_closed_loop", make)
+
+
+def single_names(models):
+    return [n for n in models if n.startswith("KNODE")]
+
+
+def prediction_study(system_name, profile=None):
+    """F1/F2: one-step and horizon MSE of every model on every test trajectory, and the paper's statistics.
+
+    Returns ``{'one_step': {model: (n_test,)}, 'n_step': {...}, 'summary_one_step': {...}, 'summary_n_step': {...}}``.
+    The "average model" is the mean of the individual models' MSEs on each trajectory (as in the paper).
+    """
+    prof = profile or get_profile()
+    system = make_system(system_name)
+    tests = test_trajectories(system_name, prof)
+    models = prediction_models(system_name, prof)
+    names = single_names(models) + ["EnKNODE Equal", "EnKNODE Different", "nominal"]
+    mse = {n: np.array([prediction_mse(system, models[n], tr, config(system)["N"]) for tr in tests]) for n in names}
+    out = dict(one_step={n: v[:, 0] for n, v in mse.items()}, n_step={n: v[:, 1] for n, v in mse.items()})
+    for kind in ("one_step", "n_step"):
+        m = out[kind]
+        ind = np.stack([m[n] for n in single_names(models)])
+        med = np.median(ind)
+        eq, di = m["EnKNODE Equal"], m["EnKNODE Different"]
+        out["summary_" + kind] = dict(
+            median_individual=med, median_equal=np.median(eq), median_different=np.median(di),
+            median_nominal=np.median(m["nominal"]),
+            equal_reduction_pct=100 * (1 - np.median(eq) / med), different_reduction_pct=100 * (1 - np.median(di) / med),
+            different_beats_equal_pct=100 * np.mean(di < eq),
+            equal_beats_average_pct=100 * np.mean(eq < ind.mean(0)), different_beats_average_pct=100 * np.mean(di < ind.mean(0)))
+    return out
+
+
+def solver_summary(runs):
+    """Per controller: share of MPC steps with the terminal slack active, fallbacks, median and worst solve time."""
+    out = {}
+    for n, rs in runs.items():
+        t = np.concatenate([r["solve_time"] for r in rs])
+        out[n] = dict(slack_active_pct=100 * float(np.mean(np.concatenate([r["slack"] for r in rs]) > 1e-6)),
+                      fallbacks=int(sum(r["fallback"].sum() for r in rs)), mpc_steps=int(t.size),
+                      median_solve_ms=1e3 * float(np.median(t)), worst_solve_ms=1e3 * float(t.max()))
+    return out

@@ -10,11 +10,18 @@ from .stability import linearise, model_equilibrium, terminal_ingredients
 
 def plant_step(system, x, u, dt=None):
     """True plant over one sample: explicit RK45 (scipy ``solve_ivp``), ``u`` held (ZOH)."""
+    return plant_hold(system, x, u, 1, dt)[-1]
+
+
+def plant_hold(system, x, u, samples, dt=None):
+    """True plant over ``samples`` samples with ``u`` held: one RK45 integration (scipy ``solve_ivp``),
+    the state read at every sample and projected onto the state manifold. Returns ``(samples, nx)``."""
     dt = system.dt if dt is None else dt
-    sol = solve_ivp(lambda _, s: system.f(s, u, "true"), (0.0, dt), x, method="RK45", rtol=1e-10, atol=1e-12)
+    t = dt * np.arange(1, samples + 1)
+    sol = solve_ivp(lambda _, s: system.f(s, u, "true"), (0.0, t[-1]), x, method="RK45", t_eval=t, rtol=1e-10, atol=1e-12)
     if not sol.success:
         raise RuntimeError(f"plant integration failed at x={x}, u={u}: {sol.message}")
-    return system.project(sol.y[:, -1])
+    return np.array([system.project(y) for y in sol.y.T])
 
 
 class TrackingController:
@@ -33,33 +40,53 @@ class TrackingController:
         if key not in self._cache:
             x_eq, u_eq = model_equilibrium(self.system, self.model, np.array(key))
             A, B = linearise(self.system, self.model, x_eq, u_eq)
-            self._cache[key] = (x_eq, u_eq, terminal_ingredients(A, B, self.Q, self.R, self.rho))
+            self._cache[key] = (x_eq, u_eq, terminal_ingredients(A, B, self.Q, self.R, self.rho, self.system.chart))
         return self._cache[key]
 
     def __call__(self, x, x_ref_window):
-        """Input for state ``x``; ``x_ref_window (N+1, nx)`` is the reference over the horizon."""
-        eqs = [self.ingredients(r) for r in x_ref_window]
-        X_eq = np.array([e[0] for e in eqs])
-        U_eq = np.array([e[1] for e in eqs[:-1]])
-        return self.nmpc.solve(x, X_eq, U_eq, eqs[-1][2].P)
+        """Input for state ``x``; ``x_ref_window (N+1, nx)`` is the reference over the horizon.
+
+        Step commands (``system.reference_is_equilibrium``): each reference point is replaced by the
+        model's nearest equilibrium. Moving references (quadrotor): the reference states are used as
+        they are, with the model's hover input as ``u_ref`` and the terminal cost at hover.
+        """
+        if self.system.reference_is_equilibrium:
+            eqs = [self.ingredients(r) for r in x_ref_window]
+            X_t = np.array([e[0] for e in eqs])
+            U_t = np.array([e[1] for e in eqs[:-1]])
+            P = eqs[-1][2].P
+        else:
+            _, u_eq, ing = self.ingredients(x_ref_window[-1])
+            X_t, U_t, P = x_ref_window, np.tile(u_eq, (self.N, 1)), ing.P
+        return self.nmpc.solve(x, X_t, U_t, P)
 
 
-def reference_window(x_ref, k, N):
-    """Reference states ``k .. k+N``, the last one repeated beyond the end."""
-    idx = np.minimum(np.arange(k, k + N + 1), len(x_ref) - 1)
+def reference_window(x_ref, k, N, every=1):
+    """Reference states at samples ``k, k+every, ..., k+N*every``, the last one repeated beyond the end."""
+    idx = np.minimum(k + every * np.arange(N + 1), len(x_ref) - 1)
     return x_ref[idx]
 
 
 def closed_loop(system, controller, x0, x_ref, steps=None):
-    """Run ``steps`` samples (default: the reference's length - 1). Returns a dict of arrays and solver counts."""
+    """Run ``steps`` plant samples (default: the reference's length - 1); the MPC acts every
+    ``system.control_every`` samples and its input is held in between.
+
+    Returns states ``x (steps+1, nx)``, inputs ``u (steps, nu)``, the reference, and per MPC step the
+    terminal slack, whether the fallback was used and the solve time.
+    """
     steps = len(x_ref) - 1 if steps is None else steps
+    every = system.control_every
     X = np.zeros((steps + 1, system.nx))
     U = np.zeros((steps, system.nu))
     X[0] = x0
-    slack, fail, times = np.zeros(steps), np.zeros(steps, bool), np.zeros(steps)
+    n_mpc = -(-steps // every)
+    slack, fail, times = np.zeros(n_mpc), np.zeros(n_mpc, bool), np.zeros(n_mpc)
     controller.nmpc.reset()
-    for k in range(steps):
-        u, info = controller(X[k], reference_window(x_ref, k, controller.N))
-        U[k], slack[k], fail[k], times[k] = u, info.slack, info.fallback, info.solve_time
-        X[k + 1] = plant_step(system, X[k], u)
+    for k in range(0, steps, every):
+        u, info = controller(X[k], reference_window(x_ref, k, controller.N, every))
+        i = k // every
+        slack[i], fail[i], times[i] = info.slack, info.fallback, info.solve_time
+        n = min(every, steps - k)
+        U[k:k + n] = u
+        X[k + 1:k + 1 + n] = plant_hold(system, X[k], u, n)
     return dict(x=X, u=U, x_ref=x_ref[: steps + 1], slack=slack, fallback=fail, solve_time=times)

@@ -35,8 +35,8 @@ def model_equilibrium(system, model, x_ref):
 
 
 def linearise(system, model, x_eq, u_eq, dt=None):
-    """``A, B`` of the discrete (RK4) model at ``(x_eq, u_eq)``, exact by CasADi AD."""
-    dt = system.dt if dt is None else dt
+    """``A, B`` of the discrete (RK4, MPC step) model at ``(x_eq, u_eq)``, exact by CasADi AD."""
+    dt = system.mpc_dt if dt is None else dt
     F, _ = model.step_function(system, dt, symbolic_weights=False)
     x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
     jac = ca.Function("AB", [x, u], [ca.jacobian(F(x, u), x), ca.jacobian(F(x, u), u)])
@@ -46,29 +46,46 @@ def linearise(system, model, x_eq, u_eq, dt=None):
 
 @dataclass
 class TerminalIngredients:
+    """In full error coordinates (``K``, ``P``) and in the chart (``*_c``), where P_c > 0."""
     A: np.ndarray
     B: np.ndarray
     K: np.ndarray      # paper convention: v = K e
     P: np.ndarray
     A_cl: np.ndarray
     rho: float
+    T: np.ndarray      # chart: e_c = T e
+    K_c: np.ndarray
+    P_c: np.ndarray
+    A_cl_c: np.ndarray
 
     def residual(self, Q, R):
-        """``A_cl' P A_cl + rho (Q + K'RK) - P``: zero up to rounding when P is right."""
-        return self.A_cl.T @ self.P @ self.A_cl + self.rho * (Q + self.K.T @ R @ self.K) - self.P
+        """``A_cl' P A_cl + rho (Q + K'RK) - P`` in the chart: zero up to rounding when P is right."""
+        Qc = self.T @ Q @ self.T.T
+        return self.A_cl_c.T @ self.P_c @ self.A_cl_c + self.rho * (Qc + self.K_c.T @ R @ self.K_c) - self.P_c
 
 
-def terminal_ingredients(A, B, Q, R, rho):
-    """LQR gain and terminal cost of Proposition 1 for the pair ``(A, B)``; rho must exceed 1."""
+def terminal_ingredients(A, B, Q, R, rho, chart=None):
+    """LQR gain and terminal cost of Proposition 1 for the pair ``(A, B)``; rho must exceed 1.
+
+    ``chart`` lists the state components kept for the LQR and Lyapunov equation (default: all).
+    The quadrotor drops ``q_w``: on the unit sphere near hover ``dq_w = -|dq_vec|^2 / 2`` is second
+    order, so its linearisation has an uncontrollable unit eigenvalue and no stabilising LQR; in
+    the 12-state chart it has. ``K = K_c T`` and ``P = T' P_c T`` then act on full error vectors.
+    """
     if not rho > 1:
         raise ValueError(f"rho must be greater than 1 (Proposition 1), got {rho}")
-    K_pc, _, _ = control.dlqr(A, B, Q, R)
-    K = -np.asarray(K_pc)
-    A_cl = A + B @ K
-    if np.max(np.abs(np.linalg.eigvals(A_cl))) >= 1:
+    n = A.shape[0]
+    T = np.eye(n)[list(range(n)) if chart is None else list(chart)]
+    Ac, Bc, Qc = T @ A @ T.T, T @ B, T @ Q @ T.T
+    K_pc, _, _ = control.dlqr(Ac, Bc, Qc, R)
+    Kc = -np.asarray(K_pc)
+    A_cl_c = Ac + Bc @ Kc
+    if np.max(np.abs(np.linalg.eigvals(A_cl_c))) >= 1:
         raise ValueError("A + BK is not Schur stable: (A, B) is not stabilisable with these Q, R")
-    P = np.asarray(control.dlyap(A_cl.T, rho * (Q + K.T @ R @ K)))
-    return TerminalIngredients(A, B, K, 0.5 * (P + P.T), A_cl, rho)
+    Pc = np.asarray(control.dlyap(A_cl_c.T, rho * (Qc + Kc.T @ R @ Kc)))
+    Pc = 0.5 * (Pc + Pc.T)
+    K = Kc @ T
+    return TerminalIngredients(A, B, K, T.T @ Pc @ T, A + B @ K, rho, T, Kc, Pc, A_cl_c)
 
 
 def sample_sublevel_set(P, gamma, n, rng):
@@ -87,13 +104,16 @@ def check_conditions(system, model, x_eq, u_eq, ing, Q, R, gamma, n=20000, seed=
 
     Returns a dict: a boolean per condition and the worst margin seen for (c), (d), (e).
     (b) X_f is closed with the origin inside because P > 0 and gamma > 0; X = R^n here.
+    Samples are drawn in the chart and, for the quadrotor, projected back onto the unit sphere.
     """
     rng = np.random.default_rng(seed)
-    dt = system.dt if dt is None else dt
+    dt = system.mpc_dt if dt is None else dt
     F = model.discrete_numpy(system, dt)
-    E = sample_sublevel_set(ing.P, gamma, n, rng)
+    Ec = sample_sublevel_set(ing.P_c, gamma, n, rng)
+    X = np.array([system.project(x) for x in x_eq + Ec @ ing.T]) if ing.T.shape[0] < system.nx else x_eq + Ec @ ing.T
+    E = X - x_eq
     V = E @ ing.K.T
-    X, U = x_eq + E, u_eq + V
+    U = u_eq + V
     En = F(X, U) - x_eq
     p = lambda e: np.einsum("bi,ij,bj->b", e, ing.P, e)
     q = np.einsum("bi,ij,bj->b", E, Q, E) + np.einsum("bi,ij,bj->b", V, R, V)
@@ -102,7 +122,7 @@ def check_conditions(system, model, x_eq, u_eq, ing, Q, R, gamma, n=20000, seed=
     c_margin = np.max(np.maximum(U - system.u_max, system.u_min - U), axis=1)  # (c): <= 0
     pos = lambda M: bool(np.all(np.linalg.eigvalsh(0.5 * (M + M.T)) > 0))
     return dict(
-        a=pos(Q) and pos(R) and pos(ing.P), b=bool(gamma > 0 and pos(ing.P)),
+        a=pos(ing.T @ Q @ ing.T.T) and pos(R) and pos(ing.P_c), b=bool(gamma > 0 and pos(ing.P_c)),
         c=bool(np.all(c_margin <= 0)), d=bool(np.all(d_margin <= 1e-12)), e=bool(np.all(e_margin <= 1e-12)),
         c_worst=float(c_margin.max()), d_worst=float(d_margin.max()), e_worst=float(e_margin.max()), samples=n)
 

@@ -52,6 +52,18 @@ class System:
     u_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
     nominal: dict = field(default_factory=dict)   # parameters of the nominal model f_c_hat
     true: dict = field(default_factory=dict)      # parameters of the true plant f_c
+    mpc_dt: float | None = None                   # MPC prediction step (default: dt); a multiple of dt
+    reference_is_equilibrium: bool = True         # step commands (pendulum) vs moving references (quadrotor)
+    chart: tuple | None = None                    # state indices of the error chart for LQR/Lyapunov (default: all)
+
+    def __post_init__(self):
+        self.mpc_dt = self.dt if self.mpc_dt is None else self.mpc_dt
+        self.chart = tuple(range(self.nx)) if self.chart is None else tuple(self.chart)
+
+    @property
+    def control_every(self):
+        """Plant samples per MPC step (the input is held over them)."""
+        return int(round(self.mpc_dt / self.dt))
 
     # ----- the one definition, evaluated on any backend -----
     def components(self, xs, us, p, xp):  # pragma: no cover - abstract
@@ -99,11 +111,8 @@ class System:
         return x
 
     # ----- task-specific pieces, overridden -----
-    def sample_initial_state(self, rng):  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def sample_reference(self, rng, duration, x0):  # pragma: no cover - abstract
-        """Return ``(t, x_ref)``: times ``(K+1,)`` and reference states ``(K+1, nx)`` at ``dt``."""
+    def sample_task(self, rng, duration):  # pragma: no cover - abstract
+        """A random test case: ``(x0 (nx,), x_ref (K+1, nx))``, the reference sampled at ``dt``."""
         raise NotImplementedError
 
     def tracking_error(self, x, x_ref):
@@ -130,25 +139,107 @@ class Pendulum(System):
         g, l, m = p["g"], p["l"], p["m"]
         return [omega, 3 * g * xp.sin(theta) / (2 * l) + 3 * tau / (m * l ** 2)]
 
-    def sample_initial_state(self, rng):
-        return rng.uniform(-1, 1, 2) * P.PENDULUM["init_max"]
-
-    def sample_reference(self, rng, duration, x0=None):
-        """Step angle commands: a new level from U[-ref_max, ref_max] every ``step_period`` s."""
+    def sample_task(self, rng, duration):
+        """Random initial state; step angle commands, a new level from U[-ref_max, ref_max] every ``step_period`` s."""
         c = P.PENDULUM
+        x0 = rng.uniform(-1, 1, 2) * c["init_max"]
         k_total = int(round(duration / self.dt))
         per = int(round(c["step_period"] / self.dt))
         n_steps = -(-(k_total + 1) // per)
         levels = rng.uniform(-c["ref_max"], c["ref_max"], n_steps)
         theta_ref = np.repeat(levels, per)[: k_total + 1]
-        x_ref = np.stack([theta_ref, np.zeros_like(theta_ref)], axis=1)
-        return np.arange(k_total + 1) * self.dt, x_ref
+        return x0, np.stack([theta_ref, np.zeros_like(theta_ref)], axis=1)
 
     def tracking_error(self, x, x_ref):
         return x[..., 0] - x_ref[..., 0]
 
 
-SYSTEMS = {"pendulum": Pendulum}
+def quat_multiply(p, q):
+    """Hamilton product of scalar-first quaternions given as 4-lists of components."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return [pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw]
+
+
+class Quadrotor(System):
+    """Rigid-body quadrotor, Sec. 5.2 (Mellinger and Kumar 2011); z up, world frame W, body frame B.
+
+    State ``x = [r (3), v (3), q (4), w (3)]``: position and velocity in W, attitude ``q = (q_w, q_x,
+    q_y, q_z)`` (scalar first, Hamilton, rotating B to W), body rates ``w`` in B. Input ``u = [eta,
+    tau (3)]``: total thrust along body z [N] and body moments [N m].
+    ``m r'' = -m g e_z + R(q) eta e_z + F_d(v)``, ``q' = q (x) (0, w) / 2``, ``I w' = tau - w x I w``.
+    ``F_d = -(k1 v + k2 |v| v)`` acts on the true plant only (the unknown disturbance).
+    """
+
+    def __init__(self):
+        c = P.QUADROTOR
+        common = dict(m=c["m"], g=c["g"], Ixx=c["inertia"][0], Iyy=c["inertia"][1], Izz=c["inertia"][2])
+        super().__init__(
+            name="quadrotor", nx=13, nu=4, dt=c["dt"], mpc_dt=c["mpc_dt"], reference_is_equilibrium=False,
+            state_names=("x [m]", "y [m]", "z [m]", "vx [m/s]", "vy [m/s]", "vz [m/s]", "qw", "qx", "qy", "qz",
+                         "wx [rad/s]", "wy [rad/s]", "wz [rad/s]"),
+            input_names=("thrust [N]", "tau_x [N m]", "tau_y [N m]", "tau_z [N m]"),
+            u_min=np.array([0.0, *(-np.array(c["moment_max"]))]), u_max=np.array([c["thrust_max"], *c["moment_max"]]),
+            nominal=dict(common, k1=0.0, k2=0.0, eps=c["drag_eps"]),
+            true=dict(common, k1=c["drag_k1"], k2=c["drag_k2"], eps=c["drag_eps"]),
+            chart=tuple(i for i in range(13) if i != 6),  # drop q_w: |q| = 1 fixes it to first order
+        )
+
+    def components(self, xs, us, p, xp):
+        rx, ry, rz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = xs
+        eta, tx, ty, tz = us
+        m, Ixx, Iyy, Izz = p["m"], p["Ixx"], p["Iyy"], p["Izz"]
+        # third column of R(q), written homogeneously so that it is exact for unit q
+        r13 = 2 * (qx * qz + qw * qy)
+        r23 = 2 * (qy * qz - qw * qx)
+        r33 = qw * qw - qx * qx - qy * qy + qz * qz
+        speed = xp.sqrt(vx * vx + vy * vy + vz * vz + p["eps"] ** 2)
+        drag = [-(p["k1"] + p["k2"] * speed) * v for v in (vx, vy, vz)]
+        ax = (r13 * eta + drag[0]) / m
+        ay = (r23 * eta + drag[1]) / m
+        az = (r33 * eta + drag[2]) / m - p["g"]
+        dq = [0.5 * c for c in quat_multiply([qw, qx, qy, qz], [0 * wx, wx, wy, wz])]
+        dwx = (tx - (Izz - Iyy) * wy * wz) / Ixx
+        dwy = (ty - (Ixx - Izz) * wz * wx) / Iyy
+        dwz = (tz - (Iyy - Ixx) * wx * wy) / Izz
+        return [vx, vy, vz, ax, ay, az, *dq, dwx, dwy, dwz]
+
+    def project(self, x):
+        """Keep the quaternion on the unit sphere (applied after every plant step)."""
+        x = np.array(x, float)
+        x[6:10] /= np.linalg.norm(x[6:10])
+        return x
+
+    def hover_state(self, position=(0.0, 0.0, 0.0)):
+        return np.r_[position, np.zeros(3), 1.0, 0.0, 0.0, 0.0, np.zeros(3)]
+
+    def linearisation_state(self, x_ref):
+        """Terminal ingredients at hover at the origin (the circles' centre), for every reference point."""
+        return self.hover_state()
+
+    def sample_task(self, rng, duration):
+        """A circle in the plane z = 0 about the origin (random radius, speed, phase and direction),
+        position and velocity commands over time; the initial state is hover near the circle's start,
+        offset and moving at random."""
+        c = P.QUADROTOR
+        R, speed = rng.uniform(*c["radius"]), rng.uniform(*c["speed"])
+        phase, w = rng.uniform(0, 2 * np.pi), rng.choice([-1.0, 1.0]) * speed / R
+        ang = phase + w * np.arange(int(round(duration / self.dt)) + 1) * self.dt
+        x_ref = np.zeros((len(ang), 13))
+        x_ref[:, 0], x_ref[:, 1] = R * np.cos(ang), R * np.sin(ang)
+        x_ref[:, 3], x_ref[:, 4] = -R * w * np.sin(ang), R * w * np.cos(ang)
+        x_ref[:, 6] = 1.0
+        x0 = self.hover_state(x_ref[0, :3] + rng.uniform(-1, 1, 3) * c["init_pos_max"])
+        x0[3:6] = rng.uniform(-1, 1, 3) * c["init_vel_max"]
+        return x0, x_ref
+
+    def tracking_error(self, x, x_ref):
+        """Position error norm [m]."""
+        return np.linalg.norm(x[..., :3] - x_ref[..., :3], axis=-1)
+
+
+SYSTEMS = {"pendulum": Pendulum, "quadrotor": Quadrotor}
 
 
 def make_system(name: str) -> System:
