@@ -62,6 +62,12 @@ def main(args):
     for n, r in out.items():
         print(f"{n:44s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f} {ref / r['median_ms']:8.1f}x {r['max_rel_diff']:11.2e} "
               f"{r['steps_over_1e5']:6d} {r['failures']:6d}")
-    from .results import record
-    record(f"bench_{args.system}", out)
+    import json
+
+    from .profiles import get_profile
+    from .results import _clean, versions
+    path = get_profile().out_dir / f"bench_{args.system}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_clean(dict(steps=args.steps, versions=versions(), results=out)), indent=1))
+    print(f"written to {path}")
     return out

@@ -12,7 +12,8 @@ PENDULUM = dict(
     dt=0.01,                      # Sec. 5.1: RK45 with sampling time 0.01 s (also the MPC step)
     torque_max=8.0,               # CHOICE: not given; holds theta_ref up to ~1 rad at 0.55 kg with margin
     ref_max=0.8,                  # CHOICE: step commands drawn from U[-0.8, 0.8] rad
-    step_period=2.0,              # CHOICE: a new step command every 2 s
+    step_period=2.0,              # CHOICE: a new step command every 2 s (training data, test trajectories)
+    cl_step_period=5.0,           # CHOICE: closed loop (F3): every 5 s, so that the slow LQR-like tail (pole 0.969) settles
     init_max=np.array([0.3, 1.0]),  # CHOICE: initial state drawn from U[-0.3,0.3] rad x U[-1,1] rad/s
     # Appendix "Training of KNODE Ensemble"
     data_duration=20.0, data_samples=2000, train_fraction=0.75,

@@ -49,9 +49,9 @@ def _cached(profile, name, make):
     return value
 
 
-def run_task(system, model, r, duration):
+def run_task(system, model, r, duration, closed_loop=False):
     """One closed-loop run under ``model``'s MPC from a random initial state and reference."""
-    x0, x_ref = system.sample_task(r, duration)
+    x0, x_ref = system.sample_task(r, duration, closed_loop)
     return closed_loop(system, controller(system, model), x0, x_ref)
 
 
@@ -161,7 +161,7 @@ def _worker(args):
     system_name, name, model, seed_parts, duration = args
     torch.set_num_threads(1)
     system = make_system(system_name)
-    out = run_task(system, model, np.random.default_rng(seed_parts), duration)
+    out = run_task(system, model, np.random.default_rng(seed_parts), duration, closed_loop=True)
     return name, seed_parts[-1], out
 
 
@@ -179,7 +179,7 @@ def closed_loop_runs(system_name, names=None, profile=None, processes=2):
         tasks = [(system_name, n, models[n], [prof.seed, STAGE["closed_loop"], i], duration)
                  for n in names for i in range(prof.n_closed_loop)]
         res = {n: [None] * prof.n_closed_loop for n in names}
-        with mp.get_context("fork").Pool(processes) as pool:
+        with mp.get_context("spawn").Pool(processes) as pool:  # fork can deadlock on BLAS/torch threads
             for name, i, out in progress(pool.imap_unordered(_worker, tasks), total=len(tasks), desc=f"{system_name} closed loop"):
                 res[name][i] = out
         return res

@@ -111,8 +111,9 @@ class System:
         return x
 
     # ----- task-specific pieces, overridden -----
-    def sample_task(self, rng, duration):  # pragma: no cover - abstract
-        """A random test case: ``(x0 (nx,), x_ref (K+1, nx))``, the reference sampled at ``dt``."""
+    def sample_task(self, rng, duration, closed_loop=False):  # pragma: no cover - abstract
+        """A random test case: ``(x0 (nx,), x_ref (K+1, nx))``, the reference sampled at ``dt``;
+        ``closed_loop=True`` for the closed-loop study's (possibly different) command schedule."""
         raise NotImplementedError
 
     def tracking_error(self, x, x_ref):
@@ -139,12 +140,14 @@ class Pendulum(System):
         g, l, m = p["g"], p["l"], p["m"]
         return [omega, 3 * g * xp.sin(theta) / (2 * l) + 3 * tau / (m * l ** 2)]
 
-    def sample_task(self, rng, duration):
-        """Random initial state; step angle commands, a new level from U[-ref_max, ref_max] every ``step_period`` s."""
+    def sample_task(self, rng, duration, closed_loop=False):
+        """Random initial state; step angle commands, a new level from U[-ref_max, ref_max] every
+        ``step_period`` s (``cl_step_period`` for the closed-loop study)."""
         c = P.PENDULUM
+        step_period = c["cl_step_period"] if closed_loop else c["step_period"]
         x0 = rng.uniform(-1, 1, 2) * c["init_max"]
         k_total = int(round(duration / self.dt))
-        per = int(round(c["step_period"] / self.dt))
+        per = int(round(step_period / self.dt))
         n_steps = -(-(k_total + 1) // per)
         levels = rng.uniform(-c["ref_max"], c["ref_max"], n_steps)
         theta_ref = np.repeat(levels, per)[: k_total + 1]
@@ -218,7 +221,7 @@ class Quadrotor(System):
         """Terminal ingredients at hover at the origin (the circles' centre), for every reference point."""
         return self.hover_state()
 
-    def sample_task(self, rng, duration):
+    def sample_task(self, rng, duration, closed_loop=False):
         """A circle in the plane z = 0 about the origin (random radius, speed, phase and direction),
         position and velocity commands over time; the initial state is hover near the circle's start,
         offset and moving at random."""
