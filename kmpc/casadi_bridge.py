@@ -1,9 +1,7 @@
 """Torch KNODE residuals as CasADi functions.
 
 The weighted ensemble ``sum_j alpha_j d_j`` is exactly one wide MLP: stack the hidden layers,
-scale model j's output layer by ``alpha_j``. ``wide_mlp`` builds those matrices; the CasADi
-residual takes them either as numeric constants or as symbolic parameters (so the NLP graph
-stays small and the same compiled problem serves every set of weights of the same widths).
+scale model j's output layer by ``alpha_j``. ``wide_mlp`` builds those matrices.
 """
 from __future__ import annotations
 
@@ -33,16 +31,8 @@ def mlp_expr(z, W1, b1, W2, b2):
     return ca.mtimes(W2, ca.tanh(ca.mtimes(W1, z) + b1)) + b2
 
 
-def residual_function(nx, nu, weights, symbolic=False, name="d"):
-    """CasADi Function ``d(x, u[, W1, b1, W2, b2]) -> (nx, 1)``.
-
-    With ``symbolic=True`` the weights are inputs; otherwise they are inlined constants.
-    """
+def residual_function(nx, nu, weights, name="d"):
+    """CasADi Function ``d(x, u) -> (nx, 1)`` of one MLP ``weights = (W1, b1, W2, b2)``, inlined as constants."""
     x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
-    z = ca.vertcat(x, u)
-    if symbolic:
-        W = [ca.MX.sym(n, *np.atleast_2d(w).shape if w.ndim == 2 else (w.shape[0], 1))
-             for n, w in zip(("W1", "b1", "W2", "b2"), weights)]
-        return ca.Function(name, [x, u, *W], [mlp_expr(z, *W)])
     W1, b1, W2, b2 = (ca.DM(w) for w in weights)
-    return ca.Function(name, [x, u], [mlp_expr(z, W1, b1, W2, b2)])
+    return ca.Function(name, [x, u], [mlp_expr(ca.vertcat(x, u), W1, b1, W2, b2)])

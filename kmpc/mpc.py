@@ -50,17 +50,11 @@ class PredictionModel:
         W = self.weights if W is None else W
         return f + mlp_expr(ca.vertcat(x, u), *W)
 
-    def step_function(self, system, dt, symbolic_weights=True):
-        """``F(x, u, *W) -> x_next`` (symbolic weights) or ``F(x, u)`` (weights inlined)."""
+    def step_function(self, system, dt):
+        """``F(x, u) -> x_next``: one RK4 step as a CasADi MX Function, weights inlined as constants."""
         x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
-        if self.weights is None or not symbolic_weights:
-            W = None if self.weights is None else tuple(ca.DM(w) for w in self.weights)
-            fx = lambda xx, uu: self.continuous(system, xx, uu, W)
-            return ca.Function("F", [x, u], [rk4(fx, x, u, dt)]), []
-        Wsym = [ca.MX.sym(n, w.shape[0], w.shape[1] if w.ndim == 2 else 1)
-                for n, w in zip(("W1", "b1", "W2", "b2"), self.weights)]
-        fx = lambda xx, uu: self.continuous(system, xx, uu, Wsym)
-        return ca.Function("F", [x, u, *Wsym], [rk4(fx, x, u, dt)]), Wsym
+        W = None if self.weights is None else tuple(ca.DM(w) for w in self.weights)
+        return ca.Function("F", [x, u], [rk4(lambda xx, uu: self.continuous(system, xx, uu, W), x, u, dt)])
 
     def discrete_numpy(self, system, dt):
         """Vectorised numpy one-step map ``(B, nx), (B, nu) -> (B, nx)`` of the same model."""
@@ -115,7 +109,7 @@ class Nmpc:
     # ---------------- the reference formulation ----------------
     def _build_opti(self):
         s, nx, nu, N = self.system, self.system.nx, self.system.nu, self.N
-        F, _ = self.model.step_function(s, self.dt, symbolic_weights=False)
+        F = self.model.step_function(s, self.dt)
         opti = ca.Opti()
         X, U, sl = opti.variable(nx, N + 1), opti.variable(nu, N), opti.variable()
         x0, Xr, Ur, Pm = opti.parameter(nx), opti.parameter(nx, N + 1), opti.parameter(nu, N), opti.parameter(nx, nx)

@@ -37,7 +37,7 @@ def model_equilibrium(system, model, x_ref):
 def linearise(system, model, x_eq, u_eq, dt=None):
     """``A, B`` of the discrete (RK4, MPC step) model at ``(x_eq, u_eq)``, exact by CasADi AD."""
     dt = system.mpc_dt if dt is None else dt
-    F, _ = model.step_function(system, dt, symbolic_weights=False)
+    F = model.step_function(system, dt)
     x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
     jac = ca.Function("AB", [x, u], [ca.jacobian(F(x, u), x), ca.jacobian(F(x, u), u)])
     A, B = jac(x_eq, u_eq)
