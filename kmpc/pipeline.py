@@ -49,9 +49,10 @@ def _cached(profile, name, make):
     return value
 
 
-def run_task(system, model, r, duration, closed_loop=False):
-    """One closed-loop run under ``model``'s MPC from a random initial state and reference."""
-    x0, x_ref = system.sample_task(r, duration, closed_loop)
+def run_task(system, model, r, duration, study=False):
+    """One closed-loop run under ``model``'s MPC from a random initial state and reference
+    (``study=True``: the closed-loop study's command schedule)."""
+    x0, x_ref = system.sample_task(r, duration, study)
     return closed_loop(system, controller(system, model), x0, x_ref)
 
 
@@ -161,7 +162,7 @@ def _worker(args):
     system_name, name, model, seed_parts, duration = args
     torch.set_num_threads(1)
     system = make_system(system_name)
-    out = run_task(system, model, np.random.default_rng(seed_parts), duration, closed_loop=True)
+    out = run_task(system, model, np.random.default_rng(seed_parts), duration, study=True)
     return name, seed_parts[-1], out
 
 
