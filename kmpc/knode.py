@@ -123,7 +123,10 @@ def train(system, ensemble, x, u, x_next, dt, epochs, lr, weight_decay, batch_si
     """Adam on the paper's loss, mean over samples of ``||x_hat_next - x_next||^2``, per model.
 
     The batch loss is the *sum* of the L models' losses, so each model sees exactly its own gradient.
-    Returns the per-epoch loss of each model, ``(epochs, L)``.
+    After every epoch the full training loss of each model is evaluated; each model keeps the
+    weights of its best epoch (at the paper's learning rates Adam can jump out of a very low loss
+    late in training: measured on the quadrotor, 1e-9 to 1e-5). Returns the per-epoch full
+    training loss of each model, ``(epochs, L)``.
     """
     for name, a in (("x", x), ("u", u), ("x_next", x_next)):
         if not np.all(np.isfinite(a)):
@@ -137,9 +140,11 @@ def train(system, ensemble, x, u, x_next, dt, epochs, lr, weight_decay, batch_si
     opt = torch.optim.Adam(ensemble.parameters(), lr=lr, weight_decay=weight_decay)
     gen = torch.Generator().manual_seed(int(seed))
     history = np.zeros((epochs, ensemble.L))
+    params = (ensemble.W1, ensemble.b1, ensemble.W2, ensemble.b2)
+    best_loss = torch.full((ensemble.L,), float("inf"), dtype=DTYPE)
+    best = [p.detach().clone() for p in params]
     for ep in progress(range(epochs), desc=desc):
         perm = torch.randperm(len(X), generator=gen)
-        tot = torch.zeros(ensemble.L, dtype=DTYPE)
         for i in range(0, len(X), batch_size):
             idx = perm[i:i + batch_size]
             pred = one_step(system, ensemble, X[idx], U[idx], dt)
@@ -147,7 +152,15 @@ def train(system, ensemble, x, u, x_next, dt, epochs, lr, weight_decay, batch_si
             opt.zero_grad()
             per_model.sum().backward()
             opt.step()
-            tot += per_model.detach() * len(idx)
-        history[ep] = (tot / len(X)).numpy()
+        with torch.no_grad():
+            full = ((one_step(system, ensemble, X, U, dt) - Y) ** 2).sum(-1).mean(-1)
+            better = full < best_loss
+            best_loss = torch.where(better, full, best_loss)
+            for b, p in zip(best, params):
+                b[better] = p[better]
+        history[ep] = full.numpy()
+    with torch.no_grad():
+        for b, p in zip(best, params):
+            p.copy_(b)
     torch.set_num_threads(threads)
     return history
