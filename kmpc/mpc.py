@@ -289,6 +289,9 @@ def _mlp_columns(z, W1, b1, W2, b2):
     return ca.vertcat(*[ca.dot(ca.DM(W2[k]), h) for k in range(W2.shape[0])]) + ca.DM(b2)
 
 
+MAX_GENERATED_C = 5e6  # bytes; the pendulum's 960-unit ensemble needs about 1 MB
+
+
 def compiled_step(system, model, dt):
     """The RK4 step of ``model`` as a compiled CasADi external ``F(x, u)``, with ``jac_F``, ``jac_jac_F``.
 
@@ -326,6 +329,12 @@ def compiled_step(system, model, dt):
                 cg.generate()
             finally:
                 os.chdir(cwd)
+            size = (pathlib.Path(tmp) / "step.c").stat().st_size
+            if size > MAX_GENERATED_C:
+                raise RuntimeError(
+                    f"{model.name}: the generated C for the MPC model is {size / 1e6:.1f} MB (limit "
+                    f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes. This happens for the learned "
+                    f"quadrotor models (second derivatives of 13 outputs in 17 inputs): open work, see the README.")
             out = pathlib.Path(tmp) / "step.so"
             res = subprocess.run(["gcc", "-fPIC", "-shared", "-O3", "-ffast-math", "-march=native",
                                   str(pathlib.Path(tmp) / "step.c"), "-o", str(out), "-lm"], capture_output=True, text=True)
