@@ -65,9 +65,9 @@ def main(args):
     import json
 
     from .profiles import get_profile
-    from .results import _clean, versions
+    from .results import clean, versions
     path = get_profile().out_dir / f"bench_{args.system}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_clean(dict(steps=args.steps, versions=versions(), results=out)), indent=1))
+    path.write_text(json.dumps(clean(dict(steps=args.steps, versions=versions(), results=out)), indent=1))
     print(f"written to {path}")
     return out

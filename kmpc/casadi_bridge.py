@@ -36,3 +36,18 @@ def residual_function(nx, nu, weights, name="d"):
     x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
     W1, b1, W2, b2 = (ca.DM(w) for w in weights)
     return ca.Function(name, [x, u], [mlp_expr(ca.vertcat(x, u), W1, b1, W2, b2)])
+
+
+def largest_bridge_error(ensemble, weight_sets, x, u):
+    """Largest ``|CasADi - torch|`` of the residual on inputs ``x (B, nx)``, ``u (B, nu)``, over every
+    single model and every ensemble weighting in ``weight_sets`` (a list of ``(L,)`` arrays)."""
+    import torch
+
+    with torch.no_grad():
+        d_all = ensemble.residual(torch.tensor(x), torch.tensor(u)).numpy()   # (L, B, nx)
+    cases = [([j], [1.0]) for j in range(ensemble.L)] + [(range(ensemble.L), a) for a in weight_sets]
+    worst = 0.0
+    for members, alpha in cases:
+        d_ca = residual_function(ensemble.nx, ensemble.nu, wide_mlp(ensemble, alpha, members)).map(len(x))(x.T, u.T).full().T
+        worst = max(worst, float(np.abs(d_ca - np.tensordot(np.asarray(alpha), d_all[list(members)], axes=1)).max()))
+    return worst

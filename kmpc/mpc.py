@@ -150,7 +150,7 @@ class Nmpc:
             X, U, sl = opti.debug.value(o["X"]), opti.debug.value(o["U"]), opti.debug.value(o["s"])
         X = np.asarray(X).reshape(self.system.nx, -1).T
         U = np.asarray(U).reshape(self.system.nu, -1).T
-        return ok, stats, X, U, float(sl), None
+        return ok, stats, X, U, float(sl)
 
     # ---------------- the fast formulation ----------------
     def _build_fast(self):
@@ -219,7 +219,7 @@ class Nmpc:
             if attempt + 1 < len(self._solvers):
                 self.stats["retries"] += 1
         if sol is None:
-            return False, stats, np.full((N + 1, nx), np.nan), np.full((N, nu), np.nan), np.nan, None
+            return False, stats, np.full((N + 1, nx), np.nan), np.full((N, nu), np.nan), np.nan
         w = np.asarray(sol["x"]).ravel()
         if ok:
             self._lam = (np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel())
@@ -227,7 +227,7 @@ class Nmpc:
             self._lam = None
         X = w[: nx * (N + 1)].reshape(N + 1, nx)
         U = w[nx * (N + 1): nx * (N + 1) + nu * N].reshape(N, nu)
-        return ok, stats, X, U, float(w[-1]), None
+        return ok, stats, X, U, float(w[-1])
 
     # ---------------- shared ----------------
     def _guess(self, x0, Xr, Ur):
@@ -254,7 +254,7 @@ class Nmpc:
         if not np.all(np.isfinite(x0)):
             raise ValueError(f"state x0 is not finite: {x0}")
         t0 = time.perf_counter()
-        ok, stats, X, U, sl, _ = (self._solve_opti if self.method == "opti" else self._solve_fast)(x0, x_ref, u_ref, P)
+        ok, stats, X, U, sl = (self._solve_opti if self.method == "opti" else self._solve_fast)(x0, x_ref, u_ref, P)
         dt = time.perf_counter() - t0
         ok = bool(ok) and np.all(np.isfinite(U))
         st = self.stats

@@ -14,7 +14,7 @@ import torch
 from . import params as PARAMS
 from .casadi_bridge import wide_mlp
 from .ensemble import adam_weights, exact_weights, gram
-from .knode import KnodeEnsemble, make_ensemble, one_step, train
+from .knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
 from .mpc import PredictionModel
 from .profiles import get_profile
 from .progress import progress
@@ -95,6 +95,18 @@ def holdout_predictions(system, ens, holdout):
     x, u, xn = (torch.as_tensor(a) for a in holdout)
     with torch.no_grad():
         return one_step(system, ens, x, u, system.dt).numpy(), xn.numpy()
+
+
+def holdout_mse(system_name, profile=None):
+    """One-step MSE on the hold-out split: ``(nominal model, (L,) per KNODE model)``."""
+    prof = profile or get_profile()
+    system = make_system(system_name)
+    ens, _ = trained_ensemble(system_name, prof)
+    x, u, xn = (torch.as_tensor(a) for a in training_data(system_name, prof)["holdout"])
+    with torch.no_grad():
+        nominal = float(((nominal_one_step(system, x, u, system.dt) - xn) ** 2).sum(-1).mean())
+        knode = ((one_step(system, ens, x, u, system.dt) - xn) ** 2).sum(-1).mean(-1).numpy()
+    return nominal, knode
 
 
 def ensemble_weights(system_name, profile=None):

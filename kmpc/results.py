@@ -13,14 +13,14 @@ def versions():
         "python": platform.python_version()}
 
 
-def _clean(v):
+def clean(v):
     import numpy as np
     if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
+        return {str(k): clean(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
+        return [clean(x) for x in v]
     if isinstance(v, np.ndarray):
-        return _clean(v.tolist())
+        return clean(v.tolist())
     if isinstance(v, (np.floating, np.integer, np.bool_)):
         return v.item()
     return v
@@ -33,6 +33,6 @@ def record(section: str, values: dict, profile=None):
     path.parent.mkdir(parents=True, exist_ok=True)
     data = json.loads(path.read_text()) if path.exists() else {}
     data["profile"], data["seed"], data["versions"] = prof.name, prof.seed, versions()
-    data[section] = _clean(values)
+    data[section] = clean(values)
     path.write_text(json.dumps(data, indent=1, sort_keys=True))
     return path

@@ -21,7 +21,7 @@ def plant_hold(system, x, u, samples, dt=None):
     sol = solve_ivp(lambda _, s: system.f(s, u, "true"), (0.0, t[-1]), x, method="RK45", t_eval=t, rtol=1e-10, atol=1e-12)
     if not sol.success:
         raise RuntimeError(f"plant integration failed at x={x}, u={u}: {sol.message}")
-    return np.array([system.project(y) for y in sol.y.T])
+    return system.project(sol.y.T)
 
 
 class TrackingController:

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import casadi as ca
 import control
 import numpy as np
-import scipy.optimize
 
 
 def model_equilibrium(system, model, x_ref):
@@ -110,7 +109,7 @@ def check_conditions(system, model, x_eq, u_eq, ing, Q, R, gamma, n=20000, seed=
     dt = system.mpc_dt if dt is None else dt
     F = model.discrete_numpy(system, dt)
     Ec = sample_sublevel_set(ing.P_c, gamma, n, rng)
-    X = np.array([system.project(x) for x in x_eq + Ec @ ing.T]) if ing.T.shape[0] < system.nx else x_eq + Ec @ ing.T
+    X = system.project(x_eq + Ec @ ing.T)
     E = X - x_eq
     V = E @ ing.K.T
     U = u_eq + V

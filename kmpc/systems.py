@@ -107,7 +107,7 @@ class System:
         return x_ref
 
     def project(self, x):
-        """Map a simulated state back onto the state manifold (identity unless overridden)."""
+        """Map states ``(..., nx)`` back onto the state manifold (identity unless overridden)."""
         return x
 
     # ----- task-specific pieces, overridden -----
@@ -209,9 +209,9 @@ class Quadrotor(System):
         return [vx, vy, vz, ax, ay, az, *dq, dwx, dwy, dwz]
 
     def project(self, x):
-        """Keep the quaternion on the unit sphere (applied after every plant step)."""
+        """Keep the quaternion on the unit sphere (applied after every plant step); x ``(..., 13)``."""
         x = np.array(x, float)
-        x[6:10] /= np.linalg.norm(x[6:10])
+        x[..., 6:10] /= np.linalg.norm(x[..., 6:10], axis=-1, keepdims=True)
         return x
 
     def hover_state(self, position=(0.0, 0.0, 0.0)):
