@@ -22,11 +22,19 @@ def reproduce(args):
     os.environ.setdefault("MPLBACKEND", "Agg")
     out_nb = ROOT / "notebooks" if prof.name == "paper" else prof.out_dir / "notebooks"
     out_nb.mkdir(parents=True, exist_ok=True)
-    import shutil
-    shutil.rmtree(prof.cache_dir, ignore_errors=True)   # a reproduction recomputes every stage
-    (prof.out_dir / "results.json").unlink(missing_ok=True)
+    notebooks = NOTEBOOKS
+    if args.only:
+        # a partial re-run keeps the cached stages and the other notebooks' results
+        notebooks = [p for p in NOTEBOOKS if p.name[:2] in args.only]
+        if not notebooks:
+            raise SystemExit(f"--only {' '.join(args.only)}: no notebook starts with these numbers "
+                             f"(have {', '.join(p.name[:2] for p in NOTEBOOKS)})")
+    else:
+        import shutil
+        shutil.rmtree(prof.cache_dir, ignore_errors=True)   # a reproduction recomputes every stage
+        (prof.out_dir / "results.json").unlink(missing_ok=True)
     t_all = time.time()
-    for path in tqdm(NOTEBOOKS, desc=f"reproduce ({prof.name})"):
+    for path in tqdm(notebooks, desc=f"reproduce ({prof.name})"):
         nb = nbformat.read(path, as_version=4)
         t0 = time.time()
         NotebookClient(nb, timeout=None, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}).execute()
@@ -40,6 +48,7 @@ def main(argv=None):
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("reproduce", help="run every notebook with a profile, write figures/ and results.json")
     r.add_argument("--profile", default="paper", choices=sorted(PROFILES))
+    r.add_argument("--only", nargs="+", metavar="NN", help="run only these notebooks (e.g. 05 06), keeping the cache")
     b = sub.add_parser("bench", help="NMPC solve times: paper-style formulation against ours")
     b.add_argument("--system", default="pendulum")
     b.add_argument("--steps", type=int, default=200)

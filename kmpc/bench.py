@@ -21,12 +21,14 @@ def run(system_name="pendulum", steps=200, profile=None):
     models = pl.prediction_models(system_name, profile)
     model = models["EnKNODE Different"]
     r = np.random.default_rng([0, 99])
-    x0, x_ref = system.sample_task(r, steps * system.mpc_dt)
+    x0, x_ref = system.sample_task(r, (steps + c["N"]) * system.mpc_dt)
     ours = c["solver"]
     tag = lambda s: " (ours)" if s == ours else ""
-    variants = {"Opti/MX/IPOPT (reference)": dict(method="opti", solver="ipopt"),
-                "compiled model, IPOPT" + tag("ipopt"): dict(method="fast", solver="ipopt"),
-                "compiled model, SQP + IPOPT fallback" + tag("sqpmethod"): dict(method="fast", solver="sqpmethod")}
+    h = "" if c["hessian"] == "exact" else f" ({c['hessian']})"
+    # the reference: the paper-style formulation, exact Hessian, solved tightly
+    variants = {"Opti/MX/IPOPT (reference)": dict(method="opti", solver="ipopt", hessian="exact", tol=1e-12),
+                f"compiled model{h}, IPOPT" + tag("ipopt"): dict(method="fast", solver="ipopt"),
+                f"compiled model{h}, SQP + IPOPT fallback" + tag("sqpmethod"): dict(method="fast", solver="sqpmethod")}
     ctrls, build = {}, {}
     for name, kw in variants.items():
         t0 = time.perf_counter()

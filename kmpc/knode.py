@@ -112,9 +112,14 @@ def nominal_one_step(system, x, u, dt, which="nominal"):
 
 
 def make_ensemble(system, widths, seed, x, u):
-    """A fresh ensemble whose input scaling is the training data's mean and spread."""
+    """A fresh ensemble whose input scaling is the training data's mean and spread.
+
+    The spread is floored by ``system.input_std_floor``: a component that hardly varies in the data
+    (std 0 would divide by zero; the quadrotor's yaw, std 2e-4) would otherwise be scaled up so far
+    that the network turns sharply over changes the data never showed.
+    """
     z = np.concatenate([x, u], axis=1)
-    std = np.maximum(z.std(0), 1e-3)  # a constant input (std 0) must not divide by zero
+    std = np.maximum(z.std(0), system.input_std_floor)
     seeds = [int(seed) * 1000 + j for j in range(len(widths))]
     return KnodeEnsemble(system.nx, system.nu, widths, seeds, z.mean(0), std)
 

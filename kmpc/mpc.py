@@ -68,6 +68,15 @@ class PredictionModel:
         return lambda x, u: rk4(fc, x, u, dt)
 
 
+QPSOL_OPTIONS = {  # quiet settings of the QP solvers tried inside sqpmethod
+    "qrqp": {"print_iter": False, "print_header": False},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "polish": True, "max_iter": 20000}},
+    "proxqp": {"proxqp": {"eps_abs": 1e-10}},
+    "piqp": {},
+    "daqp": {},
+}
+
+
 @dataclass
 class SolveInfo:
     success: bool
@@ -92,12 +101,17 @@ class Nmpc:
     dt: float | None = None
     method: str = "fast"
     solver: str = "sqpmethod"
+    hessian: str = "exact"
+    qpsol: str = "qrqp"
+    max_iter: int = 3000
     tol: float = 1e-12
     stats: dict = field(default_factory=lambda: dict(solves=0, failures=0, fallbacks=0, retries=0, slack_active=0, times=[]))
 
     def __post_init__(self):
         if self.method not in ("fast", "opti"):
             raise ValueError(f"unknown NMPC method {self.method!r}: use 'fast' or 'opti'")
+        if self.hessian not in ("exact", "gauss-newton"):
+            raise ValueError(f"unknown Hessian {self.hessian!r}: use 'exact' or 'gauss-newton'")
         self.dt = self.system.mpc_dt if self.dt is None else self.dt
         self.Q, self.R = np.atleast_2d(self.Q), np.atleast_2d(self.R)
         nx, nu = self.system.nx, self.system.nu
@@ -155,7 +169,8 @@ class Nmpc:
     # ---------------- the fast formulation ----------------
     def _build_fast(self):
         s, nx, nu, N = self.system, self.system.nx, self.system.nu, self.N
-        Fe = compiled_step(self.system, self.model, self.dt)
+        gn = self.hessian == "gauss-newton"
+        Fe = compiled_step(self.system, self.model, self.dt, second_order=not gn)
         # decision vector w = [x_0, ..., x_N, u_0, ..., u_{N-1}, s] (time-major, as numpy's ravel)
         w = ca.MX.sym("w", nx * (N + 1) + nu * N + 1)
         p = ca.MX.sym("p", nx + nx * (N + 1) + nu * N + nx * nx)
@@ -178,18 +193,30 @@ class Nmpc:
         if self.solver not in ("sqpmethod", "ipopt"):
             raise ValueError(f"unknown solver {self.solver!r}: use 'sqpmethod' or 'ipopt'")
         nlp = {"x": w, "p": p, "f": J, "g": g}
-        ipopt = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, {"print_time": False, "ipopt": {
-            "print_level": 0, "sb": "yes", "tol": self.tol, "warm_start_init_point": "yes",
-            "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9,
-            "mu_init": 1e-6}})
+        hess = {}
+        if gn:
+            # Gauss-Newton: the Hessian of the Lagrangian without the dynamics' curvature. The cost and
+            # the terminal constraint are quadratic, so what is left is exact and constant in w.
+            lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.shape[0])
+            H = lam_f * ca.hessian(J, w)[0] + lam_g[-1] * ca.hessian(pN, w)[0]
+            hess = {"ipopt": {"hess_lag": ca.Function("H", [w, p, lam_f, lam_g], [ca.triu(H)])},
+                    "sqpmethod": {"hess_lag": ca.Function("H", [w, p, lam_f, lam_g], [H])}}
+        base = {"print_level": 0, "sb": "yes", "tol": self.tol, "max_iter": self.max_iter}
+        ipopt = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, {"print_time": False, **hess.get("ipopt", {}), "ipopt": base | {
+            "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9,
+            "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-6}})
+        # without multipliers from a previous solve (first step, after a failure) IPOPT starts with its
+        # default barrier parameter: mu_init = 1e-6 from a guess that is not near a solution stalls
+        self._cold = ca.nlpsol("nmpc_ipopt_cold", "ipopt", nlp, {"print_time": False, **hess.get("ipopt", {}), "ipopt": base})
         if self.solver == "ipopt":
             self._solvers = [ipopt]
         else:
             # SQP first; if it stops short of 'Solve_Succeeded', IPOPT re-solves from the same start
+            qp_opts = QPSOL_OPTIONS.get(self.qpsol, {}) | {"error_on_fail": False}
             sqp = ca.nlpsol("nmpc_sqp", "sqpmethod", nlp, dict(
-                print_time=False, qpsol="qrqp", print_header=False, print_iteration=False, print_status=False,
-                qpsol_options={"print_iter": False, "print_header": False, "error_on_fail": False},
-                tol_pr=self.tol, tol_du=self.tol, max_iter=100))
+                print_time=False, qpsol=self.qpsol, print_header=False, print_iteration=False, print_status=False,
+                qpsol_options=qp_opts,
+                tol_pr=self.tol, tol_du=self.tol, max_iter=100, **hess.get("sqpmethod", {})))
             self._solvers = [sqp, ipopt]
         ng = nx * (N + 1) + 1
         self._lbg = np.r_[np.zeros(ng - 1), -np.inf]
@@ -206,7 +233,8 @@ class Nmpc:
         args = dict(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
         if self._lam is not None:
             args.update(lam_g0=self._lam[0], lam_x0=self._lam[1])
-        for attempt, solver in enumerate(self._solvers):
+        solvers = self._solvers if self._lam is not None else [self._cold]
+        for attempt, solver in enumerate(solvers):
             try:
                 sol = solver(**args)
                 stats = solver.stats()
@@ -216,7 +244,7 @@ class Nmpc:
                 sol, stats, ok = None, {"return_status": f"error: {err}"[:200]}, False
             if ok:
                 break
-            if attempt + 1 < len(self._solvers):
+            if attempt + 1 < len(solvers):
                 self.stats["retries"] += 1
         if sol is None:
             return False, stats, np.full((N + 1, nx), np.nan), np.full((N, nu), np.nan), np.nan
@@ -292,8 +320,9 @@ def _mlp_columns(z, W1, b1, W2, b2):
 MAX_GENERATED_C = 5e6  # bytes; the pendulum's 960-unit ensemble needs about 1 MB
 
 
-def compiled_step(system, model, dt):
-    """The RK4 step of ``model`` as a compiled CasADi external ``F(x, u)``, with ``jac_F``, ``jac_jac_F``.
+def compiled_step(system, model, dt, second_order=True):
+    """The RK4 step of ``model`` as a compiled CasADi external ``F(x, u)``, with ``jac_F`` and (if
+    ``second_order``) ``jac_jac_F``.
 
     Compiled once per model (keyed by a hash of system, parameters, weights and dt) into the
     profile's cache folder; concurrent workers write to a temporary name and rename.
@@ -305,7 +334,7 @@ def compiled_step(system, model, dt):
 
     from .profiles import ROOT
 
-    h = hashlib.sha1(repr((system.name, system.f.__qualname__, model.params, dt, ca.__version__)).encode())
+    h = hashlib.sha1(repr((system.name, system.f.__qualname__, model.params, dt, second_order, ca.__version__)).encode())
     for w in model.weights or ():
         h.update(np.ascontiguousarray(w).tobytes())
     folder = ROOT / "build" / "casadi"
@@ -324,7 +353,7 @@ def compiled_step(system, model, dt):
             try:
                 os.chdir(tmp)
                 cg = ca.CodeGenerator("step.c")
-                for fun in (F, JF, JF.jacobian()):
+                for fun in (F, JF, JF.jacobian()) if second_order else (F, JF):
                     cg.add(fun)
                 cg.generate()
             finally:
@@ -334,7 +363,7 @@ def compiled_step(system, model, dt):
                 raise RuntimeError(
                     f"{model.name}: the generated C for the MPC model is {size / 1e6:.1f} MB (limit "
                     f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes. This happens for the learned "
-                    f"quadrotor models (second derivatives of 13 outputs in 17 inputs): open work, see the README.")
+                    f"quadrotor models (second derivatives of 13 outputs in 17 inputs): use hessian='gauss-newton'.")
             out = pathlib.Path(tmp) / "step.so"
             res = subprocess.run(["gcc", "-fPIC", "-shared", "-O3", "-ffast-math", "-march=native",
                                   str(pathlib.Path(tmp) / "step.c"), "-o", str(out), "-lm"], capture_output=True, text=True)

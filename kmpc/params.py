@@ -25,6 +25,7 @@ PENDULUM = dict(
     N=10, Q=np.diag([1.0, 0.1]), R=np.diag([1e-5]), rho=1.1, gamma=0.01,
     terminal_penalty=1e4,         # CHOICE: exact-penalty weight on the terminal-set slack
     solver="sqpmethod",           # CHOICE (measured, `python -m kmpc bench`): SQP with IPOPT as second opinion
+    hessian="exact", tol=1e-12, max_iter=3000,  # exact second derivatives of the RK4 step (about 1 MB of generated C)
 )
 
 QUADROTOR = dict(
@@ -40,10 +41,19 @@ QUADROTOR = dict(
     init_pos_max=0.2, init_vel_max=0.2,   # CHOICE: initial offset from the circle's start, uniform
     # Appendix "Training of KNODE Ensemble"
     data_duration=20.0, data_samples=4000, train_fraction=0.75,
+    # CHOICE: floors of the spread that standardises the KNODE inputs [r, v, q, w, eta, tau], at the
+    # scale of a manoeuvre (a fifth of the thrust range, a tenth of the moment range). Measured:
+    # without them yaw (std 2e-4 in the data) was scaled up 1000-fold and IPOPT could not solve the
+    # learned MPC; with a 0.02 N thrust floor the residual bent so sharply in the thrust that the
+    # Gauss-Newton NMPC stalled.
+    input_std_floor=[0.5] * 3 + [0.5] * 3 + [0.1] * 4 + [0.5] * 3 + [0.1, 1e-3, 1e-3, 2.5e-4],
     widths=(8, 16, 24, 32, 40), epochs=1000, lr=2e-2, weight_decay=1e-9, batch_size=128,
     weight_lr=3e-2, weight_decay_alpha=1e-9, weight_epochs=1500,
     # Appendix "Controller Parameters"
     N=20, Q=np.diag([0.05] * 6 + [0.1] * 7), R=np.diag([0.001] * 4), rho=1.1, gamma=0.5,
     terminal_penalty=1e3,         # CHOICE: exact-penalty weight on the terminal-set slack
     solver="ipopt",               # CHOICE (measured): qrqp's dense QPs are slow at 13 states x 20 steps
+    hessian="gauss-newton",       # CHOICE (measured): the learned models' exact second derivatives are 3.5-17 MB of C
+    tol=1e-8,                     # CHOICE: Gauss-Newton converges linearly; 1e-12 sits below its noise floor
+    max_iter=300,                 # CHOICE: a step that needs more is counted failed (shifted plan), not waited for
 )

@@ -35,7 +35,7 @@ def rng(profile, stage, *more):
 def controller(system, model, **kw):
     """The system's NMPC (paper parameters) around ``model``; ``kw`` overrides e.g. ``method``, ``solver``."""
     c = config(system)
-    kw = dict(solver=c["solver"]) | kw
+    kw = dict(solver=c["solver"], hessian=c["hessian"], tol=c["tol"], max_iter=c["max_iter"]) | kw
     return TrackingController(system, model, c["N"], c["Q"], c["R"], c["rho"], c["gamma"], c["terminal_penalty"], **kw)
 
 
@@ -52,8 +52,14 @@ def _cached(profile, name, make):
 def run_task(system, model, r, duration, study=False):
     """One closed-loop run under ``model``'s MPC from a random initial state and reference
     (``study=True``: the closed-loop study's command schedule)."""
-    x0, x_ref = system.sample_task(r, duration, study)
-    return closed_loop(system, controller(system, model), x0, x_ref)
+    if system.reference_is_equilibrium:
+        x0, x_ref = system.sample_task(r, duration, study)
+        return closed_loop(system, controller(system, model), x0, x_ref)
+    # a moving reference is drawn one horizon longer than the run, so that the MPC's last windows
+    # see the reference go on instead of a frozen position with a non-zero velocity command
+    c = config(system)
+    x0, x_ref = system.sample_task(r, duration + c["N"] * system.mpc_dt, study)
+    return closed_loop(system, controller(system, model), x0, x_ref, steps=int(round(duration / system.dt)))
 
 
 def training_data(system_name, profile=None):
@@ -178,6 +184,15 @@ def _worker(args):
     return name, seed_parts[-1], out
 
 
+def _compile(args):
+    """Build (and so compile) one controller's MPC model in a worker; returns the seconds it took."""
+    import time
+    system_name, model = args
+    t0 = time.perf_counter()
+    controller(make_system(system_name), model)
+    return time.perf_counter() - t0
+
+
 def closed_loop_runs(system_name, names=None, profile=None, processes=2):
     """``profile.n_closed_loop`` runs per controller, the same initial states and references for all.
 
@@ -193,6 +208,9 @@ def closed_loop_runs(system_name, names=None, profile=None, processes=2):
                  for n in names for i in range(prof.n_closed_loop)]
         res = {n: [None] * prof.n_closed_loop for n in names}
         with mp.get_context("spawn").Pool(processes) as pool:  # fork can deadlock on BLAS/torch threads
+            # compile each model's MPC once, models side by side, before the runs need them
+            list(progress(pool.imap_unordered(_compile, [(system_name, models[n]) for n in names]),
+                          total=len(names), desc=f"{system_name} MPC models (gcc)"))
             for name, i, out in progress(pool.imap_unordered(_worker, tasks), total=len(tasks), desc=f"{system_name} closed loop"):
                 res[name][i] = out
         return res

@@ -39,7 +39,11 @@ class TrackingController:
         key = tuple(np.round(self.system.linearisation_state(x_ref), 12))
         if key not in self._cache:
             x_eq, u_eq = model_equilibrium(self.system, self.model, np.array(key))
-            A, B = linearise(self.system, self.model, x_eq, u_eq)
+            # moving references (quadrotor): the learned equilibrium may sit at another yaw (or
+            # drift in position); the terminal cost is wanted at the reference's attitude, so the
+            # model is linearised there, with the learned equilibrium's (hover) input
+            x_lin = x_eq if self.system.reference_is_equilibrium else np.array(key)
+            A, B = linearise(self.system, self.model, x_lin, u_eq)
             self._cache[key] = (x_eq, u_eq, terminal_ingredients(A, B, self.Q, self.R, self.rho, self.system.chart))
         return self._cache[key]
 

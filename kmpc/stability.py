@@ -16,7 +16,8 @@ import numpy as np
 
 
 def model_equilibrium(system, model, x_ref):
-    """The model's equilibrium nearest to ``x_ref``: ``min |x - x_ref|^2 s.t. f_c(x, u) = 0`` (IPOPT).
+    """The model's equilibrium nearest to ``x_ref``: ``min |x - x_ref|^2 s.t. f_c(x, u) = 0`` and ``x``
+    on the state manifold (the quadrotor's unit quaternion), by IPOPT.
 
     A learned residual is not exactly zero in every component, so ``x_ref`` with some input is in
     general *not* an equilibrium of the learned model; the nearest one is. Returns ``(x_eq, u_eq)``.
@@ -24,11 +25,15 @@ def model_equilibrium(system, model, x_ref):
     x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
     W = None if model.weights is None else tuple(ca.DM(w) for w in model.weights)
     x_ref = np.asarray(x_ref, float)
-    nlp = {"x": ca.vertcat(x, u), "f": ca.sumsqr(x - x_ref), "g": model.continuous(system, x, u, W)}
+    nlp = {"x": ca.vertcat(x, u), "f": ca.sumsqr(x - x_ref), "g": ca.vertcat(model.continuous(system, x, u, W), *system.manifold(x))}
     solver = ca.nlpsol("equilibrium", "ipopt", nlp, {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-14}})
     sol = solver(x0=np.r_[x_ref, np.zeros(system.nu)], lbg=0, ubg=0)
     z = np.asarray(sol["x"]).ravel()
-    if not solver.stats()["success"] or np.max(np.abs(np.asarray(sol["g"]))) > 1e-9:
+    # IPOPT may stop at 'Search_Direction_Becomes_Too_Small' at this tolerance: the point is then
+    # still accepted if it is an equilibrium to 1e-9 (the check that matters)
+    status = solver.stats()["return_status"]
+    stalled = status in ("Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level")
+    if not (solver.stats()["success"] or stalled) or np.max(np.abs(np.asarray(sol["g"]))) > 1e-9:
         raise RuntimeError(f"{model.name}: no equilibrium found near {x_ref} ({solver.stats()['return_status']})")
     return z[: system.nx], z[system.nx:]
 

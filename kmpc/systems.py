@@ -55,6 +55,7 @@ class System:
     mpc_dt: float | None = None                   # MPC prediction step (default: dt); a multiple of dt
     reference_is_equilibrium: bool = True         # step commands (pendulum) vs moving references (quadrotor)
     chart: tuple | None = None                    # state indices of the error chart for LQR/Lyapunov (default: all)
+    input_std_floor: object = 1e-3                # smallest spread used to standardise the KNODE inputs [x, u]
 
     def __post_init__(self):
         self.mpc_dt = self.dt if self.mpc_dt is None else self.mpc_dt
@@ -105,6 +106,10 @@ class System:
     def linearisation_state(self, x_ref):
         """The equilibrium about which terminal ingredients are computed for reference ``x_ref``."""
         return x_ref
+
+    def manifold(self, x):
+        """Equality constraints ``c(x) = 0`` that define the state manifold (default: none)."""
+        return []
 
     def project(self, x):
         """Map states ``(..., nx)`` back onto the state manifold (identity unless overridden)."""
@@ -187,6 +192,7 @@ class Quadrotor(System):
             nominal=dict(common, k1=0.0, k2=0.0, eps=c["drag_eps"]),
             true=dict(common, k1=c["drag_k1"], k2=c["drag_k2"], eps=c["drag_eps"]),
             chart=tuple(i for i in range(13) if i != 6),  # drop q_w: |q| = 1 fixes it to first order
+            input_std_floor=np.array(c["input_std_floor"], float),
         )
 
     def components(self, xs, us, p, xp):
@@ -207,6 +213,10 @@ class Quadrotor(System):
         dwy = (ty - (Ixx - Izz) * wz * wx) / Iyy
         dwz = (tz - (Iyy - Ixx) * wx * wy) / Izz
         return [vx, vy, vz, ax, ay, az, *dq, dwx, dwy, dwz]
+
+    def manifold(self, x):
+        """The unit quaternion: ``|q|^2 - 1 = 0``."""
+        return [x[6] ** 2 + x[7] ** 2 + x[8] ** 2 + x[9] ** 2 - 1]
 
     def project(self, x):
         """Keep the quaternion on the unit sphere (applied after every plant step); x ``(..., 13)``."""

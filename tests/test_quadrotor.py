@@ -71,10 +71,14 @@ def test_quaternion_chart_makes_the_lqr_solvable(quad):
     assert np.max(np.abs(ing.residual(C["Q"], C["R"]))) < 1e-8 * np.abs(ing.P_c).max()
 
 
-def test_fast_nmpc_matches_the_opti_reference(quad):
+@pytest.mark.parametrize("hessian", ["exact", "gauss-newton"])
+def test_fast_nmpc_matches_the_opti_reference(quad, hessian):
+    """Same problem, same optimum: the compiled formulation (exact or Gauss-Newton Hessian) against
+    the paper-style Opti/MX one, both solved to 1e-12."""
     model = PredictionModel("nominal", "nominal")
-    ref, fast = pl.controller(quad, model, method="opti", solver="ipopt"), pl.controller(quad, model)
-    x, x_ref = quad.sample_task(np.random.default_rng(3), 1.0)
+    ref = pl.controller(quad, model, method="opti", solver="ipopt", hessian="exact", tol=1e-12)
+    fast = pl.controller(quad, model, hessian=hessian, tol=1e-12, max_iter=3000)
+    x, x_ref = quad.sample_task(np.random.default_rng(3), 2.0)
     for k in range(3):
         win = reference_window(x_ref, 10 * k, C["N"], 10)
         u_ref, i_ref = ref(x, win)

@@ -87,6 +87,8 @@ def test_bad_solver_inputs_raise(pendulum):
         m.solve(np.array([np.nan, 0.0]), np.zeros((C["N"] + 1, 2)), np.zeros((C["N"], 1)), P)
     with pytest.raises(ValueError, match="unknown NMPC method"):
         Nmpc(pendulum, PredictionModel("nominal", "nominal"), C["N"], C["Q"], C["R"], C["gamma"], 1.0, method="magic")
+    with pytest.raises(ValueError, match="unknown Hessian"):
+        Nmpc(pendulum, PredictionModel("nominal", "nominal"), C["N"], C["Q"], C["R"], C["gamma"], 1.0, hessian="bfgs")
     with pytest.raises(ValueError, match="Q must be"):
         Nmpc(pendulum, PredictionModel("nominal", "nominal"), C["N"], np.eye(3), C["R"], C["gamma"], 1.0)
 
