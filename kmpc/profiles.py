@@ -1,16 +1,18 @@
 """The one profile switch: how heavy a run is.
 
-The profile is read from the environment variable ``KMPC_PROFILE`` here and nowhere else.
+The profile is read from the environment variable ``KMPC_PROFILE`` (and its seed from
+``KMPC_SEED``) here and nowhere else.
 ``quick`` exercises every code path in minutes (CI); ``paper`` uses the paper's settings.
 """
 from __future__ import annotations
 
 import os
 import pathlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 ENV_VAR = "KMPC_PROFILE"
+SEED_VAR = "KMPC_SEED"
 DEFAULT = "quick"
 
 
@@ -29,12 +31,16 @@ class Profile:
 
     @property
     def out_dir(self) -> pathlib.Path:
-        """Where figures and results go: committed ``figures/`` only for ``paper``."""
-        return ROOT / "figures" if self.name == "paper" else ROOT / "build" / self.name
+        """Where figures and results go: committed ``figures/`` only for ``paper`` (further seeds in
+        ``figures/seeds/seed<k>/``, so that the report can be rebuilt from committed files)."""
+        if self.name == "paper":
+            return ROOT / "figures" if self.seed == 0 else ROOT / "figures" / "seeds" / f"seed{self.seed}"
+        return ROOT / "build" / self.name if self.seed == 0 else ROOT / "build" / self.name / f"seed{self.seed}"
 
     @property
     def cache_dir(self) -> pathlib.Path:
-        return ROOT / "build" / self.name / "cache"
+        base = ROOT / "build" / self.name
+        return base / "cache" if self.seed == 0 else base / f"seed{self.seed}" / "cache"
 
 
 PROFILES = {
@@ -45,9 +51,17 @@ PROFILES = {
 }
 
 
-def get_profile(name: str | None = None) -> Profile:
-    """The active profile: ``name`` if given, else ``$KMPC_PROFILE``, else ``quick``."""
+def get_profile(name: str | None = None, seed: int | None = None) -> Profile:
+    """The active profile: ``name`` if given, else ``$KMPC_PROFILE``, else ``quick``; its seed is
+    ``seed`` if given, else ``$KMPC_SEED``, else 0 (data, initialisation and test sets all follow it)."""
     name = name if name is not None else os.environ.get(ENV_VAR, DEFAULT)
     if name not in PROFILES:
         raise ValueError(f"unknown profile {name!r}: {ENV_VAR} must be one of {sorted(PROFILES)}")
-    return PROFILES[name]
+    raw = seed if seed is not None else os.environ.get(SEED_VAR, "0")
+    try:
+        seed = int(raw)
+    except ValueError:
+        raise ValueError(f"{SEED_VAR} must be a non-negative integer, got {raw!r}") from None
+    if seed < 0:
+        raise ValueError(f"{SEED_VAR} must be a non-negative integer, got {seed}")
+    return replace(PROFILES[name], seed=seed)

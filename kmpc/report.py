@@ -1,0 +1,179 @@
+"""``python -m kmpc report``: every claim of the paper beside ours, over seeds, with a verdict.
+
+Reads the committed results (``figures/results.json`` for seed 0, ``figures/seeds/seed<k>/results.json``
+for the others) and writes ``figures/REPORT.md``. Nothing in the report is typed by hand: a test
+checks that the committed file is what :func:`render` makes from the committed results.
+
+Verdicts. A *number* (a reduction or a share, in %) agrees in direction when ours lies on the same
+side of the no-effect value as the paper's (0 % for a reduction, 50 % for a share of runs); it agrees
+in size too when the paper's value lies inside our range over the seeds widened by a quarter of the
+paper's value. A *yes/no* claim agrees when it holds in every seed, partly when in some.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from .paper_claims import CLAIMS
+from .profiles import ROOT
+
+FIGURES = ROOT / "figures"
+
+
+def load_results(folder=FIGURES):
+    """``{seed: results}`` from the committed results files (paper profile only)."""
+    out = {}
+    for path in [folder / "results.json", *sorted((folder / "seeds").glob("seed*/results.json"))]:
+        if path.exists():
+            d = json.loads(path.read_text())
+            if d.get("profile") == "paper":
+                out[int(d["seed"])] = d
+    return dict(sorted(out.items()))
+
+
+def _get(d, *keys):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def _f4_single_case(d):
+    sc = _get(d, "F4_cl_quad", "single_case")
+    if sc is None:
+        return None
+    singles = [v for k, v in sc.items() if k.startswith("KNODE")]
+    return bool(max(sc["EnKNODE Equal"], sc["EnKNODE Different"]) < min(singles))
+
+
+# (claim key, figure, what is claimed, kind, how to read ours from one seed's results)
+ROWS = [
+    ("F1_equal_vs_individual_median_reduction_pct", "F1 stats_pen", "one-step MSE: median of Equal below the single models' median, by",
+     "reduction", lambda d: _get(d, "F1_stats_pen", "one_step", "equal_reduction_pct")),
+    ("F1_different_vs_individual_median_reduction_pct", "F1 stats_pen", "one-step MSE: median of Different below the single models' median, by",
+     "reduction", lambda d: _get(d, "F1_stats_pen", "one_step", "different_reduction_pct")),
+    ("F2_different_beats_equal_share_pct", "F2 stats_quad", "one-step MSE: share of test runs where Different beats Equal",
+     "share", lambda d: _get(d, "F2_stats_quad", "one_step", "different_beats_equal_pct")),
+    ("F2_equal_beats_average_share_pct", "F2 stats_quad", "one-step MSE: share of test runs where Equal beats the average model",
+     "share", lambda d: _get(d, "F2_stats_quad", "one_step", "equal_beats_average_pct")),
+    ("F2_different_beats_average_share_pct", "F2 stats_quad", "one-step MSE: share of test runs where Different beats the average model",
+     "share", lambda d: _get(d, "F2_stats_quad", "one_step", "different_beats_average_pct")),
+    ("F3_ensembles_lower_median", "F3 cl_plots", "both ensembles: smaller median steady-state error than the single models",
+     "yes/no", lambda d: _get(d, "F3_cl_plots", "verdict", "ensembles_lower_median")),
+    ("F3_ensembles_lower_spread", "F3 cl_plots", "both ensembles: narrower min-max band of steady-state error",
+     "yes/no", lambda d: _get(d, "F3_cl_plots", "verdict", "ensembles_lower_spread")),
+    ("F4_position_mse_reduction_equal_pct", "F4 cl_quad", "position MSE: median of Equal below KNODE-MPC's, by",
+     "reduction", lambda d: _get(d, "F4_cl_quad", "position_reduction_equal_pct")),
+    ("F4_position_mse_reduction_different_pct", "F4 cl_quad", "position MSE: median of Different below KNODE-MPC's, by",
+     "reduction", lambda d: _get(d, "F4_cl_quad", "position_reduction_different_pct")),
+    ("F4_velocity_mse_reduction_equal_pct", "F4 cl_quad", "velocity MSE: median of Equal below KNODE-MPC's, by",
+     "reduction", lambda d: _get(d, "F4_cl_quad", "velocity_reduction_equal_pct")),
+    ("F4_velocity_mse_reduction_different_pct", "F4 cl_quad", "velocity MSE: median of Different below KNODE-MPC's, by",
+     "reduction", lambda d: _get(d, "F4_cl_quad", "velocity_reduction_different_pct")),
+    ("F4_single_case_ensembles_below_singles", "F4 cl_quad", "one test case: both ensembles' position MSE below every single model's",
+     "yes/no", _f4_single_case),
+]
+
+# baselines the paper does not report; ours only, no verdict
+BASELINES = [
+    ("F1 stats_pen", "one-step MSE: share of runs where Different beats Equal (pendulum) [%]",
+     lambda d: _get(d, "F1_stats_pen", "one_step", "different_beats_equal_pct")),
+    ("F1 stats_pen", "MSE over the MPC horizon: median of Equal below the single models' [%]",
+     lambda d: _get(d, "F1_stats_pen", "n_step", "equal_reduction_pct")),
+    ("F1 stats_pen", "MSE over the MPC horizon: median of Different below the single models' [%]",
+     lambda d: _get(d, "F1_stats_pen", "n_step", "different_reduction_pct")),
+    ("F2 stats_quad", "MSE over the MPC horizon: share of runs where Different beats Equal [%]",
+     lambda d: _get(d, "F2_stats_quad", "n_step", "different_beats_equal_pct")),
+    ("F3 cl_plots", "learned models (all three schemes) settle closer than nominal MPC (yes/no)",
+     lambda d: _get(d, "F3_cl_plots", "verdict", "learned_beats_nominal")),
+    ("F4 cl_quad", "the disturbance matters: median position MSE, nominal MPC / true-model MPC",
+     lambda d: _get(d, "F4_cl_quad", "disturbance_ratio_nominal_over_true")),
+]
+
+
+def verdict(kind, paper, ours):
+    """Verdict of one claim from our per-seed values (``None`` where a seed lacks the number)."""
+    vals = [v for v in ours if v is not None]
+    if not vals:
+        return "not run"
+    if kind == "yes/no":
+        held = sum(bool(v) == bool(paper) for v in vals)
+        return "agrees" if held == len(vals) else ("disagrees" if held == 0 else f"agrees in {held} of {len(vals)} seeds")
+    neutral = 0.0 if kind == "reduction" else 50.0
+    med = float(np.median(vals))
+    if np.sign(med - neutral) != np.sign(paper - neutral):
+        return "disagrees"
+    slack = 0.25 * abs(paper)
+    if min(vals) - slack <= paper <= max(vals) + slack:
+        return "agrees in direction and size"
+    return "agrees in direction only"
+
+
+def _fmt(kind, vals):
+    vals = [v for v in vals if v is not None]
+    if not vals:
+        return "not run", "-"
+    if kind == "yes/no":
+        return ("yes" if all(vals) else "no" if not any(vals) else f"yes in {sum(map(bool, vals))}/{len(vals)}"), "-"
+    if isinstance(vals[0], bool):
+        return ("yes" if all(vals) else "no" if not any(vals) else f"yes in {sum(vals)}/{len(vals)}"), "-"
+    med = float(np.median(vals))
+    rng = f"{min(vals):.1f} .. {max(vals):.1f}" if len(vals) > 1 else "(one seed)"
+    return f"{med:.1f}", rng
+
+
+def render(results):
+    """The report's Markdown text from ``{seed: results}``."""
+    seeds = list(results)
+    lines = ["# Reproduction report: Chee, Hsieh, Matni (L4DC 2023), KNODE ensembles for MPC", "",
+             "Generated by `python -m kmpc report` from the committed results of the `paper` profile; do not edit.",
+             f"Seeds: {', '.join(map(str, seeds)) or 'none'}. Ours: median over the seeds, and the range (min .. max).", ""]
+    lines += ["## The paper's claims", "",
+              "| figure | claim | paper | ours (median) | ours (range) | seeds | verdict |", "|---|---|---|---|---|---|---|"]
+    for key, fig, text, kind, get in ROWS:
+        ours = [get(results[s]) for s in seeds]
+        paper = CLAIMS[key]
+        p = ("yes" if paper else "no") if kind == "yes/no" else f"{paper:.1f}"
+        med, rng = _fmt(kind, ours)
+        n = sum(v is not None for v in ours)
+        unit = " %" if kind != "yes/no" else ""
+        lines.append(f"| {fig} | {text}{unit and ' [%]'} | {p} | {med} | {rng} | {n} | {verdict(kind, paper, ours)} |")
+    lines += ["", "Verdict rules: a number agrees in direction when it lies on the paper's side of no effect (0 % for a",
+              "reduction, 50 % for a share of runs) and in size when the paper's value lies within our range over",
+              "the seeds widened by a quarter of the paper's value; a yes/no claim agrees when it holds in every seed.", ""]
+    lines += ["## Our baselines (the paper does not report them)", "", "| figure | quantity | ours (median) | ours (range) | seeds |",
+              "|---|---|---|---|---|"]
+    for fig, text, get in BASELINES:
+        ours = [get(results[s]) for s in seeds]
+        kind = "yes/no" if any(isinstance(v, bool) for v in ours) else "number"
+        med, rng = _fmt(kind, ours)
+        lines.append(f"| {fig} | {text} | {med} | {rng} | {sum(v is not None for v in ours)} |")
+    lines += ["", "## Solver statistics (closed loop, per controller)", "",
+              "| seed | study | controller | MPC steps | failed steps (fallback used) | terminal slack active [%] | median solve [ms] | worst solve [ms] |",
+              "|---|---|---|---|---|---|---|---|"]
+    for s in seeds:
+        for study, table in [("F3 pendulum", _get(results[s], "F3_cl_plots", "steady_state")),
+                             ("F4 quadrotor", _get(results[s], "F4_cl_quad", "solver"))]:
+            for name, row in (table or {}).items():
+                if "mpc_steps" in row:
+                    lines.append(f"| {s} | {study} | {name} | {row['mpc_steps']} | {row['fallbacks']} | {row['slack_active_pct']:.1f} | "
+                                 f"{row['median_solve_ms']:.1f} | {row['worst_solve_ms']:.0f} |")
+    lines += ["", "## Runs", "", "| seed | profile | wall time | notebooks | casadi | torch | control | numpy | python |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for s in seeds:
+        d = results[s]
+        run = d.get("run") or d.get("run_partial") or {}
+        wall = f"{run['total_seconds'] / 60:.1f} min" if "total_seconds" in run else "not recorded"
+        nbs = ", ".join(k[:2] for k in run.get("notebook_seconds", {})) or "-"
+        v = d.get("versions", {})
+        lines.append(f"| {s} | {d.get('profile')} | {wall} | {nbs} | {v.get('casadi')} | {v.get('torch')} | {v.get('control')} | "
+                     f"{v.get('numpy')} | {v.get('python')} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(folder=FIGURES):
+    path = folder / "REPORT.md"
+    path.write_text(render(load_results(folder)))
+    return path

@@ -1,0 +1,32 @@
+"""The report is generated, never typed; its verdict rules do what the report says; seeds are checked."""
+import pytest
+
+from kmpc.profiles import get_profile
+from kmpc.report import FIGURES, load_results, render, verdict
+
+
+def test_committed_report_is_what_the_report_command_makes():
+    committed = (FIGURES / "REPORT.md").read_text()
+    assert committed == render(load_results()), "figures/REPORT.md is stale: run `python -m kmpc report` and commit it"
+
+
+def test_verdict_rules():
+    assert verdict("reduction", 18.1, [20.0, 25.0, 16.0]) == "agrees in direction and size"
+    assert verdict("reduction", 56.2, [28.0, 30.0]) == "agrees in direction only"
+    assert verdict("reduction", 3.8, [-5.0, -2.0, 1.0]) == "disagrees"
+    assert verdict("share", 60.0, [100.0]) == "agrees in direction only"
+    assert verdict("share", 60.0, [40.0]) == "disagrees"
+    assert verdict("yes/no", True, [True, False, True]) == "agrees in 2 of 3 seeds"
+    assert verdict("yes/no", True, [True, True]) == "agrees"
+    assert verdict("reduction", 3.8, [None]) == "not run"
+
+
+def test_seed_switch_moves_cache_and_results_and_rejects_bad_values(monkeypatch):
+    p0, p2 = get_profile("paper", 0), get_profile("paper", 2)
+    assert p2.seed == 2 and p2.cache_dir != p0.cache_dir and p2.out_dir == FIGURES / "seeds" / "seed2"
+    monkeypatch.setenv("KMPC_SEED", "two")
+    with pytest.raises(ValueError, match="KMPC_SEED must be a non-negative integer"):
+        get_profile("quick")
+    monkeypatch.setenv("KMPC_SEED", "-1")
+    with pytest.raises(ValueError, match="non-negative"):
+        get_profile("quick")
