@@ -173,7 +173,32 @@ def render(results):
     return "\n".join(lines) + "\n"
 
 
-def write_report(folder=FIGURES):
+README = ROOT / "README.md"
+START, END = "<!-- report:claims:start -->", "<!-- report:claims:end -->"
+
+
+def claims_table(report_text):
+    """The claims table of a rendered report (the README's headline table)."""
+    lines = report_text.splitlines()
+    i = lines.index("## The paper's claims") + 2
+    j = lines.index("", i)
+    return "\n".join(lines[i:j])
+
+
+def readme_with_table(readme_text, report_text):
+    """``readme_text`` with the block between the report markers replaced by the claims table."""
+    if START not in readme_text or END not in readme_text:
+        raise ValueError(f"README.md has no {START} ... {END} block for the headline table")
+    head, rest = readme_text.split(START, 1)
+    _, tail = rest.split(END, 1)
+    return f"{head}{START}\n{claims_table(report_text)}\n{END}{tail}"
+
+
+def write_report(folder=FIGURES, readme=README):
+    """Write ``REPORT.md`` and the README's headline table from the committed results."""
+    text = render(load_results(folder))
     path = folder / "REPORT.md"
-    path.write_text(render(load_results(folder)))
+    path.write_text(text)
+    if readme is not None and readme.exists():
+        readme.write_text(readme_with_table(readme.read_text(), text))
     return path

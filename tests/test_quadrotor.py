@@ -93,3 +93,30 @@ def test_bad_quadrotor_inputs_raise(quad):
         quad.f(np.zeros(12), np.zeros(4))
     with pytest.raises(ValueError, match="last dimension 4"):
         quad.f(np.zeros(13), np.zeros(3))
+
+
+def test_learned_equilibrium_lies_on_the_unit_sphere_and_the_gauss_newton_mpc_solves(quad):
+    """A learned residual moves the equilibrium; it is searched on |q| = 1, and the Gauss-Newton
+    NMPC (compiled first derivatives only) solves with the learned model."""
+    from kmpc.casadi_bridge import wide_mlp
+    from kmpc.knode import make_ensemble
+    rng = np.random.default_rng(4)
+    x = quad.project(quad.hover_state() + 0.05 * rng.normal(size=(64, 13)))
+    u = np.tile([0.3, 0, 0, 0], (64, 1)) + 1e-3 * rng.normal(size=(64, 4))
+    ens = make_ensemble(quad, [6, 10], seed=2, x=x, u=u)
+    with torch.no_grad():
+        torch.manual_seed(0)
+        ens.W2.normal_(0.0, 0.02)  # a small residual, as after training
+    model = PredictionModel("small", "nominal", wide_mlp(ens, [0.5, 0.5]))
+    residual = lambda x_, u_: np.asarray(model.continuous(quad, x_, u_)).ravel() - quad.f(x_, u_)
+    assert np.max(np.abs(residual(quad.hover_state(), np.array([0.2943, 0, 0, 0])))) > 1e-4  # hover moved
+    x_eq, u_eq = model_equilibrium(quad, model, quad.hover_state())
+    assert abs(np.linalg.norm(x_eq[6:10]) - 1) < 1e-9
+    assert np.max(np.abs(np.asarray(model.continuous(quad, x_eq, u_eq)))) < 1e-8
+    ctl = pl.controller(quad, model)
+    assert ctl.nmpc.hessian == "gauss-newton"
+    x0, x_ref = quad.sample_task(np.random.default_rng(5), 2.0)
+    for k in range(3):
+        u_k, info = ctl(x0, reference_window(x_ref, 10 * k, C["N"], 10))
+        assert info.success, info.status
+        x0 = plant_hold(quad, x0, u_k, 10)[-1]

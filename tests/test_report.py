@@ -2,12 +2,14 @@
 import pytest
 
 from kmpc.profiles import get_profile
-from kmpc.report import FIGURES, load_results, render, verdict
+from kmpc.report import FIGURES, README, load_results, readme_with_table, render, verdict
 
 
 def test_committed_report_is_what_the_report_command_makes():
-    committed = (FIGURES / "REPORT.md").read_text()
-    assert committed == render(load_results()), "figures/REPORT.md is stale: run `python -m kmpc report` and commit it"
+    text = render(load_results())
+    assert (FIGURES / "REPORT.md").read_text() == text, "figures/REPORT.md is stale: run `python -m kmpc report`"
+    readme = README.read_text()
+    assert readme_with_table(readme, text) == readme, "README's headline table is stale: run `python -m kmpc report`"
 
 
 def test_verdict_rules():
