@@ -25,6 +25,9 @@ def reproduce(args):
                              f"(have {', '.join(p.name[:2] for p in NOTEBOOKS)})")
     for seed in seeds:
         run_seed(args.profile, seed, notebooks, partial=bool(args.only))
+    if args.profile == "paper":
+        from .report import write_report
+        print(f"report: {write_report()} (and the README's headline table)")
 
 
 def run_seed(profile_name, seed, notebooks, partial=False):
@@ -56,6 +59,12 @@ def run_seed(profile_name, seed, notebooks, partial=False):
         times[path.name] = time.time() - t0
         tqdm.write(f"{path.name}: {times[path.name]:.0f} s")
     wall = time.time() - t_all
+    if partial:  # partial runs add up: their notebooks' times are merged with the earlier ones
+        import json
+        path = prof.out_dir / "results.json"
+        before = json.loads(path.read_text()).get("run_partial", {}) if path.exists() else {}
+        times = before.get("notebook_seconds", {}) | times
+        wall = float(sum(times.values()))
     record("run" if not partial else "run_partial", dict(notebook_seconds=times, total_seconds=wall), prof)
     print(f"seed {prof.seed} done in {wall:.0f} s; figures and results.json in {prof.out_dir}")
 
@@ -74,7 +83,7 @@ def main(argv=None):
     r.add_argument("--only", nargs="+", metavar="NN", help="run only these notebooks (e.g. 05 06), keeping the cache")
     r.add_argument("--seeds", type=int, default=1, help="number of independent seeds to run (default 1)")
     r.add_argument("--first-seed", type=int, default=0, help="first seed (default 0); seeds k >= 1 write to figures/seeds/")
-    sub.add_parser("report", help="write figures/REPORT.md from the committed results of every seed")
+    sub.add_parser("report", help="write figures/REPORT.md and README's headline table from the committed results of every seed")
     b = sub.add_parser("bench", help="NMPC solve times: paper-style formulation against ours")
     b.add_argument("--system", default="pendulum")
     b.add_argument("--steps", type=int, default=200)

@@ -13,11 +13,18 @@ the constraint's multiplier, the solution is the hard problem's; when it is not,
 still acts and ``s > 0`` records it.
 
 Two formulations of the *same* problem:
-``method='opti'``  the paper-style reference: CasADi Opti, MX, weights inlined as constants.
-``method='fast'``  one RK4 step (with its first and second derivatives) generated as C by CasADi,
-                   compiled with gcc -O3 and mapped over the horizon; the MLP is written column by
-                   column so that gcc vectorises it; SQP (qrqp) with the exact Hessian, warm-started
-                   with primal and dual solution (IPOPT on the same compiled model with ``solver='ipopt'``).
+``method='opti'``  the paper-style reference: CasADi Opti, MX, weights inlined as constants, IPOPT
+                   with the exact Hessian (``solver``, ``hessian``, ``max_iter`` are not used).
+``method='fast'``  one RK4 step generated as C by CasADi with its Jacobian (and, for
+                   ``hessian='exact'``, its second derivatives), compiled with gcc -O3 and mapped
+                   over the horizon; the MLP is written column by column so that gcc vectorises it.
+                   ``hessian='gauss-newton'`` compiles the step and its Jacobian only and gives the
+                   solver the Hessian without the dynamics' curvature (``hess_lag``; exact and
+                   constant for this quadratic cost and terminal constraint). ``solver='sqpmethod'``:
+                   SQP (``qpsol``, default qrqp, at most 100 iterations), warm-started with the
+                   previous primal-dual solution, IPOPT re-solving when SQP stops short;
+                   ``solver='ipopt'``: warm-started IPOPT. Without multipliers to start from (first
+                   step, after a failure) IPOPT starts cold, with its default barrier parameter.
 """
 from __future__ import annotations
 
@@ -324,8 +331,10 @@ def compiled_step(system, model, dt, second_order=True):
     """The RK4 step of ``model`` as a compiled CasADi external ``F(x, u)``, with ``jac_F`` and (if
     ``second_order``) ``jac_jac_F``.
 
-    Compiled once per model (keyed by a hash of system, parameters, weights and dt) into the
-    profile's cache folder; concurrent workers write to a temporary name and rename.
+    Compiled once per model into ``build/casadi/`` (shared by profiles and seeds), keyed by a hash
+    of the dynamics' source code, the parameter values, the weights, dt and the CasADi version, so
+    that editing ``params.py`` or ``components()`` recompiles; concurrent workers write to a
+    temporary name and rename.
     """
     import hashlib
     import os
@@ -334,7 +343,10 @@ def compiled_step(system, model, dt, second_order=True):
 
     from .profiles import ROOT
 
-    h = hashlib.sha1(repr((system.name, system.f.__qualname__, model.params, dt, second_order, ca.__version__)).encode())
+    import inspect
+    values = sorted(system._params(model.params).items())
+    h = hashlib.sha1(repr((system.name, inspect.getsource(type(system).components), values, dt, second_order,
+                           ca.__version__)).encode())
     for w in model.weights or ():
         h.update(np.ascontiguousarray(w).tobytes())
     folder = ROOT / "build" / "casadi"

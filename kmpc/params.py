@@ -25,7 +25,7 @@ PENDULUM = dict(
     N=10, Q=np.diag([1.0, 0.1]), R=np.diag([1e-5]), rho=1.1, gamma=0.01,
     terminal_penalty=1e4,         # CHOICE: exact-penalty weight on the terminal-set slack
     solver="sqpmethod",           # CHOICE (measured, `python -m kmpc bench`): SQP with IPOPT as second opinion
-    hessian="exact", tol=1e-12, max_iter=3000,  # exact second derivatives of the RK4 step (about 1 MB of generated C)
+    hessian="exact", tol=1e-12, max_iter=3000,  # exact second derivatives (about 1 MB of C); max_iter: IPOPT's (SQP stops at 100)
 )
 
 QUADROTOR = dict(
@@ -53,7 +53,7 @@ QUADROTOR = dict(
     N=20, Q=np.diag([0.05] * 6 + [0.1] * 7), R=np.diag([0.001] * 4), rho=1.1, gamma=0.5,
     terminal_penalty=1e3,         # CHOICE: exact-penalty weight on the terminal-set slack
     solver="ipopt",               # CHOICE (measured): qrqp's dense QPs are slow at 13 states x 20 steps
-    hessian="gauss-newton",       # CHOICE (measured): the learned models' exact second derivatives are 3.5-17 MB of C
+    hessian="gauss-newton",       # CHOICE (measured): a learned model's exact second derivatives are 17.5 MB of C
     tol=1e-8,                     # CHOICE: Gauss-Newton converges linearly; 1e-12 sits below its noise floor
     max_iter=300,                 # CHOICE: a step that needs more is counted failed (shifted plan), not waited for
 )

@@ -4,8 +4,8 @@ Reads the committed results (``figures/results.json`` for seed 0, ``figures/seed
 for the others) and writes ``figures/REPORT.md``. Nothing in the report is typed by hand: a test
 checks that the committed file is what :func:`render` makes from the committed results.
 
-Verdicts. A *number* (a reduction or a share, in %) agrees in direction when ours lies on the same
-side of the no-effect value as the paper's (0 % for a reduction, 50 % for a share of runs); it agrees
+Verdicts. A *number* (a reduction or a share, in %) agrees in direction when our median over the
+seeds lies on the same side of the no-effect value as the paper's (a median exactly at it disagrees) (0 % for a reduction, 50 % for a share of runs); it agrees
 in size too when the paper's value lies inside our range over the seeds widened by a quarter of the
 paper's value. A *yes/no* claim agrees when it holds in every seed, partly when in some.
 """
@@ -140,7 +140,7 @@ def render(results):
         n = sum(v is not None for v in ours)
         unit = " %" if kind != "yes/no" else ""
         lines.append(f"| {fig} | {text}{unit and ' [%]'} | {p} | {med} | {rng} | {n} | {verdict(kind, paper, ours)} |")
-    lines += ["", "Verdict rules: a number agrees in direction when it lies on the paper's side of no effect (0 % for a",
+    lines += ["", "Verdict rules: a number agrees in direction when our median lies on the paper's side of no effect (0 % for a",
               "reduction, 50 % for a share of runs) and in size when the paper's value lies within our range over",
               "the seeds widened by a quarter of the paper's value; a yes/no claim agrees when it holds in every seed.", ""]
     lines += ["## Our baselines (the paper does not report them)", "", "| figure | quantity | ours (median) | ours (range) | seeds |",
@@ -166,6 +166,8 @@ def render(results):
         d = results[s]
         run = d.get("run") or d.get("run_partial") or {}
         wall = f"{run['total_seconds'] / 60:.1f} min" if "total_seconds" in run else "not recorded"
+        if "note" in run:
+            wall += f" ({run['note']})"
         nbs = ", ".join(k[:2] for k in run.get("notebook_seconds", {})) or "-"
         v = d.get("versions", {})
         lines.append(f"| {s} | {d.get('profile')} | {wall} | {nbs} | {v.get('casadi')} | {v.get('torch')} | {v.get('control')} | "

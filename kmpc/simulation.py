@@ -25,9 +25,14 @@ def plant_hold(system, x, u, samples, dt=None):
 
 
 class TrackingController:
-    """NMPC about a reference: per reference point it finds the prediction model's nearest
-    equilibrium ``(x_eq, u_eq)`` and the terminal cost ``P`` of Proposition 1 there (cached, so a
-    step reference costs one each); the MPC then regulates ``x - x_eq`` and ``u - u_eq``.
+    """NMPC about a reference.
+
+    Step commands (``system.reference_is_equilibrium``): per reference point the prediction model's
+    nearest equilibrium ``(x_eq, u_eq)`` and the terminal cost ``P`` of Proposition 1 there (cached,
+    so a step reference costs one each); the MPC regulates ``x - x_eq`` and ``u - u_eq``.
+    Moving references (quadrotor): one set of ingredients at ``system.linearisation_state`` (hover),
+    the model linearised there with its learned equilibrium's input; the MPC tracks the reference
+    states with ``u_ref = u_eq``.
     """
 
     def __init__(self, system, model, N, Q, R, rho, gamma, terminal_penalty, **nmpc_kwargs):

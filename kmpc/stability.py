@@ -4,7 +4,8 @@ Conventions (SPEC 1.5): the paper writes the local law as ``u = K x``; python-co
 returns ``K_pc`` for ``u = -K_pc x``, so ``K = -K_pc``. ``P`` solves
 ``A_cl' P A_cl + rho (Q + K'RK) - P = 0``, i.e. ``control.dlyap(A_cl.T, rho (Q + K'RK))``.
 Everything is in error coordinates ``e = x - x_eq``, ``v = u - u_eq`` about an equilibrium of the
-*prediction model* (for the learned model, the learned equilibrium).
+*prediction model* (for the learned model, the learned equilibrium); the quadrotor's tracking MPC
+linearises at hover with the learned equilibrium's input instead (see ``TrackingController``).
 """
 from __future__ import annotations
 
