@@ -37,7 +37,7 @@ def run_seed(profile_name, seed, notebooks, partial=False):
     from nbclient import NotebookClient
     from tqdm import tqdm
 
-    from .results import record
+    from .results import load, record
 
     prof = get_profile(profile_name, seed)
     os.environ["KMPC_PROFILE"], os.environ["KMPC_SEED"] = prof.name, str(prof.seed)
@@ -60,10 +60,7 @@ def run_seed(profile_name, seed, notebooks, partial=False):
         tqdm.write(f"{path.name}: {times[path.name]:.0f} s")
     wall = time.time() - t_all
     if partial:  # partial runs add up: their notebooks' times are merged with the earlier ones
-        import json
-        path = prof.out_dir / "results.json"
-        before = json.loads(path.read_text()).get("run_partial", {}) if path.exists() else {}
-        times = before.get("notebook_seconds", {}) | times
+        times = load(prof).get("run_partial", {}).get("notebook_seconds", {}) | times
         wall = float(sum(times.values()))
     record("run" if not partial else "run_partial", dict(notebook_seconds=times, total_seconds=wall), prof)
     print(f"seed {prof.seed} done in {wall:.0f} s; figures and results.json in {prof.out_dir}")

@@ -185,12 +185,9 @@ def _worker(args):
 
 
 def _compile(args):
-    """Build (and so compile) one controller's MPC model in a worker; returns the seconds it took."""
-    import time
+    """Build (and so compile) one controller's MPC model in a worker."""
     system_name, model = args
-    t0 = time.perf_counter()
     controller(make_system(system_name), model)
-    return time.perf_counter() - t0
 
 
 def closed_loop_runs(system_name, names=None, profile=None, processes=2):

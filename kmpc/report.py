@@ -40,6 +40,11 @@ def _get(d, *keys):
     return d
 
 
+def _value(d, where):
+    """Our value in one seed's results: ``where`` is a path of keys, or a function of the results."""
+    return where(d) if callable(where) else _get(d, *where)
+
+
 def _f4_single_case(d):
     sc = _get(d, "F4_cl_quad", "single_case")
     if sc is None:
@@ -48,30 +53,30 @@ def _f4_single_case(d):
     return bool(max(sc["EnKNODE Equal"], sc["EnKNODE Different"]) < min(singles))
 
 
-# (claim key, figure, what is claimed, kind, how to read ours from one seed's results)
+# (claim key, figure, what is claimed, kind, where ours is in one seed's results: a key path or a function)
 ROWS = [
     ("F1_equal_vs_individual_median_reduction_pct", "F1 stats_pen", "one-step MSE: median of Equal below the single models' median, by",
-     "reduction", lambda d: _get(d, "F1_stats_pen", "one_step", "equal_reduction_pct")),
+     "reduction", ("F1_stats_pen", "one_step", "equal_reduction_pct")),
     ("F1_different_vs_individual_median_reduction_pct", "F1 stats_pen", "one-step MSE: median of Different below the single models' median, by",
-     "reduction", lambda d: _get(d, "F1_stats_pen", "one_step", "different_reduction_pct")),
+     "reduction", ("F1_stats_pen", "one_step", "different_reduction_pct")),
     ("F2_different_beats_equal_share_pct", "F2 stats_quad", "one-step MSE: share of test runs where Different beats Equal",
-     "share", lambda d: _get(d, "F2_stats_quad", "one_step", "different_beats_equal_pct")),
+     "share", ("F2_stats_quad", "one_step", "different_beats_equal_pct")),
     ("F2_equal_beats_average_share_pct", "F2 stats_quad", "one-step MSE: share of test runs where Equal beats the average model",
-     "share", lambda d: _get(d, "F2_stats_quad", "one_step", "equal_beats_average_pct")),
+     "share", ("F2_stats_quad", "one_step", "equal_beats_average_pct")),
     ("F2_different_beats_average_share_pct", "F2 stats_quad", "one-step MSE: share of test runs where Different beats the average model",
-     "share", lambda d: _get(d, "F2_stats_quad", "one_step", "different_beats_average_pct")),
+     "share", ("F2_stats_quad", "one_step", "different_beats_average_pct")),
     ("F3_ensembles_lower_median", "F3 cl_plots", "both ensembles: smaller median steady-state error than the single models",
-     "yes/no", lambda d: _get(d, "F3_cl_plots", "verdict", "ensembles_lower_median")),
+     "yes/no", ("F3_cl_plots", "verdict", "ensembles_lower_median")),
     ("F3_ensembles_lower_spread", "F3 cl_plots", "both ensembles: narrower min-max band of steady-state error",
-     "yes/no", lambda d: _get(d, "F3_cl_plots", "verdict", "ensembles_lower_spread")),
+     "yes/no", ("F3_cl_plots", "verdict", "ensembles_lower_spread")),
     ("F4_position_mse_reduction_equal_pct", "F4 cl_quad", "position MSE: median of Equal below KNODE-MPC's, by",
-     "reduction", lambda d: _get(d, "F4_cl_quad", "position_reduction_equal_pct")),
+     "reduction", ("F4_cl_quad", "position_reduction_equal_pct")),
     ("F4_position_mse_reduction_different_pct", "F4 cl_quad", "position MSE: median of Different below KNODE-MPC's, by",
-     "reduction", lambda d: _get(d, "F4_cl_quad", "position_reduction_different_pct")),
+     "reduction", ("F4_cl_quad", "position_reduction_different_pct")),
     ("F4_velocity_mse_reduction_equal_pct", "F4 cl_quad", "velocity MSE: median of Equal below KNODE-MPC's, by",
-     "reduction", lambda d: _get(d, "F4_cl_quad", "velocity_reduction_equal_pct")),
+     "reduction", ("F4_cl_quad", "velocity_reduction_equal_pct")),
     ("F4_velocity_mse_reduction_different_pct", "F4 cl_quad", "velocity MSE: median of Different below KNODE-MPC's, by",
-     "reduction", lambda d: _get(d, "F4_cl_quad", "velocity_reduction_different_pct")),
+     "reduction", ("F4_cl_quad", "velocity_reduction_different_pct")),
     ("F4_single_case_ensembles_below_singles", "F4 cl_quad", "one test case: both ensembles' position MSE below every single model's",
      "yes/no", _f4_single_case),
 ]
@@ -79,17 +84,17 @@ ROWS = [
 # baselines the paper does not report; ours only, no verdict
 BASELINES = [
     ("F1 stats_pen", "one-step MSE: share of runs where Different beats Equal (pendulum) [%]",
-     lambda d: _get(d, "F1_stats_pen", "one_step", "different_beats_equal_pct")),
+     ("F1_stats_pen", "one_step", "different_beats_equal_pct")),
     ("F1 stats_pen", "MSE over the MPC horizon: median of Equal below the single models' [%]",
-     lambda d: _get(d, "F1_stats_pen", "n_step", "equal_reduction_pct")),
+     ("F1_stats_pen", "n_step", "equal_reduction_pct")),
     ("F1 stats_pen", "MSE over the MPC horizon: median of Different below the single models' [%]",
-     lambda d: _get(d, "F1_stats_pen", "n_step", "different_reduction_pct")),
+     ("F1_stats_pen", "n_step", "different_reduction_pct")),
     ("F2 stats_quad", "MSE over the MPC horizon: share of runs where Different beats Equal [%]",
-     lambda d: _get(d, "F2_stats_quad", "n_step", "different_beats_equal_pct")),
+     ("F2_stats_quad", "n_step", "different_beats_equal_pct")),
     ("F3 cl_plots", "learned models (all three schemes) settle closer than nominal MPC (yes/no)",
-     lambda d: _get(d, "F3_cl_plots", "verdict", "learned_beats_nominal")),
+     ("F3_cl_plots", "verdict", "learned_beats_nominal")),
     ("F4 cl_quad", "the disturbance matters: median position MSE, nominal MPC / true-model MPC",
-     lambda d: _get(d, "F4_cl_quad", "disturbance_ratio_nominal_over_true")),
+     ("F4_cl_quad", "disturbance_ratio_nominal_over_true")),
 ]
 
 
@@ -133,7 +138,7 @@ def render(results):
     lines += ["## The paper's claims", "",
               "| figure | claim | paper | ours (median) | ours (range) | seeds | verdict |", "|---|---|---|---|---|---|---|"]
     for key, fig, text, kind, get in ROWS:
-        ours = [get(results[s]) for s in seeds]
+        ours = [_value(results[s], get) for s in seeds]
         paper = CLAIMS[key]
         p = ("yes" if paper else "no") if kind == "yes/no" else f"{paper:.1f}"
         med, rng = _fmt(kind, ours)
@@ -146,7 +151,7 @@ def render(results):
     lines += ["## Our baselines (the paper does not report them)", "", "| figure | quantity | ours (median) | ours (range) | seeds |",
               "|---|---|---|---|---|"]
     for fig, text, get in BASELINES:
-        ours = [get(results[s]) for s in seeds]
+        ours = [_value(results[s], get) for s in seeds]
         kind = "yes/no" if any(isinstance(v, bool) for v in ours) else "number"
         med, rng = _fmt(kind, ours)
         lines.append(f"| {fig} | {text} | {med} | {rng} | {sum(v is not None for v in ours)} |")

@@ -26,12 +26,19 @@ def clean(v):
     return v
 
 
+def load(profile=None) -> dict:
+    """The profile's ``results.json`` (empty when there is none yet)."""
+    prof = get_profile() if profile is None else profile
+    path = prof.out_dir / "results.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
 def record(section: str, values: dict, profile=None):
     """Merge ``values`` under ``section`` into the profile's ``results.json``."""
     prof = get_profile() if profile is None else profile
     path = prof.out_dir / "results.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = json.loads(path.read_text()) if path.exists() else {}
+    data = load(prof)
     data["profile"], data["seed"], data["versions"] = prof.name, prof.seed, versions()
     data[section] = clean(values)
     path.write_text(json.dumps(data, indent=1, sort_keys=True))
