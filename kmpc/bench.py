@@ -17,14 +17,14 @@ from .systems import make_system
 
 def run(system_name="pendulum", steps=200, profile=None):
     system = make_system(system_name)
-    c = pl.config(system)
+    c = system.config.mpc
     models = pl.prediction_models(system_name, profile)
     model = models["EnKNODE Different"]
     r = np.random.default_rng([0, 99])
-    x0, x_ref = system.sample_task(r, (steps + c["N"]) * system.mpc_dt)
-    ours = c["solver"]
+    x0, x_ref = system.sample_task(r, (steps + c.N) * system.mpc_dt)
+    ours = c.solver
     tag = lambda s: " (ours)" if s == ours else ""
-    h = "" if c["hessian"] == "exact" else f" ({c['hessian']})"
+    h = "" if c.hessian == "exact" else f" ({c.hessian})"
     # the reference: the paper-style formulation, exact Hessian, solved tightly
     variants = {"Opti/MX/IPOPT (reference)": dict(method="opti", solver="ipopt", hessian="exact", tol=1e-12),
                 f"compiled model{h}, IPOPT" + tag("ipopt"): dict(method="fast", solver="ipopt"),
@@ -39,7 +39,7 @@ def run(system_name="pendulum", steps=200, profile=None):
     U = {n: [] for n in variants}
     every = system.control_every
     for k in range(steps):
-        win = reference_window(x_ref, k * every, c["N"], every)
+        win = reference_window(x_ref, k * every, c.N, every)
         for n, ctl in ctrls.items():
             u, _ = ctl(X[-1], win)
             U[n].append(u)

@@ -52,8 +52,9 @@ def exact_weights(G, simplex=True):
     return best
 
 
-def adam_weights(pred, target, lr, weight_decay, epochs, simplex=True):
-    """The paper's procedure: Adam on the hold-out MSE of ``sum_j alpha_j xhat_j``.
+def adam_weights(pred, target, config, simplex=True):
+    """The paper's procedure: Adam on the hold-out MSE of ``sum_j alpha_j xhat_j``, with the settings of
+    ``config`` (a :class:`kmpc.params.WeightConfig`: lr, weight decay, epochs).
 
     Simplex: ``alpha = softmax(beta)``; affine: ``alpha = 1/L + beta - mean(beta)``. Starts at equal weights.
     Returns ``(alpha, history)``.
@@ -62,7 +63,8 @@ def adam_weights(pred, target, lr, weight_decay, epochs, simplex=True):
     T = torch.as_tensor(np.asarray(target), dtype=torch.float64)
     L = P.shape[0]
     beta = torch.zeros(L, dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.Adam([beta], lr=lr, weight_decay=weight_decay)
+    opt = torch.optim.Adam([beta], lr=config.lr, weight_decay=config.weight_decay)
+    epochs = config.epochs
     alpha_of = (lambda b: torch.softmax(b, 0)) if simplex else (lambda b: 1 / L + b - b.mean())
     hist = np.zeros(epochs)
     for ep in progress(range(epochs), desc="weights"):

@@ -114,18 +114,20 @@ def nominal_one_step(system, x, u, dt, which="nominal"):
 def make_ensemble(system, widths, seed, x, u):
     """A fresh ensemble whose input scaling is the training data's mean and spread.
 
-    The spread is floored by ``system.input_std_floor``: a component that hardly varies in the data
+    The spread is floored by ``system.config.training.input_std_floor``: a component that hardly varies in the data
     (std 0 would divide by zero; the quadrotor's yaw, std 2e-4) would otherwise be scaled up so far
     that the network turns sharply over changes the data never showed.
     """
     z = np.concatenate([x, u], axis=1)
-    std = np.maximum(z.std(0), system.input_std_floor)
+    std = np.maximum(z.std(0), np.asarray(system.config.training.input_std_floor, float))
     seeds = [int(seed) * 1000 + j for j in range(len(widths))]
     return KnodeEnsemble(system.nx, system.nu, widths, seeds, z.mean(0), std)
 
 
-def train(system, ensemble, x, u, x_next, dt, epochs, lr, weight_decay, batch_size, seed, desc="train"):
-    """Adam on the paper's loss, mean over samples of ``||x_hat_next - x_next||^2``, per model.
+def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
+    """Adam on the paper's loss, mean over samples of ``||x_hat_next - x_next||^2``, per model, with the
+    settings of ``config`` (a :class:`kmpc.params.TrainConfig`: epochs, lr, weight decay, batch size),
+    one RK4 step of ``system.dt``.
 
     The batch loss is the *sum* of the L models' losses, so each model sees exactly its own gradient.
     After every epoch the full training loss of each model is evaluated; each model keeps the
@@ -138,11 +140,14 @@ def train(system, ensemble, x, u, x_next, dt, epochs, lr, weight_decay, batch_si
             raise ValueError(f"training data {name} holds NaN or inf: clean the data set before training")
     if not (len(x) == len(u) == len(x_next)):
         raise ValueError(f"x, u, x_next must have the same number of samples, got {len(x)}, {len(u)}, {len(x_next)}")
+    if config.epochs < 1 or config.batch_size < 1:
+        raise ValueError(f"epochs and batch_size must be >= 1, got {config.epochs} and {config.batch_size}")
+    epochs, batch_size, dt = config.epochs, config.batch_size, system.dt
     X, U, Y = (torch.as_tensor(a, dtype=DTYPE) for a in (x, u, x_next))
     # the batches are tiny: one thread is fastest, and threads contend badly with parallel work (measured 30x)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    opt = torch.optim.Adam(ensemble.parameters(), lr=lr, weight_decay=weight_decay)
+    opt = torch.optim.Adam(ensemble.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     gen = torch.Generator().manual_seed(int(seed))
     history = np.zeros((epochs, ensemble.L))
     params = (ensemble.W1, ensemble.b1, ensemble.W2, ensemble.b2)

@@ -28,9 +28,14 @@ Two formulations of the *same* problem:
 """
 from __future__ import annotations
 
+import hashlib
+import os
 import pathlib
+import shutil
+import subprocess
+import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -94,37 +99,31 @@ class SolveInfo:
     fallback: bool = False
 
 
-@dataclass
 class Nmpc:
-    """A parametric NMPC problem, built once; :meth:`solve` warm-starts from the last solution."""
+    """A parametric NMPC problem, built once; :meth:`solve` warm-starts from the last solution.
 
-    system: object
-    model: PredictionModel
-    N: int
-    Q: np.ndarray
-    R: np.ndarray
-    gamma: float
-    terminal_penalty: float
-    dt: float | None = None
-    method: str = "fast"
-    solver: str = "sqpmethod"
-    hessian: str = "exact"
-    qpsol: str = "qrqp"
-    max_iter: int = 3000
-    tol: float = 1e-12
-    stats: dict = field(default_factory=lambda: dict(solves=0, failures=0, fallbacks=0, retries=0, slack_active=0, times=[]))
+    ``config`` is the case study's :class:`kmpc.params.MpcConfig` (default ``system.config.mpc``;
+    ``dataclasses.replace`` it for a variant). ``method``: ``'fast'`` or ``'opti'`` (module docstring).
+    """
 
-    def __post_init__(self):
-        if self.method not in ("fast", "opti"):
-            raise ValueError(f"unknown NMPC method {self.method!r}: use 'fast' or 'opti'")
-        if self.hessian not in ("exact", "gauss-newton"):
-            raise ValueError(f"unknown Hessian {self.hessian!r}: use 'exact' or 'gauss-newton'")
-        self.dt = self.system.mpc_dt if self.dt is None else self.dt
-        self.Q, self.R = np.atleast_2d(self.Q), np.atleast_2d(self.R)
-        nx, nu = self.system.nx, self.system.nu
+    def __init__(self, system, model, config=None, method="fast", qpsol="qrqp", dt=None):
+        if method not in ("fast", "opti"):
+            raise ValueError(f"unknown NMPC method {method!r}: use 'fast' or 'opti'")
+        cfg = system.config.mpc if config is None else config
+        if cfg.hessian not in ("exact", "gauss-newton"):
+            raise ValueError(f"unknown Hessian {cfg.hessian!r}: use 'exact' or 'gauss-newton'")
+        if cfg.solver not in ("sqpmethod", "ipopt"):
+            raise ValueError(f"unknown solver {cfg.solver!r}: use 'sqpmethod' or 'ipopt'")
+        self.system, self.model, self.config, self.method, self.qpsol = system, model, cfg, method, qpsol
+        self.N, self.gamma, self.terminal_penalty = cfg.N, cfg.gamma, cfg.terminal_penalty
+        self.solver, self.hessian, self.tol, self.max_iter = cfg.solver, cfg.hessian, cfg.tol, cfg.max_iter
+        self.dt = system.mpc_dt if dt is None else dt
+        self.Q, self.R = np.atleast_2d(cfg.Q), np.atleast_2d(cfg.R)
+        nx, nu = system.nx, system.nu
         if self.Q.shape != (nx, nx) or self.R.shape != (nu, nu):
             raise ValueError(f"Q must be {nx}x{nx} and R {nu}x{nu}, got {self.Q.shape} and {self.R.shape}")
-        (self._build_opti if self.method == "opti" else self._build_fast)()
+        self.stats = dict(solves=0, failures=0, fallbacks=0, retries=0, slack_active=0, times=[])
+        (self._build_opti if method == "opti" else self._build_fast)()
         self._warm = None
 
     # ---------------- the reference formulation ----------------
@@ -197,8 +196,6 @@ class Nmpc:
         J = ca.sumsqr(ca.mtimes(np.linalg.cholesky(self.Q).T, E)) + ca.sumsqr(ca.mtimes(np.linalg.cholesky(self.R).T, V)) \
             + pN + self.terminal_penalty * sl
         g = ca.vertcat(X[:, 0] - x0, ca.vec(Xn - X[:, 1:]), pN - sl)
-        if self.solver not in ("sqpmethod", "ipopt"):
-            raise ValueError(f"unknown solver {self.solver!r}: use 'sqpmethod' or 'ipopt'")
         nlp = {"x": w, "p": p, "f": J, "g": g}
         hess = {}
         if gn:
@@ -327,59 +324,65 @@ def _mlp_columns(z, W1, b1, W2, b2):
 MAX_GENERATED_C = 5e6  # bytes; the pendulum's 960-unit ensemble needs about 1 MB
 
 
+_COMPILED = {}  # per process: model digest -> compiled library (generating the C costs about a second)
+
+
+def _model_digest(system, model, dt, second_order):
+    """A digest of everything the generated C depends on, to skip regenerating it within a process."""
+    h = hashlib.sha256(repr((system.name, sorted(system._params(model.params).items()), dt, second_order,
+                             ca.__version__)).encode())
+    for w in model.weights or ():
+        h.update(np.ascontiguousarray(w).tobytes())
+    return h.hexdigest()
+
+
 def compiled_step(system, model, dt, second_order=True):
     """The RK4 step of ``model`` as a compiled CasADi external ``F(x, u)``, with ``jac_F`` and (if
     ``second_order``) ``jac_jac_F``.
 
-    Compiled once per model into ``build/casadi/`` (shared by profiles and seeds), keyed by a hash
-    of the dynamics' source code, the parameter values, the weights, dt and the CasADi version, so
-    that editing ``params.py`` or ``components()`` recompiles; concurrent workers write to a
+    The library in ``build/casadi/`` is named by a digest of the generated C text itself (and the
+    compiler flags), so any change to the dynamics, the RK4 step, the MLP or the parameters compiles
+    a new one and an old library is never used for other dynamics. Concurrent workers compile to a
     temporary name and rename.
     """
-    import hashlib
-    import os
-    import subprocess
-    import tempfile
-
     from .profiles import ROOT
 
-    import inspect
-    values = sorted(system._params(model.params).items())
-    h = hashlib.sha1(repr((system.name, inspect.getsource(type(system).components), values, dt, second_order,
-                           ca.__version__)).encode())
-    for w in model.weights or ():
-        h.update(np.ascontiguousarray(w).tobytes())
+    key = _model_digest(system, model, dt, second_order)
+    if key in _COMPILED:
+        return ca.external("F", _COMPILED[key])
+    x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
+    if model.weights is None:
+        fx = lambda xx, uu: system.f(xx, uu, model.params)
+    else:
+        fx = lambda xx, uu: system.f(xx, uu, model.params) + _mlp_columns(ca.vertcat(xx, uu), *model.weights)
+    F = ca.Function("F", [x, u], [rk4(fx, x, u, dt)], ["x", "u"], ["xn"])
+    JF = F.jacobian()
     folder = ROOT / "build" / "casadi"
     folder.mkdir(parents=True, exist_ok=True)
-    lib = folder / f"step_{h.hexdigest()[:16]}.so"
-    if not lib.exists():
-        x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
-        if model.weights is None:
-            fx = lambda xx, uu: system.f(xx, uu, model.params)
-        else:
-            fx = lambda xx, uu: system.f(xx, uu, model.params) + _mlp_columns(ca.vertcat(xx, uu), *model.weights)
-        F = ca.Function("F", [x, u], [rk4(fx, x, u, dt)], ["x", "u"], ["xn"])
-        JF = F.jacobian()
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            cwd = os.getcwd()
-            try:
-                os.chdir(tmp)
-                cg = ca.CodeGenerator("step.c")
-                for fun in (F, JF, JF.jacobian()) if second_order else (F, JF):
-                    cg.add(fun)
-                cg.generate()
-            finally:
-                os.chdir(cwd)
-            size = (pathlib.Path(tmp) / "step.c").stat().st_size
-            if size > MAX_GENERATED_C:
-                raise RuntimeError(
-                    f"{model.name}: the generated C for the MPC model is {size / 1e6:.1f} MB (limit "
-                    f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes. This happens for the learned "
-                    f"quadrotor models (second derivatives of 13 outputs in 17 inputs): use hessian='gauss-newton'.")
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        cg = ca.CodeGenerator("step.c")
+        for fun in (F, JF, JF.jacobian()) if second_order else (F, JF):
+            cg.add(fun)
+        cg.generate(tmp + os.sep)
+        src = pathlib.Path(tmp) / "step.c"
+        text = src.read_bytes()
+        if len(text) > MAX_GENERATED_C:
+            raise RuntimeError(
+                f"{model.name}: the generated C for the MPC model is {len(text) / 1e6:.1f} MB (limit "
+                f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes. This happens for the learned "
+                f"quadrotor models (second derivatives of 13 outputs in 17 inputs): use hessian='gauss-newton'.")
+        lib = folder / f"step_{hashlib.sha256(text + ' '.join(GCC_FLAGS).encode()).hexdigest()[:20]}.so"
+        if not lib.exists():
+            if shutil.which("gcc") is None:
+                raise RuntimeError("gcc not found: the fast NMPC compiles its model with gcc. Install it "
+                                   "(Debian: apt-get install gcc) or use the reference formulation, method='opti'.")
             out = pathlib.Path(tmp) / "step.so"
-            res = subprocess.run(["gcc", "-fPIC", "-shared", "-O3", "-ffast-math", "-march=native",
-                                  str(pathlib.Path(tmp) / "step.c"), "-o", str(out), "-lm"], capture_output=True, text=True)
+            res = subprocess.run(["gcc", *GCC_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True)
             if res.returncode != 0:
-                raise RuntimeError(f"gcc failed to compile the MPC model (is gcc installed?):\n{res.stderr[-2000:]}")
+                raise RuntimeError(f"gcc failed to compile the MPC model:\n{res.stderr[-2000:]}")
             os.replace(out, lib)
+    _COMPILED[key] = str(lib)
     return ca.external("F", str(lib))
+
+
+GCC_FLAGS = ("-fPIC", "-shared", "-O3", "-ffast-math", "-march=native")

@@ -1,17 +1,28 @@
-"""The reproduction's stages, each cached on disk per profile so that any notebook can start cold.
+"""The reproduction's stages, each cached on disk under a key made of everything it depends on.
 
 data -> ensemble (training) -> weights -> test set -> prediction MSE -> closed loop.
 Seeds: every stage draws from ``numpy.random.default_rng([profile.seed, STAGE])``.
+
+A stage's cache key is a digest of: the profile's name, seed and the sizes the stage reads; the
+case study's settings the stage reads (``system.config``: plant, task, data, training, weights,
+mpc); the source of the kmpc modules and pipeline functions it runs; and the keys of the stages it
+reads. Edit a parameter or a function and exactly the stages that depend on it recompute; an old
+entry is never served for new code. ``python -m kmpc clean`` removes entries no key points to.
 """
 from __future__ import annotations
 
+import hashlib
+import inspect
 import multiprocessing as mp
+import os
+import pathlib
 import pickle
+import sys
+from dataclasses import dataclass, fields, is_dataclass, replace
 
 import numpy as np
 import torch
 
-from . import params as PARAMS
 from .casadi_bridge import wide_mlp
 from .ensemble import adam_weights, exact_weights, gram
 from .knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
@@ -22,31 +33,133 @@ from .simulation import TrackingController, closed_loop
 from .systems import make_system
 
 STAGE = dict(data=1, test=2, closed_loop=3, train=4)
+PACKAGE = pathlib.Path(__file__).resolve().parent
+SIMULATION_CODE = ("systems", "simulation", "mpc", "stability", "casadi_bridge")
 
 
-def config(system):
-    return getattr(PARAMS, system.name.upper())
+@dataclass(frozen=True)
+class StageSpec:
+    """What a cached stage depends on (besides the profile's name and seed)."""
+    modules: tuple        # kmpc modules whose source it runs
+    functions: tuple      # pipeline functions it runs
+    config: tuple         # fields of system.config it reads
+    sizes: tuple          # Profile fields it reads
+    upstream: tuple = ()  # stages whose results it reads
+
+
+STAGES = {
+    "data": StageSpec(SIMULATION_CODE, ("training_data", "run_task", "controller", "rng"),
+                      ("plant", "task", "data", "mpc"), ("data_duration_scale",)),
+    "ensemble": StageSpec(("systems", "knode"), ("trained_ensemble", "scaled"), ("training",), ("epoch_scale",),
+                          ("data",)),
+    "weights": StageSpec(("ensemble", "knode"), ("ensemble_weights", "holdout_predictions", "scaled"), ("weights",),
+                         ("epoch_scale",), ("ensemble", "data")),
+    "test": StageSpec(SIMULATION_CODE, ("test_trajectories", "run_task", "controller", "rng"),
+                      ("plant", "task", "mpc"), ("n_test", "test_duration")),
+    "closed_loop": StageSpec(SIMULATION_CODE + ("knode",),
+                             ("closed_loop_runs", "prediction_models", "_worker", "_compile", "run_task", "controller"),
+                             ("plant", "task", "mpc"), ("n_closed_loop", "closed_loop_duration"),
+                             ("ensemble", "weights")),
+}
+
+# stages computed in this process, in order: (system, stage) (the cache tests read it)
+COMPUTED = []
+
+
+def _canon(v):
+    """A deterministic, exact text form of parameters (dicts sorted, arrays as nested lists)."""
+    if is_dataclass(v):
+        return (type(v).__name__, tuple((f.name, _canon(getattr(v, f.name))) for f in fields(v)))
+    if isinstance(v, dict):
+        return tuple(sorted((str(k), _canon(x)) for k, x in v.items()))
+    if isinstance(v, (list, tuple)):
+        return tuple(_canon(x) for x in v)
+    if isinstance(v, np.ndarray):
+        return ("array", v.shape, _canon(v.tolist()))
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+def _source_digest(spec):
+    h = hashlib.sha256()
+    for m in spec.modules:
+        h.update((PACKAGE / f"{m}.py").read_bytes())
+    for f in spec.functions:
+        h.update(inspect.getsource(globals()[f]).encode())
+    return h.hexdigest()
+
+
+def stage_key(system_name, stage, profile, extra=()):
+    """The cache key of ``stage`` for ``system_name`` under ``profile`` (``extra``: arguments that
+    change the result, e.g. a subset of controllers)."""
+    spec = STAGES[stage]
+    system = make_system(system_name)
+    sizes = []
+    for name in spec.sizes:
+        v = getattr(profile, name)
+        sizes.append((name, v.get(system_name) if isinstance(v, dict) else v))
+    text = repr((stage, system_name, profile.name, profile.seed, tuple(sizes),
+                 tuple((c, _canon(getattr(system.config, c))) for c in spec.config),
+                 _source_digest(spec), tuple(stage_key(system_name, u, profile) for u in spec.upstream),
+                 _canon(extra)))
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
 def rng(profile, stage, *more):
     return np.random.default_rng([profile.seed, STAGE[stage], *more])
 
 
-def controller(system, model, **kw):
-    """The system's NMPC (paper parameters) around ``model``; ``kw`` overrides e.g. ``method``, ``solver``."""
-    c = config(system)
-    kw = dict(solver=c["solver"], hessian=c["hessian"], tol=c["tol"], max_iter=c["max_iter"]) | kw
-    return TrackingController(system, model, c["N"], c["Q"], c["R"], c["rho"], c["gamma"], c["terminal_penalty"], **kw)
+def scaled(n, scale):
+    """A number of epochs scaled by the profile (at least one)."""
+    return max(1, int(round(n * scale)))
 
 
-def _cached(profile, name, make):
-    path = profile.cache_dir / f"{name}.pkl"
+def controller(system, model, method="fast", **overrides):
+    """The system's NMPC (paper parameters, ``system.config.mpc``) around ``model``; ``overrides``
+    replace settings of the MPC config (e.g. ``solver``, ``hessian``, ``tol``)."""
+    return TrackingController(system, model, replace(system.config.mpc, **overrides), method=method)
+
+
+def _cached(profile, system_name, stage, make, extra=()):
+    """``make()``'s value, from ``<cache_dir>/<system>_<stage>.<key>.pkl`` when that exists."""
+    key = stage_key(system_name, stage, profile, extra)
+    path = profile.cache_dir / f"{system_name}_{stage}.{key}.pkl"
     if path.exists():
-        return pickle.loads(path.read_bytes())
+        try:
+            return pickle.loads(path.read_bytes())
+        except Exception as err:  # a truncated or foreign file: say so and recompute
+            print(f"kmpc: cache file {path} is unreadable ({type(err).__name__}: {err}); recomputing it",
+                  file=sys.stderr)
+    COMPUTED.append((system_name, stage))
     value = make()
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(pickle.dumps(value))
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_bytes(pickle.dumps(value))
+    os.replace(tmp, path)  # an interrupted write never leaves a half file under the real name
     return value
+
+
+def current_cache_files(profile):
+    """The cache files the current code, parameters and profile point to (for every system and stage)."""
+    from .systems import SYSTEMS
+    return {f"{s}_{st}.{stage_key(s, st, profile)}.pkl" for s in SYSTEMS for st in STAGES}
+
+
+def clean_stale(profile, dry_run=False):
+    """Remove (or with ``dry_run`` only list) the cache entries of ``profile`` that no current key names.
+
+    A closed-loop study run for a subset of controllers has its own key and counts as stale here.
+    """
+    folder = profile.cache_dir
+    if not folder.exists():
+        return []
+    keep = current_cache_files(profile)
+    stale = sorted(p for p in folder.iterdir() if p.is_file() and p.name not in keep)
+    if not dry_run:
+        for p in stale:
+            p.unlink()
+    return stale
 
 
 def run_task(system, model, r, duration, study=False):
@@ -57,8 +170,7 @@ def run_task(system, model, r, duration, study=False):
         return closed_loop(system, controller(system, model), x0, x_ref)
     # a moving reference is drawn one horizon longer than the run, so that the MPC's last windows
     # see the reference go on instead of a frozen position with a non-zero velocity command
-    c = config(system)
-    x0, x_ref = system.sample_task(r, duration + c["N"] * system.mpc_dt, study)
+    x0, x_ref = system.sample_task(r, duration + system.config.mpc.N * system.mpc_dt, study)
     return closed_loop(system, controller(system, model), x0, x_ref, steps=int(round(duration / system.dt)))
 
 
@@ -66,32 +178,30 @@ def training_data(system_name, profile=None):
     """Samples ``(x_k, u_k, x_{k+1})`` from nominal MPC tracking random commands; 75/25 split in time."""
     prof = profile or get_profile()
     system = make_system(system_name)
-    c = config(system)
+    c = system.config.data
 
     def make():
-        duration = c["data_duration"] * prof.data_duration_scale
-        run = run_task(system, PredictionModel("nominal", "nominal"), rng(prof, "data"), duration)
+        run = run_task(system, PredictionModel("nominal", "nominal"), rng(prof, "data"), c.duration * prof.data_duration_scale)
         x, u, xn = run["x"][:-1], run["u"], run["x"][1:]
-        m = int(round(c["train_fraction"] * len(x)))
+        m = int(round(c.train_fraction * len(x)))
         return dict(train=(x[:m], u[:m], xn[:m]), holdout=(x[m:], u[m:], xn[m:]), run=run)
-    return _cached(prof, f"{system_name}_data", make)
+    return _cached(prof, system_name, "data", make)
 
 
 def trained_ensemble(system_name, profile=None):
     """The KNODE ensemble trained (one vectorised batch) on the training split; with its loss history."""
     prof = profile or get_profile()
     system = make_system(system_name)
-    c = config(system)
+    c = system.config.training
 
     def make():
         x, u, xn = training_data(system_name, prof)["train"]
         torch.manual_seed(prof.seed)
-        ens = make_ensemble(system, c["widths"], prof.seed, x, u)
-        epochs = max(1, int(round(c["epochs"] * prof.epoch_scale)))
-        hist = train(system, ens, x, u, xn, system.dt, epochs, c["lr"], c["weight_decay"], c["batch_size"],
-                     seed=prof.seed, desc=f"{system_name} ensemble")
-        return dict(state=ens.state_dict(), widths=ens.widths, seeds=ens.seeds, history=hist, epochs=epochs)
-    d = _cached(prof, f"{system_name}_ensemble", make)
+        ens = make_ensemble(system, c.widths, prof.seed, x, u)
+        cfg = replace(c, epochs=scaled(c.epochs, prof.epoch_scale))
+        hist = train(system, ens, x, u, xn, cfg, seed=prof.seed, desc=f"{system_name} ensemble")
+        return dict(state=ens.state_dict(), widths=ens.widths, seeds=ens.seeds, history=hist, epochs=cfg.epochs)
+    d = _cached(prof, system_name, "ensemble", make)
     ens = KnodeEnsemble(system.nx, system.nu, d["widths"], d["seeds"])
     ens.load_state_dict(d["state"])
     return ens, d["history"]
@@ -119,17 +229,20 @@ def ensemble_weights(system_name, profile=None):
     """``{'equal', 'different', 'different_affine', 'exact_simplex', 'exact_affine'}`` -> alpha, plus G."""
     prof = profile or get_profile()
     system = make_system(system_name)
-    c = config(system)
-    ens, _ = trained_ensemble(system_name, prof)
-    pred, target = holdout_predictions(system, ens, training_data(system_name, prof)["holdout"])
-    G = gram(pred, target)
-    epochs = max(1, int(round(c["weight_epochs"] * prof.epoch_scale)))
-    a_s, h_s = adam_weights(pred, target, c["weight_lr"], c["weight_decay_alpha"], epochs, simplex=True)
-    a_a, h_a = adam_weights(pred, target, c["weight_lr"], c["weight_decay_alpha"], epochs, simplex=False)
-    L = ens.L
-    return dict(equal=np.full(L, 1 / L), different=a_s, different_affine=a_a,
-                exact_simplex=exact_weights(G, True), exact_affine=exact_weights(G, False),
-                G=G, history_simplex=h_s, history_affine=h_a)
+    c = system.config.weights
+
+    def make():
+        ens, _ = trained_ensemble(system_name, prof)
+        pred, target = holdout_predictions(system, ens, training_data(system_name, prof)["holdout"])
+        G = gram(pred, target)
+        cfg = replace(c, epochs=scaled(c.epochs, prof.epoch_scale))
+        a_s, h_s = adam_weights(pred, target, cfg, simplex=True)
+        a_a, h_a = adam_weights(pred, target, cfg, simplex=False)
+        L = ens.L
+        return dict(equal=np.full(L, 1 / L), different=a_s, different_affine=a_a,
+                    exact_simplex=exact_weights(G, True), exact_affine=exact_weights(G, False),
+                    G=G, history_simplex=h_s, history_affine=h_a)
+    return _cached(prof, system_name, "weights", make)
 
 
 def prediction_models(system_name, profile=None):
@@ -154,7 +267,7 @@ def test_trajectories(system_name, profile=None):
     def make():
         return [run_task(system, PredictionModel("nominal", "nominal"), rng(prof, "test", i), prof.test_duration)
                 for i in progress(range(prof.n_test), desc=f"{system_name} test set")]
-    return _cached(prof, f"{system_name}_test", make)
+    return _cached(prof, system_name, "test", make)
 
 
 def prediction_mse(system, model, traj, N):
@@ -177,17 +290,17 @@ def prediction_mse(system, model, traj, N):
 
 
 def _worker(args):
-    system_name, name, model, seed_parts, duration = args
+    system_name, config, name, model, seed_parts, duration = args
     torch.set_num_threads(1)
-    system = make_system(system_name)
+    system = make_system(system_name, config)
     out = run_task(system, model, np.random.default_rng(seed_parts), duration, study=True)
     return name, seed_parts[-1], out
 
 
 def _compile(args):
     """Build (and so compile) one controller's MPC model in a worker."""
-    system_name, model = args
-    controller(make_system(system_name), model)
+    system_name, config, model = args
+    controller(make_system(system_name, config), model)
 
 
 def closed_loop_runs(system_name, names=None, profile=None, processes=2):
@@ -197,21 +310,26 @@ def closed_loop_runs(system_name, names=None, profile=None, processes=2):
     """
     prof = profile or get_profile()
     models = prediction_models(system_name, prof)
-    names = list(models) if names is None else names
+    everything = names is None
+    names = list(models) if everything else list(names)
+    unknown = [n for n in names if n not in models]
+    if unknown:
+        raise ValueError(f"unknown controllers {unknown}: choose from {list(models)}")
+    config = make_system(system_name).config
 
     def make():
         duration = prof.closed_loop_duration[system_name]
-        tasks = [(system_name, n, models[n], [prof.seed, STAGE["closed_loop"], i], duration)
+        tasks = [(system_name, config, n, models[n], [prof.seed, STAGE["closed_loop"], i], duration)
                  for n in names for i in range(prof.n_closed_loop)]
         res = {n: [None] * prof.n_closed_loop for n in names}
         with mp.get_context("spawn").Pool(processes) as pool:  # fork can deadlock on BLAS/torch threads
             # compile each model's MPC once, models side by side, before the runs need them
-            list(progress(pool.imap_unordered(_compile, [(system_name, models[n]) for n in names]),
+            list(progress(pool.imap_unordered(_compile, [(system_name, config, models[n]) for n in names]),
                           total=len(names), desc=f"{system_name} MPC models (gcc)"))
             for name, i, out in progress(pool.imap_unordered(_worker, tasks), total=len(tasks), desc=f"{system_name} closed loop"):
                 res[name][i] = out
         return res
-    return _cached(prof, f"{system_name}_closed_loop", make)
+    return _cached(prof, system_name, "closed_loop", make, extra=() if everything else tuple(names))
 
 
 def single_names(models):
@@ -229,7 +347,7 @@ def prediction_study(system_name, profile=None):
     tests = test_trajectories(system_name, prof)
     models = prediction_models(system_name, prof)
     names = single_names(models) + ["EnKNODE Equal", "EnKNODE Different", "nominal"]
-    mse = {n: np.array([prediction_mse(system, models[n], tr, config(system)["N"]) for tr in tests]) for n in names}
+    mse = {n: np.array([prediction_mse(system, models[n], tr, system.config.mpc.N) for tr in tests]) for n in names}
     out = dict(one_step={n: v[:, 0] for n, v in mse.items()}, n_step={n: v[:, 1] for n, v in mse.items()})
     for kind in ("one_step", "n_step"):
         m = out[kind]

@@ -35,9 +35,12 @@ class TrackingController:
     states with ``u_ref = u_eq``.
     """
 
-    def __init__(self, system, model, N, Q, R, rho, gamma, terminal_penalty, **nmpc_kwargs):
-        self.system, self.model, self.N, self.Q, self.R, self.rho = system, model, N, Q, R, rho
-        self.nmpc = Nmpc(system, model, N, Q, R, gamma, terminal_penalty, **nmpc_kwargs)
+    def __init__(self, system, model, config=None, method="fast", **nmpc_kwargs):
+        """``config``: the :class:`kmpc.params.MpcConfig` (default ``system.config.mpc``)."""
+        self.system, self.model = system, model
+        self.config = system.config.mpc if config is None else config
+        self.N = self.config.N
+        self.nmpc = Nmpc(system, model, self.config, method=method, **nmpc_kwargs)
         self._cache = {}
 
     def ingredients(self, x_ref):
@@ -49,7 +52,8 @@ class TrackingController:
             # model is linearised there, with the learned equilibrium's (hover) input
             x_lin = x_eq if self.system.reference_is_equilibrium else np.array(key)
             A, B = linearise(self.system, self.model, x_lin, u_eq)
-            self._cache[key] = (x_eq, u_eq, terminal_ingredients(A, B, self.Q, self.R, self.rho, self.system.chart))
+            c = self.config
+            self._cache[key] = (x_eq, u_eq, terminal_ingredients(A, B, c.Q, c.R, c.rho, self.system.chart))
         return self._cache[key]
 
     def __call__(self, x, x_ref_window):

@@ -62,9 +62,12 @@ class TerminalIngredients:
     K_c: np.ndarray
     P_c: np.ndarray
     A_cl_c: np.ndarray
+    Q: np.ndarray      # the stage cost they were computed for (full error coordinates)
+    R: np.ndarray
 
-    def residual(self, Q, R):
+    def residual(self):
         """``A_cl' P A_cl + rho (Q + K'RK) - P`` in the chart: zero up to rounding when P is right."""
+        Q, R = self.Q, self.R
         Qc = self.T @ Q @ self.T.T
         return self.A_cl_c.T @ self.P_c @ self.A_cl_c + self.rho * (Qc + self.K_c.T @ R @ self.K_c) - self.P_c
 
@@ -90,7 +93,7 @@ def terminal_ingredients(A, B, Q, R, rho, chart=None):
     Pc = np.asarray(control.dlyap(A_cl_c.T, rho * (Qc + Kc.T @ R @ Kc)))
     Pc = 0.5 * (Pc + Pc.T)
     K = Kc @ T
-    return TerminalIngredients(A, B, K, T.T @ Pc @ T, A + B @ K, rho, T, Kc, Pc, A_cl_c)
+    return TerminalIngredients(A, B, K, T.T @ Pc @ T, A + B @ K, rho, T, Kc, Pc, A_cl_c, np.asarray(Q), np.asarray(R))
 
 
 def sample_sublevel_set(P, gamma, n, rng):
@@ -104,13 +107,17 @@ def sample_sublevel_set(P, gamma, n, rng):
     return np.sqrt(gamma) * (r * z) @ Linv_T.T
 
 
-def check_conditions(system, model, x_eq, u_eq, ing, Q, R, gamma, n=20000, seed=0, dt=None):
-    """Check (a)-(e) of Theorem 1 on ``n`` samples of X_f for the model's own discrete dynamics.
+def check_conditions(system, model, x_eq, u_eq, ing, gamma, n=20000, seed=0, dt=None):
+    """Check (a)-(e) of Theorem 1 on ``n`` samples of X_f for the model's own discrete dynamics, with the
+    stage cost ``ing.Q``, ``ing.R`` the ingredients were computed for.
 
     Returns a dict: a boolean per condition and the worst margin seen for (c), (d), (e).
     (b) X_f is closed with the origin inside because P > 0 and gamma > 0; X = R^n here.
     Samples are drawn in the chart and, for the quadrotor, projected back onto the unit sphere.
     """
+    if not gamma > 0:
+        raise ValueError(f"gamma must be positive (X_f = {{e : e'Pe <= gamma}}), got {gamma}")
+    Q, R = ing.Q, ing.R
     rng = np.random.default_rng(seed)
     dt = system.mpc_dt if dt is None else dt
     F = model.discrete_numpy(system, dt)
@@ -132,13 +139,13 @@ def check_conditions(system, model, x_eq, u_eq, ing, Q, R, gamma, n=20000, seed=
         c_worst=float(c_margin.max()), d_worst=float(d_margin.max()), e_worst=float(e_margin.max()), samples=n)
 
 
-def largest_gamma(system, model, x_eq, u_eq, ing, Q, R, conditions=("d", "e"), n=4000, seed=0, lo=1e-8, hi=1e4,
+def largest_gamma(system, model, x_eq, u_eq, ing, conditions=("d", "e"), n=4000, seed=0, lo=1e-8, hi=1e4,
                   iters=30, dt=None):
     """Largest gamma in ``[lo, hi]`` (bisection in log scale) for which ``conditions`` hold on the samples of X_f.
 
     Returns 0 if they fail already at ``lo`` and ``hi`` if they hold up to ``hi``.
     """
-    ok = lambda g: (lambda r: all(r[c] for c in conditions))(check_conditions(system, model, x_eq, u_eq, ing, Q, R, g, n, seed, dt))
+    ok = lambda g: (lambda r: all(r[c] for c in conditions))(check_conditions(system, model, x_eq, u_eq, ing, g, n, seed, dt))
     if not ok(lo):
         return 0.0
     if ok(hi):

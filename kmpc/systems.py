@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from . import params as P
+from .params import CaseStudy
 
 
 def _backend(x):
@@ -55,7 +56,7 @@ class System:
     mpc_dt: float | None = None                   # MPC prediction step (default: dt); a multiple of dt
     reference_is_equilibrium: bool = True         # step commands (pendulum) vs moving references (quadrotor)
     chart: tuple | None = None                    # state indices of the error chart for LQR/Lyapunov (default: all)
-    input_std_floor: object = 1e-3                # smallest spread used to standardise the KNODE inputs [x, u]
+    config: CaseStudy | None = None               # the case study's parameters and stage settings (kmpc.params)
 
     def __post_init__(self):
         self.mpc_dt = self.dt if self.mpc_dt is None else self.mpc_dt
@@ -129,10 +130,11 @@ class System:
 class Pendulum(System):
     """Inverted pendulum, Sec. 5.1: ``theta_ddot = 3 g sin(theta)/(2 l) + 3 tau/(m l^2)``, theta = 0 upright."""
 
-    def __init__(self, torque_max=P.PENDULUM["torque_max"]):
-        c = P.PENDULUM
+    def __init__(self, config=None):
+        config = P.PENDULUM if config is None else config
+        c, torque_max = config.plant, config.plant["torque_max"]
         super().__init__(
-            name="pendulum", nx=2, nu=1, dt=c["dt"],
+            name="pendulum", nx=2, nu=1, dt=config.task["dt"], config=config,
             state_names=("theta [rad]", "theta_dot [rad/s]"), input_names=("tau [N m]",),
             u_min=np.array([-torque_max]), u_max=np.array([torque_max]),
             nominal=dict(g=c["g"], l=c["l"], m=c["m_nominal"]),
@@ -148,9 +150,9 @@ class Pendulum(System):
     def sample_task(self, rng, duration, closed_loop=False):
         """Random initial state; step angle commands, a new level from U[-ref_max, ref_max] every
         ``step_period`` s (``cl_step_period`` for the closed-loop study)."""
-        c = P.PENDULUM
+        c = self.config.task
         step_period = c["cl_step_period"] if closed_loop else c["step_period"]
-        x0 = rng.uniform(-1, 1, 2) * c["init_max"]
+        x0 = rng.uniform(-1, 1, 2) * np.asarray(c["init_max"])
         k_total = int(round(duration / self.dt))
         per = int(round(step_period / self.dt))
         n_steps = -(-(k_total + 1) // per)
@@ -180,11 +182,13 @@ class Quadrotor(System):
     ``F_d = -(k1 v + k2 |v| v)`` acts on the true plant only (the unknown disturbance).
     """
 
-    def __init__(self):
-        c = P.QUADROTOR
+    def __init__(self, config=None):
+        config = P.QUADROTOR if config is None else config
+        c, t = config.plant, config.task
         common = dict(m=c["m"], g=c["g"], Ixx=c["inertia"][0], Iyy=c["inertia"][1], Izz=c["inertia"][2])
         super().__init__(
-            name="quadrotor", nx=13, nu=4, dt=c["dt"], mpc_dt=c["mpc_dt"], reference_is_equilibrium=False,
+            name="quadrotor", nx=13, nu=4, dt=t["dt"], mpc_dt=t["mpc_dt"], reference_is_equilibrium=False,
+            config=config,
             state_names=("x [m]", "y [m]", "z [m]", "vx [m/s]", "vy [m/s]", "vz [m/s]", "qw", "qx", "qy", "qz",
                          "wx [rad/s]", "wy [rad/s]", "wz [rad/s]"),
             input_names=("thrust [N]", "tau_x [N m]", "tau_y [N m]", "tau_z [N m]"),
@@ -192,7 +196,6 @@ class Quadrotor(System):
             nominal=dict(common, k1=0.0, k2=0.0, eps=c["drag_eps"]),
             true=dict(common, k1=c["drag_k1"], k2=c["drag_k2"], eps=c["drag_eps"]),
             chart=tuple(i for i in range(13) if i != 6),  # drop q_w: |q| = 1 fixes it to first order
-            input_std_floor=np.array(c["input_std_floor"], float),
         )
 
     def components(self, xs, us, p, xp):
@@ -235,7 +238,7 @@ class Quadrotor(System):
         """A circle in the plane z = 0 about the origin (random radius, speed, phase and direction),
         position and velocity commands over time; the initial state is hover near the circle's start,
         offset and moving at random."""
-        c = P.QUADROTOR
+        c = self.config.task
         R, speed = rng.uniform(*c["radius"]), rng.uniform(*c["speed"])
         phase, w = rng.uniform(0, 2 * np.pi), rng.choice([-1.0, 1.0]) * speed / R
         ang = phase + w * np.arange(int(round(duration / self.dt)) + 1) * self.dt
@@ -255,8 +258,9 @@ class Quadrotor(System):
 SYSTEMS = {"pendulum": Pendulum, "quadrotor": Quadrotor}
 
 
-def make_system(name: str) -> System:
-    """The case study called ``name`` (``'pendulum'`` or ``'quadrotor'``)."""
+def make_system(name: str, config: CaseStudy | None = None) -> System:
+    """The case study called ``name`` (``'pendulum'`` or ``'quadrotor'``), with the paper's parameters
+    (``kmpc.params``) or ``config``, e.g. ``dataclasses.replace(params.PENDULUM, ...)`` for a variant."""
     if name not in SYSTEMS:
         raise ValueError(f"unknown system {name!r}: choose one of {sorted(SYSTEMS)}")
-    return SYSTEMS[name]()
+    return SYSTEMS[name]() if config is None else SYSTEMS[name](config)

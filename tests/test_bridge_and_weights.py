@@ -6,6 +6,7 @@ import torch
 from kmpc.casadi_bridge import residual_function, wide_mlp
 from kmpc.ensemble import adam_weights, exact_weights, gram, objective
 from kmpc.knode import make_ensemble
+from kmpc.params import WeightConfig
 from kmpc.systems import make_system
 
 
@@ -57,7 +58,7 @@ def test_adam_reaches_the_exact_solution_on_a_well_conditioned_problem():
     pred = target[None] + rng.normal(size=(4, 300, 2)) * np.array([0.5, 1.0, 2.0, 1.5])[:, None, None]
     G = gram(pred, target)
     for simplex in (True, False):
-        a, _ = adam_weights(pred, target, lr=2e-2, weight_decay=0, epochs=3000, simplex=simplex)
+        a, _ = adam_weights(pred, target, WeightConfig(lr=2e-2, weight_decay=0, epochs=3000), simplex=simplex)
         assert objective(G, a) == pytest.approx(objective(G, exact_weights(G, simplex)), rel=1e-6)
 
 

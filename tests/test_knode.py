@@ -1,9 +1,15 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 from kmpc.knode import make_ensemble, nominal_one_step, one_step, train
 from kmpc.systems import make_system, rk4
+
+
+def cfg(system, epochs, batch_size, lr=2e-2, weight_decay=1e-8):
+    return replace(system.config.training, epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay)
 
 
 def random_transitions(system, n, seed):
@@ -20,9 +26,9 @@ def test_batch_training_equals_one_by_one():
     x, u, xn = random_transitions(s, 256, 0)
     batch = make_ensemble(s, [8, 24, 16], seed=5, x=x, u=u)
     singles = [batch.member(j) for j in range(3)]
-    train(s, batch, x, u, xn, s.dt, 3, 2e-2, 1e-8, 64, seed=1)
+    train(s, batch, x, u, xn, cfg(s, 3, 64), seed=1)
     for j, m in enumerate(singles):
-        train(s, m, x, u, xn, s.dt, 3, 2e-2, 1e-8, 64, seed=1)
+        train(s, m, x, u, xn, cfg(s, 3, 64), seed=1)
         got = batch.member(j)
         for name in ("W1", "b1", "W2", "b2"):
             assert torch.allclose(getattr(got, name), getattr(m, name), rtol=0, atol=1e-12), name
@@ -32,7 +38,7 @@ def test_padded_units_stay_zero():
     s = make_system("pendulum")
     x, u, xn = random_transitions(s, 128, 2)
     ens = make_ensemble(s, [4, 12], seed=0, x=x, u=u)
-    train(s, ens, x, u, xn, s.dt, 2, 2e-2, 1e-8, 64, seed=0)
+    train(s, ens, x, u, xn, cfg(s, 2, 64), seed=0)
     assert torch.all(ens.W1[0, :, 4:] == 0) and torch.all(ens.W2[0, 4:] == 0)
 
 
@@ -41,7 +47,7 @@ def test_trained_knode_beats_nominal_on_held_out_data():
     x, u, xn = random_transitions(s, 1024, 3)
     xv, uv, xnv = (torch.tensor(a) for a in random_transitions(s, 512, 4))
     ens = make_ensemble(s, [32], seed=0, x=x, u=u)
-    train(s, ens, x, u, xn, s.dt, 30, 2e-2, 1e-8, 128, seed=0)
+    train(s, ens, x, u, xn, cfg(s, 30, 128), seed=0)
     with torch.no_grad():
         knode = float(((one_step(s, ens, xv, uv, s.dt)[0] - xnv) ** 2).sum(-1).mean())
         nominal = float(((nominal_one_step(s, xv, uv, s.dt) - xnv) ** 2).sum(-1).mean())
@@ -54,7 +60,17 @@ def test_nan_in_training_data_raises():
     x[3, 1] = np.nan
     ens = make_ensemble(s, [4], seed=0, x=np.nan_to_num(x), u=u)
     with pytest.raises(ValueError, match="NaN"):
-        train(s, ens, x, u, xn, s.dt, 1, 1e-2, 0, 8, seed=0)
+        train(s, ens, x, u, xn, cfg(s, 1, 8), seed=0)
+
+
+def test_bad_training_settings_raise():
+    s = make_system("pendulum")
+    x, u, xn = random_transitions(s, 16, 0)
+    ens = make_ensemble(s, [4], seed=0, x=x, u=u)
+    with pytest.raises(ValueError, match="epochs and batch_size must be >= 1"):
+        train(s, ens, x, u, xn, cfg(s, 0, 8), seed=0)
+    with pytest.raises(ValueError, match="same number of samples"):
+        train(s, ens, x, u[:-1], xn, cfg(s, 1, 8), seed=0)
 
 
 def test_widths_and_seeds_must_match():

@@ -10,7 +10,8 @@ from kmpc.simulation import plant_hold, reference_window
 from kmpc.stability import linearise, model_equilibrium, terminal_ingredients
 from kmpc.systems import make_system
 
-C = params.QUADROTOR
+C = params.QUADROTOR.plant
+M = params.QUADROTOR.mpc
 
 
 @pytest.fixture(scope="module")
@@ -64,11 +65,11 @@ def test_quaternion_chart_makes_the_lqr_solvable(quad):
     x_eq, u_eq = model_equilibrium(quad, m, quad.hover_state())
     A, B = linearise(quad, m, x_eq, u_eq)
     assert np.isclose(A[6, 6], 1) and np.allclose(B[6], 0)      # q_w: unit eigenvalue, unreachable
-    ing = terminal_ingredients(A, B, C["Q"], C["R"], C["rho"], quad.chart)
+    ing = terminal_ingredients(A, B, M.Q, M.R, M.rho, quad.chart)
     assert np.max(np.abs(np.linalg.eigvals(ing.A_cl_c))) < 1
     assert np.all(np.linalg.eigvalsh(ing.P_c) > 0)
     assert np.allclose(ing.P[6], 0) and np.allclose(ing.P[:, 6], 0)
-    assert np.max(np.abs(ing.residual(C["Q"], C["R"]))) < 1e-8 * np.abs(ing.P_c).max()
+    assert np.max(np.abs(ing.residual())) < 1e-8 * np.abs(ing.P_c).max()
 
 
 @pytest.mark.parametrize("hessian", ["exact", "gauss-newton"])
@@ -80,7 +81,7 @@ def test_fast_nmpc_matches_the_opti_reference(quad, hessian):
     fast = pl.controller(quad, model, hessian=hessian, tol=1e-12, max_iter=3000)
     x, x_ref = quad.sample_task(np.random.default_rng(3), 2.0)
     for k in range(3):
-        win = reference_window(x_ref, 10 * k, C["N"], 10)
+        win = reference_window(x_ref, 10 * k, M.N, 10)
         u_ref, i_ref = ref(x, win)
         u_fast, i_fast = fast(x, win)
         assert i_ref.success and i_fast.success
@@ -117,6 +118,6 @@ def test_learned_equilibrium_lies_on_the_unit_sphere_and_the_gauss_newton_mpc_so
     assert ctl.nmpc.hessian == "gauss-newton"
     x0, x_ref = quad.sample_task(np.random.default_rng(5), 2.0)
     for k in range(3):
-        u_k, info = ctl(x0, reference_window(x_ref, 10 * k, C["N"], 10))
+        u_k, info = ctl(x0, reference_window(x_ref, 10 * k, M.N, 10))
         assert info.success, info.status
         x0 = plant_hold(quad, x0, u_k, 10)[-1]

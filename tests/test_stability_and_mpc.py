@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ from kmpc.simulation import TrackingController, closed_loop, plant_step
 from kmpc.stability import check_conditions, linearise, model_equilibrium, terminal_ingredients
 from kmpc.systems import make_system
 
-C = params.PENDULUM
+C = params.PENDULUM.mpc
 
 
 @pytest.fixture(scope="module")
@@ -21,24 +23,24 @@ def test_lyapunov_equation_and_sign_convention(pendulum):
     m = PredictionModel("nominal", "nominal")
     x_eq, u_eq = model_equilibrium(pendulum, m, np.zeros(2))
     A, B = linearise(pendulum, m, x_eq, u_eq)
-    ing = terminal_ingredients(A, B, C["Q"], C["R"], C["rho"])
+    ing = terminal_ingredients(A, B, C.Q, C.R, C.rho)
     assert np.max(np.abs(np.linalg.eigvals(A + B @ ing.K))) < 1          # u = K x stabilises (paper sign)
-    assert np.max(np.abs(ing.residual(C["Q"], C["R"]))) < 1e-9 * np.abs(ing.P).max()
+    assert np.max(np.abs(ing.residual())) < 1e-9 * np.abs(ing.P).max()
     assert np.all(np.linalg.eigvalsh(ing.P) > 0)
 
 
 def test_rho_must_exceed_one(pendulum):
     A, B = np.eye(2), np.array([[0.0], [1.0]])
     with pytest.raises(ValueError, match="rho"):
-        terminal_ingredients(A, B, C["Q"], C["R"], 1.0)
+        terminal_ingredients(A, B, C.Q, C.R, 1.0)
 
 
 def test_descent_condition_holds_on_the_true_model(pendulum):
     m = PredictionModel("true", "true")
     x_eq, u_eq = model_equilibrium(pendulum, m, np.array([0.3, 0.0]))
     assert u_eq[0] == pytest.approx(-0.55 * 10 * np.sin(0.3) / 2, rel=1e-9)
-    ing = terminal_ingredients(*linearise(pendulum, m, x_eq, u_eq), C["Q"], C["R"], C["rho"])
-    r = check_conditions(pendulum, m, x_eq, u_eq, ing, C["Q"], C["R"], C["gamma"], n=2000)
+    ing = terminal_ingredients(*linearise(pendulum, m, x_eq, u_eq), C.Q, C.R, C.rho)
+    r = check_conditions(pendulum, m, x_eq, u_eq, ing, C.gamma, n=2000)
     assert r["a"] and r["b"] and r["d"] and r["e"]
     assert r["e_worst"] < 0
 
@@ -53,10 +55,9 @@ def small_ensemble_model(pendulum):
 @pytest.mark.parametrize("which", ["nominal", "ensemble"])
 def test_fast_nmpc_matches_the_opti_reference(pendulum, which):
     model = PredictionModel("nominal", "nominal") if which == "nominal" else small_ensemble_model(pendulum)
-    kw = dict(N=C["N"], Q=C["Q"], R=C["R"], rho=C["rho"], gamma=C["gamma"], terminal_penalty=C["terminal_penalty"])
-    ref = TrackingController(pendulum, model, method="opti", solver="ipopt", **kw)
-    fast = TrackingController(pendulum, model, **kw)
-    x, win = np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C["N"] + 1, 1))
+    ref = TrackingController(pendulum, model, replace(C, solver="ipopt"), method="opti")
+    fast = TrackingController(pendulum, model)
+    x, win = np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C.N + 1, 1))
     for _ in range(15):
         u_ref, i_ref = ref(x, win)
         u_fast, i_fast = fast(x, win)
@@ -67,8 +68,7 @@ def test_fast_nmpc_matches_the_opti_reference(pendulum, which):
 
 def test_nominal_mpc_regression(pendulum):
     """A stored closed-loop result: nominal MPC, 30 steps from a fixed state; must not drift."""
-    ctl = TrackingController(pendulum, PredictionModel("nominal", "nominal"), C["N"], C["Q"], C["R"], C["rho"],
-                             C["gamma"], C["terminal_penalty"])
+    ctl = TrackingController(pendulum, PredictionModel("nominal", "nominal"))
     x_ref = np.tile([0.2, 0.0], (31, 1))
     out = closed_loop(pendulum, ctl, np.array([0.1, 0.0]), x_ref)
     assert not out["fallback"].any()
@@ -79,23 +79,26 @@ REGRESSION_FINAL_STATE = np.array([0.18044548213482403, 0.05093959797170957])
 
 
 def test_bad_solver_inputs_raise(pendulum):
-    m = Nmpc(pendulum, PredictionModel("nominal", "nominal"), C["N"], C["Q"], C["R"], C["gamma"], C["terminal_penalty"])
+    nominal = PredictionModel("nominal", "nominal")
+    m = Nmpc(pendulum, nominal)
     P = np.eye(2)
     with pytest.raises(ValueError, match="solve expects"):
-        m.solve(np.zeros(3), np.zeros((C["N"] + 1, 2)), np.zeros((C["N"], 1)), P)
+        m.solve(np.zeros(3), np.zeros((C.N + 1, 2)), np.zeros((C.N, 1)), P)
     with pytest.raises(ValueError, match="not finite"):
-        m.solve(np.array([np.nan, 0.0]), np.zeros((C["N"] + 1, 2)), np.zeros((C["N"], 1)), P)
+        m.solve(np.array([np.nan, 0.0]), np.zeros((C.N + 1, 2)), np.zeros((C.N, 1)), P)
     with pytest.raises(ValueError, match="unknown NMPC method"):
-        Nmpc(pendulum, PredictionModel("nominal", "nominal"), C["N"], C["Q"], C["R"], C["gamma"], 1.0, method="magic")
+        Nmpc(pendulum, nominal, method="magic")
     with pytest.raises(ValueError, match="unknown Hessian"):
-        Nmpc(pendulum, PredictionModel("nominal", "nominal"), C["N"], C["Q"], C["R"], C["gamma"], 1.0, hessian="bfgs")
+        Nmpc(pendulum, nominal, replace(C, hessian="bfgs"))
+    with pytest.raises(ValueError, match="unknown solver"):
+        Nmpc(pendulum, nominal, replace(C, solver="snopt"))
     with pytest.raises(ValueError, match="Q must be"):
-        Nmpc(pendulum, PredictionModel("nominal", "nominal"), C["N"], np.eye(3), C["R"], C["gamma"], 1.0)
+        Nmpc(pendulum, nominal, replace(C, Q=np.eye(3)))
 
 
 def test_failed_solve_is_counted_and_falls_back(pendulum):
-    m = Nmpc(pendulum, PredictionModel("nominal", "nominal"), C["N"], C["Q"], C["R"], C["gamma"], C["terminal_penalty"])
-    win, ur, P = np.tile([0.2, 0.0], (C["N"] + 1, 1)), np.zeros((C["N"], 1)), np.diag([36.0, 0.12])
+    m = Nmpc(pendulum, PredictionModel("nominal", "nominal"))
+    win, ur, P = np.tile([0.2, 0.0], (C.N + 1, 1)), np.zeros((C.N, 1)), np.diag([36.0, 0.12])
     u_ok, info = m.solve(np.array([0.1, 0.0]), win, ur, P)
     assert info.success
     m._lbg[0], m._ubg[0] = 1.0, -1.0
