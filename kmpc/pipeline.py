@@ -90,9 +90,8 @@ def _source_digest(spec):
     return h.hexdigest()
 
 
-def stage_key(system_name, stage, profile, extra=()):
-    """The cache key of ``stage`` for ``system_name`` under ``profile`` (``extra``: arguments that
-    change the result, e.g. a subset of controllers)."""
+def stage_key(system_name, stage, profile):
+    """The cache key of ``stage`` for ``system_name`` under ``profile``."""
     spec = STAGES[stage]
     system = make_system(system_name)
     sizes = []
@@ -101,8 +100,7 @@ def stage_key(system_name, stage, profile, extra=()):
         sizes.append((name, v.get(system_name) if isinstance(v, dict) else v))
     text = repr((stage, system_name, profile.name, profile.seed, tuple(sizes),
                  tuple((c, _canon(getattr(system.config, c))) for c in spec.config),
-                 _source_digest(spec), tuple(stage_key(system_name, u, profile) for u in spec.upstream),
-                 _canon(extra)))
+                 _source_digest(spec), tuple(stage_key(system_name, u, profile) for u in spec.upstream)))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -122,8 +120,11 @@ def controller(system, model, method="fast", **overrides):
 
 
 def _cached(profile, system_name, stage, make, extra=()):
-    """``make()``'s value, from ``<cache_dir>/<system>_<stage>.<key>.pkl`` when that exists."""
-    key = stage_key(system_name, stage, profile, extra)
+    """``make()``'s value, from ``<cache_dir>/<system>_<stage>.<key>[.<extra>].pkl`` when that exists
+    (``extra``: arguments that change the result, e.g. a subset of controllers)."""
+    key = stage_key(system_name, stage, profile)
+    if extra:
+        key += "." + hashlib.sha256(repr(_canon(extra)).encode()).hexdigest()[:8]
     path = profile.cache_dir / f"{system_name}_{stage}.{key}.pkl"
     if path.exists():
         try:
@@ -140,22 +141,20 @@ def _cached(profile, system_name, stage, make, extra=()):
     return value
 
 
-def current_cache_files(profile):
-    """The cache files the current code, parameters and profile point to (for every system and stage)."""
+def current_cache_keys(profile):
+    """``{'<system>_<stage>': key}`` that the current code, parameters and profile point to."""
     from .systems import SYSTEMS
-    return {f"{s}_{st}.{stage_key(s, st, profile)}.pkl" for s in SYSTEMS for st in STAGES}
+    return {f"{s}_{st}": stage_key(s, st, profile) for s in SYSTEMS for st in STAGES}
 
 
 def clean_stale(profile, dry_run=False):
-    """Remove (or with ``dry_run`` only list) the cache entries of ``profile`` that no current key names.
-
-    A closed-loop study run for a subset of controllers has its own key and counts as stale here.
-    """
+    """Remove (or with ``dry_run`` only list) the files in ``profile``'s cache that no current key names."""
     folder = profile.cache_dir
     if not folder.exists():
         return []
-    keep = current_cache_files(profile)
-    stale = sorted(p for p in folder.iterdir() if p.is_file() and p.name not in keep)
+    keep = current_cache_keys(profile)
+    name_key = lambda p: p.name.split(".")[:2] if p.name.endswith(".pkl") else [None, None]
+    stale = sorted(p for p in folder.iterdir() if p.is_file() and keep.get(name_key(p)[0]) != name_key(p)[1])
     if not dry_run:
         for p in stale:
             p.unlink()
