@@ -26,16 +26,32 @@ def wide_mlp(ensemble, alpha=None, members=None):
     return W1, b1, W2, b2
 
 
-def mlp_expr(z, W1, b1, W2, b2):
-    """``W2 tanh(W1 z + b1) + b2`` for CasADi z ``(n_in, 1)``; weights numeric or symbolic."""
-    return ca.mtimes(W2, ca.tanh(ca.mtimes(W1, z) + b1)) + b2
+def mlp(z, W1, b1, W2, b2, columnwise=False):
+    """The KNODE residual ``W2 tanh(W1 z + b1) + b2``, written once for every backend.
+
+    ``z``: a CasADi column ``(n_in, 1)``, or numpy / torch rows ``(..., n_in)``. ``columnwise``
+    (CasADi, numeric weights): the same sum written as vector operations over the hidden units, so
+    that gcc vectorises ``tanh`` in generated C.
+    """
+    if isinstance(z, (ca.SX, ca.MX, ca.DM)):
+        if not columnwise:
+            return ca.mtimes(W2, ca.tanh(ca.mtimes(W1, z) + b1)) + b2
+        W1, b1, W2, b2 = (np.asarray(w, float) for w in (W1, b1, W2, b2))
+        a = ca.DM(b1)
+        for i in range(W1.shape[1]):
+            a = a + ca.DM(W1[:, i]) * z[i]
+        h = ca.tanh(a)
+        return ca.vertcat(*[ca.dot(ca.DM(W2[k]), h) for k in range(W2.shape[0])]) + ca.DM(b2)
+    tanh = getattr(z, "tanh", None)
+    h = (z @ W1.T + b1).tanh() if tanh is not None else np.tanh(z @ W1.T + b1)
+    return h @ W2.T + b2
 
 
 def residual_function(nx, nu, weights, name="d"):
     """CasADi Function ``d(x, u) -> (nx, 1)`` of one MLP ``weights = (W1, b1, W2, b2)``, inlined as constants."""
     x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
     W1, b1, W2, b2 = (ca.DM(w) for w in weights)
-    return ca.Function(name, [x, u], [mlp_expr(ca.vertcat(x, u), W1, b1, W2, b2)])
+    return ca.Function(name, [x, u], [mlp(ca.vertcat(x, u), W1, b1, W2, b2)])
 
 
 def largest_bridge_error(ensemble, weight_sets, x, u):

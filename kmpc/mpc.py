@@ -12,19 +12,13 @@ softened by an exact penalty (weight ``w``): when the hard problem is feasible a
 the constraint's multiplier, the solution is the hard problem's; when it is not, the controller
 still acts and ``s > 0`` records it.
 
-Two formulations of the *same* problem:
-``method='opti'``  the paper-style reference: CasADi Opti, MX, weights inlined as constants, IPOPT
-                   with the exact Hessian (``solver``, ``hessian``, ``max_iter`` are not used).
-``method='fast'``  one RK4 step generated as C by CasADi with its Jacobian (and, for
-                   ``hessian='exact'``, its second derivatives), compiled with gcc -O3 and mapped
-                   over the horizon; the MLP is written column by column so that gcc vectorises it.
-                   ``hessian='gauss-newton'`` compiles the step and its Jacobian only and gives the
-                   solver the Hessian without the dynamics' curvature (``hess_lag``; exact and
-                   constant for this quadratic cost and terminal constraint). ``solver='sqpmethod'``:
-                   SQP (``qpsol``, default qrqp, at most 100 iterations), warm-started with the
-                   previous primal-dual solution, IPOPT re-solving when SQP stops short;
-                   ``solver='ipopt'``: warm-started IPOPT. Without multipliers to start from (first
-                   step, after a failure) IPOPT starts cold, with its default barrier parameter.
+Two formulations of the *same* problem, with one interface (:class:`Nmpc`):
+:class:`ReferenceNmpc`  the paper-style formulation, read as the equation above: CasADi Opti, MX,
+                        weights inlined as constants, IPOPT with the exact Hessian.
+:class:`CompiledNmpc`   one RK4 step generated as C by CasADi with its Jacobian (and, for
+                        ``hessian='exact'``, its second derivatives), compiled with gcc -O3 and
+                        mapped over the horizon (see the class for the solvers).
+:func:`make_nmpc` picks one by name (``'opti'`` or ``'fast'``).
 """
 from __future__ import annotations
 
@@ -40,7 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .casadi_bridge import mlp_expr
+from .casadi_bridge import mlp
 from .systems import rk4
 
 
@@ -60,7 +54,7 @@ class PredictionModel:
         if self.weights is None:
             return f
         W = self.weights if W is None else W
-        return f + mlp_expr(ca.vertcat(x, u), *W)
+        return f + mlp(ca.vertcat(x, u), *W)
 
     def step_function(self, system, dt):
         """``F(x, u) -> x_next``: one RK4 step as a CasADi MX Function, weights inlined as constants."""
@@ -73,9 +67,7 @@ class PredictionModel:
         def fc(x, u):
             f = system.f(x, u, self.params)
             if self.weights is not None:
-                W1, b1, W2, b2 = self.weights
-                z = np.concatenate([x, u], axis=-1)
-                f = f + np.tanh(z @ W1.T + b1) @ W2.T + b2
+                f = f + mlp(np.concatenate([x, u], axis=-1), *self.weights)
             return f
         return lambda x, u: rk4(fc, x, u, dt)
 
@@ -91,30 +83,33 @@ QPSOL_OPTIONS = {  # quiet settings of the QP solvers tried inside sqpmethod
 
 @dataclass
 class SolveInfo:
+    """What one solve did. ``X (N+1, nx)``, ``U (N, nu)``: the predicted plan (NaN if none)."""
     success: bool
     status: str
     slack: float
     solve_time: float
     iterations: int
     fallback: bool = False
+    X: np.ndarray | None = None
+    U: np.ndarray | None = None
 
 
 class Nmpc:
-    """A parametric NMPC problem, built once; :meth:`solve` warm-starts from the last solution.
+    """The shared interface: a parametric NMPC problem built once; :meth:`solve` warm-starts from the
+    last solution, counts failures and falls back to the shifted previous plan.
 
     ``config`` is the case study's :class:`kmpc.params.MpcConfig` (default ``system.config.mpc``;
-    ``dataclasses.replace`` it for a variant). ``method``: ``'fast'`` or ``'opti'`` (module docstring).
+    ``dataclasses.replace`` it for a variant). Subclasses build the problem in ``_build`` and solve
+    it in ``_solve(x0, x_ref, u_ref, P) -> (ok, stats, X, U, slack)``.
     """
 
-    def __init__(self, system, model, config=None, method="fast", qpsol="qrqp", dt=None):
-        if method not in ("fast", "opti"):
-            raise ValueError(f"unknown NMPC method {method!r}: use 'fast' or 'opti'")
+    def __init__(self, system, model, config=None, dt=None):
         cfg = system.config.mpc if config is None else config
         if cfg.hessian not in ("exact", "gauss-newton"):
             raise ValueError(f"unknown Hessian {cfg.hessian!r}: use 'exact' or 'gauss-newton'")
         if cfg.solver not in ("sqpmethod", "ipopt"):
             raise ValueError(f"unknown solver {cfg.solver!r}: use 'sqpmethod' or 'ipopt'")
-        self.system, self.model, self.config, self.method, self.qpsol = system, model, cfg, method, qpsol
+        self.system, self.model, self.config = system, model, cfg
         self.N, self.gamma, self.terminal_penalty = cfg.N, cfg.gamma, cfg.terminal_penalty
         self.solver, self.hessian, self.tol, self.max_iter = cfg.solver, cfg.hessian, cfg.tol, cfg.max_iter
         self.dt = system.mpc_dt if dt is None else dt
@@ -122,12 +117,74 @@ class Nmpc:
         nx, nu = system.nx, system.nu
         if self.Q.shape != (nx, nx) or self.R.shape != (nu, nu):
             raise ValueError(f"Q must be {nx}x{nx} and R {nu}x{nu}, got {self.Q.shape} and {self.R.shape}")
+        if not np.all(system.u_min <= system.u_max):
+            raise ValueError(f"input bounds are empty: u_min {system.u_min} > u_max {system.u_max}")
         self.stats = dict(solves=0, failures=0, fallbacks=0, retries=0, slack_active=0, times=[])
-        (self._build_opti if method == "opti" else self._build_fast)()
-        self._warm = None
+        self._warm, self._lam = None, None
+        self._build()
 
-    # ---------------- the reference formulation ----------------
-    def _build_opti(self):
+    def _build(self):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _solve(self, x0, Xr, Ur, P):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _guess(self, x0, Xr, Ur):
+        """Warm start: the last solution shifted by one step; a cold start rolls the model at u_ref."""
+        if self._warm is not None:
+            X, U = self._warm
+            return np.vstack([x0, X[2:], X[-1]]), np.vstack([U[1:], U[-1]])
+        return np.vstack([x0] + [Xr[k] for k in range(1, self.N + 1)]), Ur.copy()
+
+    def reset(self):
+        self._warm, self._lam = None, None
+
+    def solve(self, x0, x_ref, u_ref, P):
+        """First input for state ``x0`` given references ``x_ref (N+1, nx)``, ``u_ref (N, nu)`` and terminal ``P``.
+
+        A failed solve is counted; the shifted previous plan's first input is applied instead
+        (or ``u_ref[0]`` clipped when there is none) and ``info.fallback`` is set.
+        """
+        x0 = np.asarray(x0, float)
+        nx, nu, N = self.system.nx, self.system.nu, self.N
+        if x0.shape != (nx,) or x_ref.shape != (N + 1, nx) or u_ref.shape != (N, nu) or np.shape(P) != (nx, nx):
+            raise ValueError(f"solve expects x0 ({nx},), x_ref ({N + 1},{nx}), u_ref ({N},{nu}), P ({nx},{nx}); "
+                             f"got {x0.shape}, {x_ref.shape}, {u_ref.shape}, {np.shape(P)}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"state x0 is not finite: {x0}")
+        t0 = time.perf_counter()
+        ok, stats, X, U, sl = self._solve(x0, x_ref, u_ref, P)
+        dt = time.perf_counter() - t0
+        ok = bool(ok) and np.all(np.isfinite(U))
+        st = self.stats
+        st["solves"] += 1
+        st["times"].append(dt)
+        fallback = False
+        if ok:
+            self._warm = (X, U)
+            u0 = U[0]
+            if sl > 1e-6:
+                st["slack_active"] += 1
+        else:
+            st["failures"] += 1
+            fallback = True
+            st["fallbacks"] += 1
+            if self._warm is not None:
+                Xw, Uw = self._warm
+                u0 = Uw[1] if len(Uw) > 1 else Uw[0]
+                self._warm = (np.vstack([Xw[1:], Xw[-1]]), np.vstack([Uw[1:], Uw[-1]]))
+            else:
+                u0 = np.clip(u_ref[0], self.system.u_min, self.system.u_max)
+        return np.clip(u0, self.system.u_min, self.system.u_max), SolveInfo(
+            ok, str(stats.get("return_status", "")), sl, dt, int(stats.get("iter_count", -1)), fallback, X, U)
+
+
+
+class ReferenceNmpc(Nmpc):
+    """The paper's problem as written: CasADi Opti on MX, IPOPT with the exact Hessian, warm-started
+    with the shifted previous plan (``config.solver``, ``hessian`` and ``max_iter`` are not used)."""
+
+    def _build(self):
         s, nx, nu, N = self.system, self.system.nx, self.system.nu, self.N
         F = self.model.step_function(s, self.dt)
         opti = ca.Opti()
@@ -148,7 +205,7 @@ class Nmpc:
         opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": self.tol})
         self._opti = dict(opti=opti, X=X, U=U, s=sl, x0=x0, Xr=Xr, Ur=Ur, P=Pm)
 
-    def _solve_opti(self, x0, Xr, Ur, P):
+    def _solve(self, x0, Xr, Ur, P):
         o = self._opti
         opti = o["opti"]
         opti.set_value(o["x0"], x0)
@@ -172,8 +229,24 @@ class Nmpc:
         U = np.asarray(U).reshape(self.system.nu, -1).T
         return ok, stats, X, U, float(sl)
 
-    # ---------------- the fast formulation ----------------
-    def _build_fast(self):
+
+class CompiledNmpc(Nmpc):
+    """The same problem on a compiled model: the RK4 step as generated C (with its Jacobian and, for
+    ``hessian='exact'``, its second derivatives), gcc -O3, mapped over the horizon; the MLP written
+    column by column so that gcc vectorises it. ``hessian='gauss-newton'`` compiles the step and its
+    Jacobian only and gives the solver the Hessian without the dynamics' curvature (``hess_lag``;
+    exact and constant for this quadratic cost and terminal constraint). ``solver='sqpmethod'``: SQP
+    (``qpsol``, default qrqp, at most 100 iterations) warm-started with the previous primal-dual
+    solution, IPOPT re-solving when SQP stops short; ``solver='ipopt'``: warm-started IPOPT. Without
+    multipliers to start from (first step, after a failure) IPOPT starts cold, with its default
+    barrier parameter.
+    """
+
+    def __init__(self, system, model, config=None, dt=None, qpsol="qrqp"):
+        self.qpsol = qpsol
+        super().__init__(system, model, config, dt)
+
+    def _build(self):
         s, nx, nu, N = self.system, self.system.nx, self.system.nu, self.N
         gn = self.hessian == "gauss-newton"
         Fe = compiled_step(self.system, self.model, self.dt, second_order=not gn)
@@ -229,7 +302,7 @@ class Nmpc:
         self._ubw = np.r_[np.full(nx * (N + 1), np.inf), np.tile(s.u_max, N), np.inf]
         self._lam = None
 
-    def _solve_fast(self, x0, Xr, Ur, P):
+    def _solve(self, x0, Xr, Ur, P):
         nx, nu, N = self.system.nx, self.system.nu, self.N
         Xg, Ug = self._guess(x0, Xr, Ur)
         w0 = np.r_[Xg.ravel(), Ug.ravel(), 0.0]
@@ -261,64 +334,15 @@ class Nmpc:
         U = w[nx * (N + 1): nx * (N + 1) + nu * N].reshape(N, nu)
         return ok, stats, X, U, float(w[-1])
 
-    # ---------------- shared ----------------
-    def _guess(self, x0, Xr, Ur):
-        """Warm start: the last solution shifted by one step; a cold start rolls the model at u_ref."""
-        if self._warm is not None:
-            X, U = self._warm
-            return np.vstack([x0, X[2:], X[-1]]), np.vstack([U[1:], U[-1]])
-        return np.vstack([x0] + [Xr[k] for k in range(1, self.N + 1)]), Ur.copy()
 
-    def reset(self):
-        self._warm, self._lam = None, None
-
-    def solve(self, x0, x_ref, u_ref, P):
-        """First input for state ``x0`` given references ``x_ref (N+1, nx)``, ``u_ref (N, nu)`` and terminal ``P``.
-
-        A failed solve is counted; the shifted previous plan's first input is applied instead
-        (or ``u_ref[0]`` clipped when there is none) and ``info.fallback`` is set.
-        """
-        x0 = np.asarray(x0, float)
-        nx, nu, N = self.system.nx, self.system.nu, self.N
-        if x0.shape != (nx,) or x_ref.shape != (N + 1, nx) or u_ref.shape != (N, nu) or np.shape(P) != (nx, nx):
-            raise ValueError(f"solve expects x0 ({nx},), x_ref ({N + 1},{nx}), u_ref ({N},{nu}), P ({nx},{nx}); "
-                             f"got {x0.shape}, {x_ref.shape}, {u_ref.shape}, {np.shape(P)}")
-        if not np.all(np.isfinite(x0)):
-            raise ValueError(f"state x0 is not finite: {x0}")
-        t0 = time.perf_counter()
-        ok, stats, X, U, sl = (self._solve_opti if self.method == "opti" else self._solve_fast)(x0, x_ref, u_ref, P)
-        dt = time.perf_counter() - t0
-        ok = bool(ok) and np.all(np.isfinite(U))
-        st = self.stats
-        st["solves"] += 1
-        st["times"].append(dt)
-        fallback = False
-        if ok:
-            self._warm = (X, U)
-            u0 = U[0]
-            if sl > 1e-6:
-                st["slack_active"] += 1
-        else:
-            st["failures"] += 1
-            fallback = True
-            st["fallbacks"] += 1
-            if self._warm is not None:
-                Xw, Uw = self._warm
-                u0 = Uw[1] if len(Uw) > 1 else Uw[0]
-                self._warm = (np.vstack([Xw[1:], Xw[-1]]), np.vstack([Uw[1:], Uw[-1]]))
-            else:
-                u0 = np.clip(u_ref[0], self.system.u_min, self.system.u_max)
-        return np.clip(u0, self.system.u_min, self.system.u_max), SolveInfo(
-            ok, str(stats.get("return_status", "")), sl, dt, int(stats.get("iter_count", -1)), fallback)
+NMPC_METHODS = {"opti": ReferenceNmpc, "fast": CompiledNmpc}
 
 
-def _mlp_columns(z, W1, b1, W2, b2):
-    """``W2 tanh(W1 z + b1) + b2`` as vector operations over the hidden units (vectorisable C)."""
-    a = ca.DM(b1)
-    for i in range(W1.shape[1]):
-        a = a + ca.DM(W1[:, i]) * z[i]
-    h = ca.tanh(a)
-    return ca.vertcat(*[ca.dot(ca.DM(W2[k]), h) for k in range(W2.shape[0])]) + ca.DM(b2)
+def make_nmpc(system, model, config=None, method="fast", **kwargs):
+    """The NMPC of ``method``: ``'opti'`` (:class:`ReferenceNmpc`) or ``'fast'`` (:class:`CompiledNmpc`)."""
+    if method not in NMPC_METHODS:
+        raise ValueError(f"unknown NMPC method {method!r}: use 'fast' or 'opti'")
+    return NMPC_METHODS[method](system, model, config, **kwargs)
 
 
 MAX_GENERATED_C = 5e6  # bytes; the pendulum's 960-unit ensemble needs about 1 MB
@@ -354,7 +378,7 @@ def compiled_step(system, model, dt, second_order=True):
     if model.weights is None:
         fx = lambda xx, uu: system.f(xx, uu, model.params)
     else:
-        fx = lambda xx, uu: system.f(xx, uu, model.params) + _mlp_columns(ca.vertcat(xx, uu), *model.weights)
+        fx = lambda xx, uu: system.f(xx, uu, model.params) + mlp(ca.vertcat(xx, uu), *model.weights, columnwise=True)
     F = ca.Function("F", [x, u], [rk4(fx, x, u, dt)], ["x", "u"], ["xn"])
     JF = F.jacobian()
     folder = ROOT / "build" / "casadi"

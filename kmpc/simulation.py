@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .mpc import Nmpc
+from .mpc import make_nmpc
 from .stability import linearise, model_equilibrium, terminal_ingredients
 
 
@@ -40,7 +40,7 @@ class TrackingController:
         self.system, self.model = system, model
         self.config = system.config.mpc if config is None else config
         self.N = self.config.N
-        self.nmpc = Nmpc(system, model, self.config, method=method, **nmpc_kwargs)
+        self.nmpc = make_nmpc(system, model, self.config, method, **nmpc_kwargs)
         self._cache = {}
 
     def ingredients(self, x_ref):

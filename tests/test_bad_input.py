@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from kmpc import mpc
-from kmpc.mpc import Nmpc, PredictionModel
+from kmpc.mpc import CompiledNmpc, PredictionModel, make_nmpc
 from kmpc.simulation import TrackingController
 from kmpc.systems import make_system
 
@@ -58,7 +58,7 @@ def test_gcc_missing_is_a_clear_error(pendulum, monkeypatch):
     W = (rng.normal(size=(3, 3)), rng.normal(size=3), 1e-3 * rng.normal(size=(2, 3)), np.zeros(2))
     monkeypatch.setattr(mpc.shutil, "which", lambda name: None)
     with pytest.raises(RuntimeError, match="gcc not found.*method='opti'"):
-        Nmpc(pendulum, PredictionModel("fresh", "nominal", W))
+        CompiledNmpc(pendulum, PredictionModel("fresh", "nominal", W))
 
 
 def test_a_notebook_run_from_another_directory_finds_the_repository(tmp_path):

@@ -6,7 +6,7 @@ import pytest
 from kmpc import params
 from kmpc.casadi_bridge import wide_mlp
 from kmpc.knode import make_ensemble
-from kmpc.mpc import Nmpc, PredictionModel
+from kmpc.mpc import CompiledNmpc, PredictionModel, make_nmpc
 from kmpc.simulation import TrackingController, closed_loop, plant_step
 from kmpc.stability import check_conditions, linearise, model_equilibrium, terminal_ingredients
 from kmpc.systems import make_system
@@ -80,24 +80,24 @@ REGRESSION_FINAL_STATE = np.array([0.18044548213482403, 0.05093959797170957])
 
 def test_bad_solver_inputs_raise(pendulum):
     nominal = PredictionModel("nominal", "nominal")
-    m = Nmpc(pendulum, nominal)
+    m = CompiledNmpc(pendulum, nominal)
     P = np.eye(2)
     with pytest.raises(ValueError, match="solve expects"):
         m.solve(np.zeros(3), np.zeros((C.N + 1, 2)), np.zeros((C.N, 1)), P)
     with pytest.raises(ValueError, match="not finite"):
         m.solve(np.array([np.nan, 0.0]), np.zeros((C.N + 1, 2)), np.zeros((C.N, 1)), P)
     with pytest.raises(ValueError, match="unknown NMPC method"):
-        Nmpc(pendulum, nominal, method="magic")
+        make_nmpc(pendulum, nominal, method="magic")
     with pytest.raises(ValueError, match="unknown Hessian"):
-        Nmpc(pendulum, nominal, replace(C, hessian="bfgs"))
+        CompiledNmpc(pendulum, nominal, replace(C, hessian="bfgs"))
     with pytest.raises(ValueError, match="unknown solver"):
-        Nmpc(pendulum, nominal, replace(C, solver="snopt"))
+        CompiledNmpc(pendulum, nominal, replace(C, solver="snopt"))
     with pytest.raises(ValueError, match="Q must be"):
-        Nmpc(pendulum, nominal, replace(C, Q=np.eye(3)))
+        CompiledNmpc(pendulum, nominal, replace(C, Q=np.eye(3)))
 
 
 def test_failed_solve_is_counted_and_falls_back(pendulum):
-    m = Nmpc(pendulum, PredictionModel("nominal", "nominal"))
+    m = CompiledNmpc(pendulum, PredictionModel("nominal", "nominal"))
     win, ur, P = np.tile([0.2, 0.0], (C.N + 1, 1)), np.zeros((C.N, 1)), np.diag([36.0, 0.12])
     u_ok, info = m.solve(np.array([0.1, 0.0]), win, ur, P)
     assert info.success
