@@ -57,10 +57,17 @@ class System:
     reference_is_equilibrium: bool = True         # step commands (pendulum) vs moving references (quadrotor)
     chart: tuple | None = None                    # state indices of the error chart for LQR/Lyapunov (default: all)
     config: CaseStudy | None = None               # the case study's parameters and stage settings (kmpc.params)
+    parts: dict = field(default_factory=dict)     # named parts of the state: name -> slice of x
 
     def __post_init__(self):
         self.mpc_dt = self.dt if self.mpc_dt is None else self.mpc_dt
         self.chart = tuple(range(self.nx)) if self.chart is None else tuple(self.chart)
+
+    def part(self, x, name):
+        """The named part of states ``x (..., nx)``, e.g. ``quad.part(x, "quaternion")`` (a view)."""
+        if name not in self.parts:
+            raise ValueError(f"{self.name} has no state part {name!r}: choose one of {list(self.parts)}")
+        return x[..., self.parts[name]]
 
     @property
     def control_every(self):
@@ -136,6 +143,7 @@ class Pendulum(System):
         super().__init__(
             name="pendulum", nx=2, nu=1, dt=config.task["dt"], config=config,
             state_names=("theta [rad]", "theta_dot [rad/s]"), input_names=("tau [N m]",),
+            parts=dict(angle=slice(0, 1), rate=slice(1, 2)),
             u_min=np.array([-torque_max]), u_max=np.array([torque_max]),
             nominal=dict(g=c["g"], l=c["l"], m=c["m_nominal"]),
             true=dict(g=c["g"], l=c["l"], m=c["m_true"]),
@@ -195,6 +203,7 @@ class Quadrotor(System):
             u_min=np.array([0.0, *(-np.array(c["moment_max"]))]), u_max=np.array([c["thrust_max"], *c["moment_max"]]),
             nominal=dict(common, k1=0.0, k2=0.0, eps=c["drag_eps"]),
             true=dict(common, k1=c["drag_k1"], k2=c["drag_k2"], eps=c["drag_eps"]),
+            parts=dict(position=slice(0, 3), velocity=slice(3, 6), quaternion=slice(6, 10), rates=slice(10, 13)),
             chart=tuple(i for i in range(13) if i != 6),  # drop q_w: |q| = 1 fixes it to first order
         )
 
@@ -219,12 +228,14 @@ class Quadrotor(System):
 
     def manifold(self, x):
         """The unit quaternion: ``|q|^2 - 1 = 0``."""
-        return [x[6] ** 2 + x[7] ** 2 + x[8] ** 2 + x[9] ** 2 - 1]
+        qw, qx, qy, qz = (x[i] for i in range(*self.parts["quaternion"].indices(self.nx)))
+        return [qw ** 2 + qx ** 2 + qy ** 2 + qz ** 2 - 1]
 
     def project(self, x):
         """Keep the quaternion on the unit sphere (applied after every plant step); x ``(..., 13)``."""
         x = np.array(x, float)
-        x[..., 6:10] /= np.linalg.norm(x[..., 6:10], axis=-1, keepdims=True)
+        q = self.part(x, "quaternion")
+        q /= np.linalg.norm(q, axis=-1, keepdims=True)
         return x
 
     def hover_state(self, position=(0.0, 0.0, 0.0)):
@@ -247,7 +258,7 @@ class Quadrotor(System):
         x_ref[:, 3], x_ref[:, 4] = -R * w * np.sin(ang), R * w * np.cos(ang)
         x_ref[:, 6] = 1.0
         x0 = self.hover_state(x_ref[0, :3] + rng.uniform(-1, 1, 3) * c["init_pos_max"])
-        x0[3:6] = rng.uniform(-1, 1, 3) * c["init_vel_max"]
+        self.part(x0, "velocity")[:] = rng.uniform(-1, 1, 3) * c["init_vel_max"]
         return x0, x_ref
 
     def tracking_error(self, x, x_ref):

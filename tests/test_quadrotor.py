@@ -39,21 +39,21 @@ def test_hover_is_an_equilibrium_and_thrust_points_up(quad):
     assert np.allclose(quad.f(quad.hover_state(), np.array([mg, 0, 0, 0])), 0, atol=1e-15)
     # pitch +90 deg about body y: thrust along world +x
     x = quad.hover_state()
-    x[6:10] = [np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0]
-    a = quad.f(x, np.array([mg, 0, 0, 0]))[3:6]
+    quad.part(x, "quaternion")[:] = [np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0]
+    a = quad.part(quad.f(x, np.array([mg, 0, 0, 0])), "velocity")
     assert a == pytest.approx([C["g"], 0, -C["g"]], abs=1e-12)
 
 
 def test_quaternion_stays_on_the_unit_sphere(quad):
     x = quad.hover_state()
-    x[10:] = [3.0, -2.0, 5.0]   # spinning fast
+    quad.part(x, "rates")[:] = [3.0, -2.0, 5.0]   # spinning fast
     X = plant_hold(quad, x, np.array([0.3, 1e-3, -1e-3, 5e-4]), 200)
-    assert np.max(np.abs(np.linalg.norm(X[:, 6:10], axis=1) - 1)) < 1e-14
+    assert np.max(np.abs(np.linalg.norm(quad.part(X, "quaternion"), axis=1) - 1)) < 1e-14
 
 
 def test_disturbance_is_measurable(quad):
     x = quad.hover_state()
-    x[3:6] = [1.0, 0.0, 0.0]
+    quad.part(x, "velocity")[:] = [1.0, 0.0, 0.0]
     u = np.array([C["m"] * C["g"], 0, 0, 0])
     drag = (quad.f(x, u, "true") - quad.f(x, u, "nominal"))[3] * C["m"]
     assert drag == pytest.approx(-(C["drag_k1"] + C["drag_k2"] * np.sqrt(1 + C["drag_eps"] ** 2)), rel=1e-12)
@@ -112,7 +112,7 @@ def test_learned_equilibrium_lies_on_the_unit_sphere_and_the_gauss_newton_mpc_so
     residual = lambda x_, u_: np.asarray(model.continuous(quad, x_, u_)).ravel() - quad.f(x_, u_)
     assert np.max(np.abs(residual(quad.hover_state(), np.array([0.2943, 0, 0, 0])))) > 1e-4  # hover moved
     x_eq, u_eq = model_equilibrium(quad, model, quad.hover_state())
-    assert abs(np.linalg.norm(x_eq[6:10]) - 1) < 1e-9
+    assert abs(np.linalg.norm(quad.part(x_eq, "quaternion")) - 1) < 1e-9
     assert np.max(np.abs(np.asarray(model.continuous(quad, x_eq, u_eq)))) < 1e-8
     ctl = pl.controller(quad, model)
     assert ctl.nmpc.hessian == "gauss-newton"
