@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import inspect
-import multiprocessing as mp
 import os
 import pathlib
 import pickle
@@ -24,6 +23,7 @@ import numpy as np
 import torch
 
 from .casadi_bridge import wide_mlp
+from .cluster import run_tasks
 from .ensemble import adam_weights, exact_weights, gram
 from .knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
 from .mpc import PredictionModel
@@ -34,7 +34,7 @@ from .systems import make_system
 
 STAGE = dict(data=1, test=2, closed_loop=3, train=4)
 PACKAGE = pathlib.Path(__file__).resolve().parent
-SIMULATION_CODE = ("systems", "simulation", "mpc", "stability", "casadi_bridge")
+SIMULATION_CODE = ("systems", "simulation", "mpc", "stability", "casadi_bridge")  # what a closed loop runs
 
 
 @dataclass(frozen=True)
@@ -302,10 +302,12 @@ def _compile(args):
     controller(make_system(system_name, config), model)
 
 
-def closed_loop_runs(system_name, names=None, profile=None, processes=2):
+def closed_loop_runs(system_name, names=None, profile=None, processes=2, scheduler=None):
     """``profile.n_closed_loop`` runs per controller, the same initial states and references for all.
 
-    Runs go to ``processes`` worker processes (one core each). Returns ``{name: [run, ...]}``.
+    The runs are independent tasks (:func:`kmpc.cluster.run_tasks`): ``processes`` local worker
+    processes (one core each), or the Dask cluster at ``scheduler`` / ``$KMPC_SCHEDULER``; the
+    numbers are the same either way. Returns ``{name: [run, ...]}``.
     """
     prof = profile or get_profile()
     models = prediction_models(system_name, prof)
@@ -318,15 +320,14 @@ def closed_loop_runs(system_name, names=None, profile=None, processes=2):
 
     def make():
         duration = prof.closed_loop_duration[system_name]
+        # compile each model's MPC once, models side by side, before the runs need them
+        run_tasks(_compile, [(system_name, config, models[n]) for n in names], processes,
+                  f"{system_name} MPC models (gcc)", scheduler)
         tasks = [(system_name, config, n, models[n], [prof.seed, STAGE["closed_loop"], i], duration)
                  for n in names for i in range(prof.n_closed_loop)]
         res = {n: [None] * prof.n_closed_loop for n in names}
-        with mp.get_context("spawn").Pool(processes) as pool:  # fork can deadlock on BLAS/torch threads
-            # compile each model's MPC once, models side by side, before the runs need them
-            list(progress(pool.imap_unordered(_compile, [(system_name, config, models[n]) for n in names]),
-                          total=len(names), desc=f"{system_name} MPC models (gcc)"))
-            for name, i, out in progress(pool.imap_unordered(_worker, tasks), total=len(tasks), desc=f"{system_name} closed loop"):
-                res[name][i] = out
+        for name, i, out in run_tasks(_worker, tasks, processes, f"{system_name} closed loop", scheduler):
+            res[name][i] = out
         return res
     return _cached(prof, system_name, "closed_loop", make, extra=() if everything else tuple(names))
 

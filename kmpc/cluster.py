@@ -1,0 +1,58 @@
+"""Where independent tasks run: local worker processes, or a Dask distributed cluster.
+
+A scheduler address in ``KMPC_SCHEDULER`` (``python -m kmpc reproduce --scheduler tcp://HOST:8786``
+sets it) sends the tasks to that cluster; without it they go to ``processes`` local processes.
+Every task is deterministic in its arguments (its own seed, one thread), so the numbers are the
+same either way; only the wall time differs.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+
+from .progress import progress
+
+SCHEDULER_VAR = "KMPC_SCHEDULER"
+
+
+def scheduler_address():
+    """The Dask scheduler to use (``None``: local processes)."""
+    address = os.environ.get(SCHEDULER_VAR, "").strip()
+    if address and "://" not in address:
+        raise ValueError(f"{SCHEDULER_VAR}={address!r} is not a scheduler address: use e.g. tcp://HOST:8786")
+    return address or None
+
+
+def run_tasks(fn, tasks, processes=2, desc="", scheduler=None):
+    """``[fn(t) for t in tasks]`` in any order of completion, returned in the order of ``tasks``.
+
+    ``scheduler``: a Dask scheduler address or a ``distributed.Client`` (default: ``$KMPC_SCHEDULER``,
+    else ``processes`` local spawned processes; fork can deadlock on BLAS/torch threads).
+    """
+    tasks = list(tasks)
+    scheduler = scheduler_address() if scheduler is None else scheduler
+    if scheduler is None:
+        out = [None] * len(tasks)
+        with mp.get_context("spawn").Pool(processes) as pool:
+            for i, value in progress(pool.imap_unordered(_indexed, [(fn, i, t) for i, t in enumerate(tasks)]),
+                                     total=len(tasks), desc=desc):
+                out[i] = value
+        return out
+    from distributed import Client, as_completed
+
+    client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+    try:
+        futures = client.map(fn, tasks, pure=False)
+        index = {f.key: i for i, f in enumerate(futures)}
+        out = [None] * len(tasks)
+        for fut in progress(as_completed(futures), total=len(tasks), desc=desc + " (dask)"):
+            out[index[fut.key]] = fut.result()
+        return out
+    finally:
+        if client is not scheduler:
+            client.close()
+
+
+def _indexed(args):
+    fn, i, task = args
+    return i, fn(task)
