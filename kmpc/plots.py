@@ -7,13 +7,12 @@ import numpy as np
 from .profiles import get_profile
 
 
-def save_figure(fig, fig_id, profile=None):
-    """Write ``fig`` as ``<out_dir>/<fig_id>.png`` (the paper's figure id) at a moderate dpi."""
+def save_figure(fig, fig_id, profile=None) -> None:
+    """Write ``fig`` as ``<out_dir>/<fig_id>.png`` (the paper's figure id) at a moderate dpi; returns nothing, so that
+    a notebook cell ending in it stores no machine-specific (or staging) path in its outputs."""
     prof = profile or get_profile()
     prof.out_dir.mkdir(parents=True, exist_ok=True)
-    path = prof.out_dir / f"{fig_id}.png"
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    return path
+    fig.savefig(prof.out_dir / f"{fig_id}.png", dpi=110, bbox_inches="tight")
 
 
 def mse_statistics(mse, ylabel, title):

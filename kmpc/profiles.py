@@ -1,7 +1,7 @@
 """The one profile switch: how heavy a run is.
 
 The profile is read from the environment variable ``KMPC_PROFILE`` (and its seed from
-``KMPC_SEED``) here and nowhere else.
+``KMPC_SEED``, the output root from ``KMPC_OUTPUT_ROOT``) here and nowhere else.
 ``quick`` exercises every code path in minutes (CI); ``paper`` uses the paper's settings.
 """
 from __future__ import annotations
@@ -13,7 +13,14 @@ from dataclasses import dataclass, field, replace
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 ENV_VAR = "KMPC_PROFILE"
 SEED_VAR = "KMPC_SEED"
+OUTPUT_ROOT_VAR = "KMPC_OUTPUT_ROOT"
 DEFAULT = "quick"
+
+
+def output_root() -> pathlib.Path:
+    """Where outputs go: ``$KMPC_OUTPUT_ROOT`` if set (``reproduce`` points its kernels at a staging folder), else
+    the repository; read at call time, so that a kernel started with the variable writes nowhere else."""
+    return pathlib.Path(os.environ.get(OUTPUT_ROOT_VAR) or ROOT)
 
 
 @dataclass(frozen=True)
@@ -31,14 +38,26 @@ class Profile:
 
     @property
     def out_dir(self) -> pathlib.Path:
-        """Where figures and results go: committed ``figures/`` only for ``paper`` (further seeds in
-        ``figures/seeds/seed<k>/``, so that the report can be rebuilt from committed files)."""
+        """Where figures and results go, under :func:`output_root`."""
+        return self.output_dir(output_root())
+
+    def output_dir(self, root: pathlib.Path) -> pathlib.Path:
+        """Where figures and results go under ``root``: ``figures/`` only for ``paper`` (further seeds in
+        ``figures/seeds/seed<k>/``, so that the report can be rebuilt from committed files), else ``build/<name>/``."""
         if self.name == "paper":
-            return ROOT / "figures" if self.seed == 0 else ROOT / "figures" / "seeds" / f"seed{self.seed}"
-        return ROOT / "build" / self.name if self.seed == 0 else ROOT / "build" / self.name / f"seed{self.seed}"
+            return root / "figures" if self.seed == 0 else root / "figures" / "seeds" / f"seed{self.seed}"
+        return root / "build" / self.name if self.seed == 0 else root / "build" / self.name / f"seed{self.seed}"
+
+    def notebooks_dir(self, root: pathlib.Path) -> pathlib.Path:
+        """Where ``reproduce`` stores the executed notebooks under ``root``: in place for ``paper`` seed 0, else
+        ``build/<name>/seed<k>/notebooks/``."""
+        if self.name == "paper" and self.seed == 0:
+            return root / "notebooks"
+        return root / "build" / self.name / f"seed{self.seed}" / "notebooks"
 
     @property
     def cache_dir(self) -> pathlib.Path:
+        """The stage cache: always in the repository (never staged; its entries are keyed by their inputs)."""
         base = ROOT / "build" / self.name
         return base / "cache" if self.seed == 0 else base / f"seed{self.seed}" / "cache"
 

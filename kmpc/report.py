@@ -1,8 +1,9 @@
 """``python -m kmpc report``: every claim of the paper beside ours, over seeds, with a verdict.
 
 Reads the committed results (``figures/results.json`` for seed 0, ``figures/seeds/seed<k>/results.json``
-for the others) and writes ``figures/REPORT.md``. Nothing in the report is typed by hand: a test
-checks that the committed file is what :func:`render` makes from the committed results.
+for the others) and writes ``figures/REPORT.md``; ``figures/`` follows the output root (:func:`figures_dir`).
+Nothing in the report is typed by hand: a test checks that the committed file is what :func:`render` makes from
+the committed results.
 
 Verdicts. A *number* (a reduction or a share, in %) agrees in direction when our median over the
 seeds lies on the same side of the no-effect value as the paper's (a median exactly at it disagrees) (0 % for a reduction, 50 % for a share of runs); it agrees
@@ -16,13 +17,18 @@ import json
 import numpy as np
 
 from .paper_claims import CLAIMS
-from .profiles import ROOT
-
-FIGURES = ROOT / "figures"
+from .profiles import PROFILES, ROOT, output_root
 
 
-def load_results(folder=FIGURES):
-    """``{seed: results}`` from the committed results files (paper profile only)."""
+def figures_dir(root=None):
+    """The paper profile's ``figures/`` folder under ``root`` (default: the output root, so staged kernels read
+    and write their staging copy)."""
+    return PROFILES["paper"].output_dir(output_root() if root is None else root)
+
+
+def load_results(folder=None):
+    """``{seed: results}`` from the results files in ``folder`` (default :func:`figures_dir`; paper profile only)."""
+    folder = figures_dir() if folder is None else folder
     out = {}
     for path in [folder / "results.json", *sorted((folder / "seeds").glob("seed*/results.json"))]:
         if path.exists():
@@ -201,8 +207,10 @@ def readme_with_table(readme_text, report_text):
     return f"{head}{START}\n{claims_table(report_text)}\n{END}{tail}"
 
 
-def write_report(folder=FIGURES, readme=README):
-    """Write ``REPORT.md`` and the README's headline table from the committed results."""
+def write_report(folder=None, readme=README):
+    """Write ``REPORT.md`` in ``folder`` (default :func:`figures_dir`) and the README's headline table from the
+    results there."""
+    folder = figures_dir() if folder is None else folder
     text = render(load_results(folder))
     path = folder / "REPORT.md"
     path.write_text(text)

@@ -33,8 +33,9 @@ def load(profile=None) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def record(section: str, values: dict, profile=None):
-    """Merge ``values`` under ``section`` into the profile's ``results.json``."""
+def record(section: str, values: dict, profile=None) -> None:
+    """Merge ``values`` under ``section`` into the profile's ``results.json``; returns nothing, so that a notebook
+    ending in ``record(...)`` stores no machine-specific path in its outputs."""
     prof = get_profile() if profile is None else profile
     path = prof.out_dir / "results.json"
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -42,4 +43,3 @@ def record(section: str, values: dict, profile=None):
     data["profile"], data["seed"], data["versions"] = prof.name, prof.seed, versions()
     data[section] = clean(values)
     path.write_text(json.dumps(data, indent=1, sort_keys=True))
-    return path

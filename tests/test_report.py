@@ -2,12 +2,12 @@
 import pytest
 
 from kmpc.profiles import get_profile
-from kmpc.report import FIGURES, README, load_results, readme_with_table, render, verdict
+from kmpc.report import README, figures_dir, load_results, readme_with_table, render, verdict
 
 
 def test_committed_report_is_what_the_report_command_makes():
     text = render(load_results())
-    assert (FIGURES / "REPORT.md").read_text() == text, "figures/REPORT.md is stale: run `python -m kmpc report`"
+    assert (figures_dir() / "REPORT.md").read_text() == text, "figures/REPORT.md is stale: run `python -m kmpc report`"
     readme = README.read_text()
     assert readme_with_table(readme, text) == readme, "README's headline table is stale: run `python -m kmpc report`"
 
@@ -25,10 +25,18 @@ def test_verdict_rules():
 
 def test_seed_switch_moves_cache_and_results_and_rejects_bad_values(monkeypatch):
     p0, p2 = get_profile("paper", 0), get_profile("paper", 2)
-    assert p2.seed == 2 and p2.cache_dir != p0.cache_dir and p2.out_dir == FIGURES / "seeds" / "seed2"
+    assert p2.seed == 2 and p2.cache_dir != p0.cache_dir and p2.out_dir == figures_dir() / "seeds" / "seed2"
     monkeypatch.setenv("KMPC_SEED", "two")
     with pytest.raises(ValueError, match="KMPC_SEED must be a non-negative integer"):
         get_profile("quick")
     monkeypatch.setenv("KMPC_SEED", "-1")
     with pytest.raises(ValueError, match="non-negative"):
         get_profile("quick")
+
+
+def test_output_root_moves_figures_and_results_but_not_the_cache(monkeypatch, tmp_path):
+    p = get_profile("paper", 1)
+    cache = p.cache_dir
+    monkeypatch.setenv("KMPC_OUTPUT_ROOT", str(tmp_path))
+    assert figures_dir() == tmp_path / "figures" and p.out_dir == tmp_path / "figures" / "seeds" / "seed1"
+    assert get_profile("quick").out_dir == tmp_path / "build" / "quick" and p.cache_dir == cache

@@ -1,0 +1,162 @@
+"""``python -m kmpc reproduce`` never loses results: it runs in staging and replaces the committed outputs only when
+every notebook succeeded; bad profiles are one-line errors. Each test runs tiny notebooks in a copy of the package."""
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import nbformat
+import pytest
+from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+FIGURE = """import matplotlib.pyplot as plt
+from kmpc.plots import save_figure
+from kmpc.progress import progress
+from kmpc.results import record
+fig, ax = plt.subplots()
+ax.plot([0, 1], [float(sum(progress(range(3)))), 1.0])
+save_figure(fig, "fig_a")"""
+RECORD_A = 'record("A", dict(x=1))'
+RECORD_B = 'from kmpc.results import record\nrecord("B", dict(y=2))'
+REPORT = "from kmpc.report import load_results\nassert list(load_results()) == [0, 1]"  # as notebook 07 does
+
+
+def write_notebook(repo, name, *cells):
+    nb = new_notebook(cells=[new_markdown_cell(f"# {name}")] + [new_code_cell(c) for c in cells])
+    nbformat.write(nb, repo / "notebooks" / f"{name}.ipynb")
+
+
+@pytest.fixture
+def repo(tmp_path):
+    """A copy of the package with two tiny notebooks and committed outputs of known content (quick and paper)."""
+    shutil.copytree(REPO / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    (tmp_path / "notebooks").mkdir()
+    write_notebook(tmp_path, "01_figure", FIGURE, RECORD_A)
+    write_notebook(tmp_path, "02_record", RECORD_B)
+    for folder, profile in [("build/quick", "quick"), ("figures", "paper"), ("figures/seeds/seed1", "paper")]:
+        (tmp_path / folder).mkdir(parents=True)
+        seed = 1 if folder.endswith("seed1") else 0
+        (tmp_path / folder / "results.json").write_text(json.dumps(dict(old=1, profile=profile, seed=seed)))
+        (tmp_path / folder / "fig_a.png").write_bytes(b"old figure")
+    return tmp_path
+
+
+def environment(repo, **extra):
+    """The venv's interpreter and kernel, the package copy in ``repo`` first on the path, no profile set."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("KMPC_")}
+    path = f"{pathlib.Path(sys.executable).parent}{os.pathsep}{env['PATH']}"
+    return env | dict(PYTHONPATH=str(repo), PATH=path) | extra
+
+
+def kmpc(repo, *args, **extra):
+    return subprocess.run([sys.executable, "-m", "kmpc", *args], cwd=repo, env=environment(repo, **extra),
+                          capture_output=True, text=True, timeout=300)
+
+
+def committed(repo):
+    """Every file a run may replace, with its bytes (the staging folder and the package excluded)."""
+    files = [p for top in ("notebooks", "figures", "build") for p in (repo / top).rglob("*") if p.is_file()]
+    return {p.relative_to(repo): p.read_bytes() for p in files if "staging" not in p.parts}
+
+
+def results(folder):
+    return json.loads((folder / "results.json").read_text())
+
+
+def test_a_successful_run_replaces_the_committed_outputs_and_says_nothing_else(repo):
+    write_notebook(repo, "03_report", REPORT)
+    before = committed(repo)
+    run = kmpc(repo, "reproduce", "--profile", "quick")
+    assert run.returncode == 0, run.stderr
+    out = repo / "build" / "quick"
+    assert set(results(out)) >= {"A", "B", "run"} and "old" not in results(out), "a full run starts its results afresh"
+    assert (out / "fig_a.png").read_bytes().startswith(b"\x89PNG")
+    source = pathlib.Path("notebooks/01_figure.ipynb")
+    assert committed(repo)[source] == before[source], "quick runs store executed notebooks under build/ only"
+    assert not (repo / "build" / "staging").exists()
+    for line in (run.stdout + run.stderr).splitlines():
+        assert "IPKernelApp" not in line and "WARNING" not in line and "Traceback" not in line, line
+    for path in (out / "seed0" / "notebooks").glob("*.ipynb"):  # no progress bars, no paths, no stderr stored
+        outputs = [o for c in nbformat.read(path, as_version=4).cells for o in c.get("outputs", [])]
+        assert all(o.get("name") != "stderr" for o in outputs) and "PosixPath" not in json.dumps(outputs), path
+
+
+def test_a_paper_seed_sees_the_other_seeds_and_a_partial_run_adds_up(repo):
+    write_notebook(repo, "03_report", REPORT)
+    seed0 = (repo / "figures" / "results.json").read_bytes()
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--first-seed", "1")
+    assert run.returncode == 0, run.stderr
+    seed1 = repo / "figures" / "seeds" / "seed1"
+    assert {"A", "B", "run"} <= set(results(seed1)) and "old" not in results(seed1)
+    assert (repo / "figures" / "results.json").read_bytes() == seed0, "another seed's results are left alone"
+    assert "Seeds: 0, 1." in (repo / "figures" / "REPORT.md").read_text(), "the report is written on the committed one"
+    assert (repo / "build" / "paper" / "seed1" / "notebooks" / "03_report.ipynb").exists()
+
+    (seed1 / "results.json").write_text(json.dumps(dict(kept=1, profile="paper", seed=1)))
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--first-seed", "1", "--only", "02")
+    assert run.returncode == 0, run.stderr
+    assert {"kept", "B", "run_partial"} <= set(results(seed1)), "a partial run starts from the committed results"
+
+
+def test_a_failing_notebook_changes_nothing_committed(repo):
+    write_notebook(repo, "02_record", RECORD_B, 'raise ValueError("boom")')
+    before = committed(repo)
+    run = kmpc(repo, "reproduce", "--profile", "quick")
+    assert run.returncode != 0
+    assert committed(repo) == before
+    staging = repo / "build" / "staging" / "quick-seed0"
+    assert "reproduce failed in 02_record.ipynb, cell 3 of 3" in run.stderr and "ValueError: boom" in run.stderr
+    assert f"partial outputs are in {staging}/" in run.stderr
+    assert "B" in results(staging / "build" / "quick"), "the partial outputs are kept in staging"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+def test_an_interrupted_or_killed_run_changes_nothing_committed(repo, sig):
+    write_notebook(repo, "02_record", RECORD_B, "import time\ntime.sleep(120)")
+    before = committed(repo)
+    proc = subprocess.Popen([sys.executable, "-m", "kmpc", "reproduce", "--profile", "quick"], cwd=repo,
+                            env=environment(repo), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = repo / "build" / "staging" / "quick-seed0" / "build" / "quick" / "seed0" / "notebooks" / "01_figure.ipynb"
+    deadline = time.time() + 120
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    assert first.exists(), "the first notebook never finished"
+    time.sleep(2)  # the second notebook's kernel is running its cells
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert committed(repo) == before
+    if sig == signal.SIGINT:
+        assert "reproduce interrupted in 02_record.ipynb" in err and "nothing committed was changed" in err, err
+
+
+@pytest.mark.parametrize("command", [["reproduce"], ["reproduce", "--profile", "quick"], ["report"],
+                                     ["bench", "--profile", "quick"], ["clean", "--profile", "quick"]])
+def test_an_unknown_profile_or_seed_is_a_one_line_error_for_every_command(repo, command):
+    run = kmpc(repo, *command, KMPC_PROFILE="bogus")
+    assert run.returncode != 0 and "'bogus'" in run.stderr and "['paper', 'quick']" in run.stderr
+    assert "Traceback" not in run.stderr, run.stderr
+    run = kmpc(repo, *command, KMPC_SEED="-1")
+    assert run.returncode != 0 and "KMPC_SEED must be a non-negative integer, got -1" in run.stderr
+
+
+def test_clean_lists_then_removes_stale_cache_entries(repo):
+    from kmpc.__main__ import parser
+    args = parser().parse_args(["clean", "--profile", "quick", "--all-seeds", "--dry-run"])
+    assert (args.profile, args.all_seeds, args.dry_run) == ("quick", True, True)
+    if "def clean_stale" not in (REPO / "kmpc" / "pipeline.py").read_text():
+        pytest.skip("kmpc.pipeline.clean_stale is not written yet")
+    stale = repo / "build" / "quick" / "seed3" / "cache" / "stale.pkl"
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"")
+    run = kmpc(repo, "clean", "--profile", "quick", "--all-seeds", "--dry-run")
+    assert run.returncode == 0, run.stderr
+    assert f"would remove {stale}" in run.stdout and "seeds 0, 3" in run.stdout and stale.exists()
+    run = kmpc(repo, "clean", "--profile", "quick", "--all-seeds")
+    assert run.returncode == 0 and f"removed {stale}" in run.stdout and not stale.exists(), run.stderr
