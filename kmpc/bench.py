@@ -50,7 +50,10 @@ def run(system_name="pendulum", steps=200, profile=None):
     for n, ctl in ctrls.items():
         st = ctl.nmpc.stats
         rel = np.max(np.abs(np.array(U[n]) - u_ref) / scale, axis=1)
-        out[n] = dict(median_ms=1e3 * float(np.median(st["times"])), p90_ms=1e3 * float(np.percentile(st["times"], 90)),
+        t = 1e3 * np.array(st["times"])
+        out[n] = dict(median_ms=float(np.median(t)), p90_ms=float(np.percentile(t, 90)),
+                      p99_ms=float(np.percentile(t, 99)), worst_ms=float(t.max()),
+                      over_period=int(np.sum(t > 1e3 * system.mpc_dt)),
                       max_rel_diff=float(rel.max()), steps_over_1e5=int(np.sum(rel > 1e-5)),
                       failures=st["failures"], retries=st["retries"], build_s=build[n])
     return out
@@ -60,10 +63,12 @@ def main(args):
     out = run(args.system, args.steps)
     ref = out["Opti/MX/IPOPT (reference)"]["median_ms"]
     print(f"{args.system}: ensemble NMPC (EnKNODE Different), {args.steps} MPC steps, same state sequence, one run")
-    print(f"{'formulation':44s} {'median ms':>10s} {'p90 ms':>8s} {'speed-up':>9s} {'max rel du':>11s} {'>1e-5':>6s} {'fails':>6s}")
+    print(f"{'formulation':44s} {'median ms':>10s} {'p90 ms':>8s} {'p99 ms':>8s} {'worst ms':>9s} {'speed-up':>9s} "
+          f"{'max rel du':>11s} {'>1e-5':>6s} {'fails':>6s} {'>period':>8s}")
     for n, r in out.items():
-        print(f"{n:44s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f} {ref / r['median_ms']:8.1f}x {r['max_rel_diff']:11.2e} "
-              f"{r['steps_over_1e5']:6d} {r['failures']:6d}")
+        print(f"{n:44s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f} {r['p99_ms']:8.2f} {r['worst_ms']:9.2f} "
+              f"{ref / r['median_ms']:8.1f}x {r['max_rel_diff']:11.2e} {r['steps_over_1e5']:6d} {r['failures']:6d} "
+              f"{r['over_period']:8d}")
     import json
 
     from .profiles import get_profile

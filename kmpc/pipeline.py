@@ -363,12 +363,17 @@ def prediction_study(system_name, profile=None):
     return out
 
 
-def solver_summary(runs):
-    """Per controller: share of MPC steps with the terminal slack active, fallbacks, median and worst solve time."""
+def solver_summary(runs, period=None):
+    """Per controller: share of MPC steps with the terminal slack active, failed steps (fallback used),
+    median, p99 and worst solve time, and (given the MPC ``period`` in s) the share of solves slower
+    than the period, i.e. that would have missed their deadline on this machine."""
     out = {}
     for n, rs in runs.items():
         t = np.concatenate([r["solve_time"] for r in rs])
         out[n] = dict(slack_active_pct=100 * float(np.mean(np.concatenate([r["slack"] for r in rs]) > 1e-6)),
                       fallbacks=int(sum(r["fallback"].sum() for r in rs)), mpc_steps=int(t.size),
-                      median_solve_ms=1e3 * float(np.median(t)), worst_solve_ms=1e3 * float(t.max()))
+                      median_solve_ms=1e3 * float(np.median(t)), p99_solve_ms=1e3 * float(np.percentile(t, 99)),
+                      worst_solve_ms=1e3 * float(t.max()))
+        if period is not None:
+            out[n]["over_period_pct"] = 100 * float(np.mean(t > period))
     return out

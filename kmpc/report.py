@@ -162,15 +162,17 @@ def render(results):
         med, rng = _fmt(kind, ours)
         lines.append(f"| {fig} | {text} | {med} | {rng} | {sum(v is not None for v in ours)} |")
     lines += ["", "## Solver statistics (closed loop, per controller)", "",
-              "| seed | study | controller | MPC steps | failed steps (fallback used) | terminal slack active [%] | median solve [ms] | worst solve [ms] |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| seed | study | controller | MPC steps | failed steps (fallback used) | terminal slack active [%] | median solve [ms] | p99 solve [ms] | worst solve [ms] | slower than the MPC period [%] |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for s in seeds:
         for study, table in [("F3 pendulum", _get(results[s], "F3_cl_plots", "steady_state")),
                              ("F4 quadrotor", _get(results[s], "F4_cl_quad", "solver"))]:
             for name, row in (table or {}).items():
                 if "mpc_steps" in row:
+                    p99 = f"{row['p99_solve_ms']:.1f}" if "p99_solve_ms" in row else "not recorded"
+                    over = f"{row['over_period_pct']:.1f}" if "over_period_pct" in row else "not recorded"
                     lines.append(f"| {s} | {study} | {name} | {row['mpc_steps']} | {row['fallbacks']} | {row['slack_active_pct']:.1f} | "
-                                 f"{row['median_solve_ms']:.1f} | {row['worst_solve_ms']:.0f} |")
+                                 f"{row['median_solve_ms']:.1f} | {p99} | {row['worst_solve_ms']:.0f} | {over} |")
     lines += ["", "## Runs", "", "| seed | profile | wall time | notebooks | casadi | torch | control | numpy | python |",
               "|---|---|---|---|---|---|---|---|---|"]
     for s in seeds:
