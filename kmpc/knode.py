@@ -56,10 +56,12 @@ class KnodeEnsemble(torch.nn.Module):
         return len(self.widths)
 
     def residual(self, x, u):
-        """Residuals of all models: x ``(L, B, nx)`` or ``(B, nx)``, u ``(B, nu)`` -> ``(L, B, nx)``."""
+        """Residuals of all models: x ``(L, B, nx)`` or ``(B, nx)``, u ``(L, B, nu)`` or ``(B, nu)`` -> ``(L, B, nx)``."""
         if x.dim() == 2:
             x = x.expand(self.L, *x.shape)
-        z = torch.cat([x, u.expand(self.L, *u.shape)], dim=-1)
+        if u.dim() == 2:
+            u = u.expand(self.L, *u.shape)
+        z = torch.cat([x, u], dim=-1)
         zn = (z - self.in_mean) / self.in_std
         h = torch.tanh(torch.baddbmm(self.b1, zn, self.W1)) * self.mask
         return torch.baddbmm(self.b2, h, self.W2)
@@ -89,14 +91,15 @@ class KnodeEnsemble(torch.nn.Module):
 def one_step(system, ensemble, x, u, dt, alpha=None):
     """One-step KNODE predictions by torchdiffeq RK4 (u held constant).
 
-    x ``(B, nx)``, u ``(B, nu)`` -> ``(L, B, nx)`` per model, or ``(B, nx)`` if ``alpha`` ``(L,)`` is given,
+    x ``(B, nx)`` (or per model ``(L, B, nx)``, with u ``(L, B, nu)``), u ``(B, nu)`` -> ``(L, B, nx)`` per model,
+    or ``(B, nx)`` if ``alpha`` ``(L,)`` is given,
     in which case the weighted residual ``sum_j alpha_j d_j`` is integrated (the MPC's model).
     """
     t = torch.tensor([0.0, dt], dtype=DTYPE)
     if alpha is None:
         def rhs(_, X):
             return system.f(X, u) + ensemble.residual(X, u)
-        X0 = x.expand(ensemble.L, *x.shape)
+        X0 = x if x.dim() == 3 else x.expand(ensemble.L, *x.shape)
     else:
         a = torch.as_tensor(alpha, dtype=DTYPE).reshape(-1, 1, 1)
 
@@ -119,21 +122,25 @@ def make_ensemble(system, widths, seed, x, u):
     that the network turns sharply over changes the data never showed.
     """
     z = np.concatenate([x, u], axis=1)
-    std = np.maximum(z.std(0), np.asarray(system.config.training.input_std_floor, float))
     seeds = [int(seed) * 1000 + j for j in range(len(widths))]
+    if not system.config.training.standardise_inputs:  # the inputs as they are
+        return KnodeEnsemble(system.nx, system.nu, widths, seeds)
+    std = np.maximum(z.std(0), np.asarray(system.config.training.input_std_floor, float))
     return KnodeEnsemble(system.nx, system.nu, widths, seeds, z.mean(0), std)
 
 
 def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
     """Adam on the paper's loss, mean over samples of ``||x_hat_next - x_next||^2``, per model, with the
-    settings of ``config`` (a :class:`kmpc.params.TrainConfig`: epochs, lr, weight decay, batch size),
-    one RK4 step of ``system.dt``.
+    settings of ``config`` (a :class:`kmpc.params.TrainConfig`: epochs, lr, weight decay, batch size,
+    and the switches below), one RK4 step of ``system.dt``.
 
     The batch loss is the *sum* of the L models' losses, so each model sees exactly its own gradient.
-    After every epoch the full training loss of each model is evaluated; each model keeps the
-    weights of its best epoch (at the paper's learning rates Adam can jump out of a very low loss
-    late in training: measured on the quadrotor, 1e-9 to 1e-5). Returns the per-epoch full
-    training loss of each model, ``(epochs, L)``.
+    After every epoch the full training loss of each model is evaluated; with ``keep_best_epoch`` each
+    model keeps the weights of its best epoch (at the paper's learning rates Adam can jump out of a
+    very low loss late in training: measured on the quadrotor, 1e-9 to 1e-5), otherwise its last.
+    ``full_batch``: one Adam step per epoch on all samples. ``bootstrap``: each model trains on its own
+    resample (with replacement) of the samples, drawn from ``seed`` (the deep-ensembles recipe).
+    Returns the per-epoch full training loss of each model, ``(epochs, L)``.
     """
     for name, a in (("x", x), ("u", u), ("x_next", x_next)):
         if not np.all(np.isfinite(a)):
@@ -142,29 +149,37 @@ def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
         raise ValueError(f"x, u, x_next must have the same number of samples, got {len(x)}, {len(u)}, {len(x_next)}")
     if config.epochs < 1 or config.batch_size < 1:
         raise ValueError(f"epochs and batch_size must be >= 1, got {config.epochs} and {config.batch_size}")
-    epochs, batch_size, dt = config.epochs, config.batch_size, system.dt
+    epochs, dt, M, L = config.epochs, system.dt, len(x), ensemble.L
+    batch_size = M if config.full_batch else config.batch_size
     X, U, Y = (torch.as_tensor(a, dtype=DTYPE) for a in (x, u, x_next))
     # the batches are tiny: one thread is fastest, and threads contend badly with parallel work (measured 30x)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     opt = torch.optim.Adam(ensemble.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     gen = torch.Generator().manual_seed(int(seed))
-    history = np.zeros((epochs, ensemble.L))
+    # bag[j]: the samples model j trains on (all of them, or a bootstrap resample)
+    bag = torch.randint(M, (L, M), generator=gen) if config.bootstrap else None
+    history = np.zeros((epochs, L))
     params = (ensemble.W1, ensemble.b1, ensemble.W2, ensemble.b2)
-    best_loss = torch.full((ensemble.L,), float("inf"), dtype=DTYPE)
+    best_loss = torch.full((L,), float("inf"), dtype=DTYPE)
     best = [p.detach().clone() for p in params]
+
+    def loss(idx):  # per-model loss on the positions idx of each model's bag
+        if bag is None:
+            return ((one_step(system, ensemble, X[idx], U[idx], dt) - Y[idx]) ** 2).sum(-1).mean(-1)
+        j = bag[:, idx]
+        return ((one_step(system, ensemble, X[j], U[j], dt) - Y[j]) ** 2).sum(-1).mean(-1)
+
     for ep in progress(range(epochs), desc=desc):
-        perm = torch.randperm(len(X), generator=gen)
-        for i in range(0, len(X), batch_size):
-            idx = perm[i:i + batch_size]
-            pred = one_step(system, ensemble, X[idx], U[idx], dt)
-            per_model = ((pred - Y[idx]) ** 2).sum(-1).mean(-1)  # (L,)
+        perm = torch.randperm(M, generator=gen)
+        for i in range(0, M, batch_size):
+            per_model = loss(perm[i:i + batch_size])  # (L,)
             opt.zero_grad()
             per_model.sum().backward()
             opt.step()
         with torch.no_grad():
-            full = ((one_step(system, ensemble, X, U, dt) - Y) ** 2).sum(-1).mean(-1)
-            better = full < best_loss
+            full = loss(torch.arange(M))
+            better = full < best_loss if config.keep_best_epoch else torch.ones(L, dtype=torch.bool)
             best_loss = torch.where(better, full, best_loss)
             for b, p in zip(best, params):
                 b[better] = p[better]

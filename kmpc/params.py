@@ -19,6 +19,8 @@ class DataConfig:
     duration: float               # seconds of data
     samples: int                  # samples in that time
     train_fraction: float         # the rest is the hold-out set of the weight problem
+    runs: int = 1                 # CHOICE: the samples come from this many runs (random tasks), split evenly
+    state_noise: float = 0.0      # standard deviation of noise on the measured states (0: exact)
 
 
 @dataclass(frozen=True)
@@ -30,6 +32,10 @@ class TrainConfig:
     weight_decay: float
     batch_size: int               # CHOICE: not given; mini-batches, shuffled per epoch
     input_std_floor: object = 1e-3  # CHOICE: smallest spread that standardises the inputs [x, u]
+    standardise_inputs: bool = True   # CHOICE: the MLP sees (z - mean) / spread (the paper does not say)
+    keep_best_epoch: bool = True  # CHOICE: each model keeps its best epoch (the paper: not said; literal: the last)
+    full_batch: bool = False      # True: one Adam step per epoch on all samples
+    bootstrap: bool = False       # True: each model trains on its own resample of the data (deep ensembles)
 
 
 @dataclass(frozen=True)
@@ -38,6 +44,8 @@ class WeightConfig:
     lr: float
     weight_decay: float
     epochs: int
+    method: str = "adam"          # 'adam' (the paper) or 'exact' (the KKT solution of the same problem)
+    normalise: bool = False       # True: errors divided by each state's spread in the hold-out set
 
 
 @dataclass(frozen=True)

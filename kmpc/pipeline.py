@@ -180,10 +180,24 @@ def training_data(system_name, profile=None):
     c = system.config.data
 
     def make():
-        run = run_task(system, PredictionModel("nominal", "nominal"), rng(prof, "data"), c.duration * prof.data_duration_scale)
-        x, u, xn = run["x"][:-1], run["u"], run["x"][1:]
-        m = int(round(c.train_fraction * len(x)))
-        return dict(train=(x[:m], u[:m], xn[:m]), holdout=(x[m:], u[m:], xn[m:]), run=run)
+        duration = c.duration * prof.data_duration_scale / c.runs
+        nominal = PredictionModel("nominal", "nominal")
+        runs = [run_task(system, nominal, rng(prof, "data", *([r] if r else [])), duration) for r in range(c.runs)]
+        noise = rng(prof, "data", 10 ** 6)
+        for r in runs:  # what a sensor would report; the runs themselves are kept exact
+            r["x_measured"] = system.project(r["x"] + c.state_noise * noise.standard_normal(r["x"].shape)) \
+                if c.state_noise > 0 else r["x"]
+        pairs = [(r["x_measured"][:-1], r["u"], r["x_measured"][1:]) for r in runs]
+        if c.runs == 1:  # one run: split in time
+            x, u, xn = pairs[0]
+            m = int(round(c.train_fraction * len(x)))
+            return dict(train=(x[:m], u[:m], xn[:m]), holdout=(x[m:], u[m:], xn[m:]), run=runs[0])
+        m = int(round(c.train_fraction * c.runs))  # several runs: whole runs go to training or to the hold-out set
+        if not 0 < m < c.runs:
+            raise ValueError(f"{system_name}: {c.runs} runs leave no run for training or hold-out at fraction "
+                             f"{c.train_fraction}; use at least {int(np.ceil(1 / (1 - c.train_fraction)))} runs")
+        stack = lambda ps: tuple(np.concatenate([p[k] for p in ps]) for k in range(3))
+        return dict(train=stack(pairs[:m]), holdout=stack(pairs[m:]), run=runs[0])
     return _cached(prof, system_name, "data", make)
 
 
@@ -233,13 +247,19 @@ def ensemble_weights(system_name, profile=None):
     def make():
         ens, _ = trained_ensemble(system_name, prof)
         pred, target = holdout_predictions(system, ens, training_data(system_name, prof)["holdout"])
+        if c.normalise:  # every state component counts alike, whatever its unit
+            scale = np.maximum(target.std(0), 1e-12)
+            pred, target = pred / scale, target / scale
         G = gram(pred, target)
         cfg = replace(c, epochs=scaled(c.epochs, prof.epoch_scale))
         a_s, h_s = adam_weights(pred, target, cfg, simplex=True)
         a_a, h_a = adam_weights(pred, target, cfg, simplex=False)
         L = ens.L
-        return dict(equal=np.full(L, 1 / L), different=a_s, different_affine=a_a,
-                    exact_simplex=exact_weights(G, True), exact_affine=exact_weights(G, False),
+        exact_s, exact_a = exact_weights(G, True), exact_weights(G, False)
+        if c.method not in ("adam", "exact"):
+            raise ValueError(f"unknown weight method {c.method!r}: use 'adam' or 'exact'")
+        return dict(equal=np.full(L, 1 / L), different=a_s if c.method == "adam" else exact_s, different_affine=a_a,
+                    adam_simplex=a_s, exact_simplex=exact_s, exact_affine=exact_a,
                     G=G, history_simplex=h_s, history_affine=h_a)
     return _cached(prof, system_name, "weights", make)
 

@@ -71,8 +71,8 @@ def test_an_edit_recomputes_exactly_the_stages_that_depend_on_it(copy):
     assert run(copy)[0]["computed"] == []
 
     # a function the training stage uses: training and everything downstream, not the data or test set
-    edit(copy / "kmpc" / "knode.py", "    epochs, batch_size, dt = config.epochs, config.batch_size, system.dt\n",
-         "    epochs, batch_size, dt = config.epochs, config.batch_size, system.dt  # edited\n")
+    edit(copy / "kmpc" / "knode.py", "    batch_size = M if config.full_batch else config.batch_size\n",
+         "    batch_size = M if config.full_batch else config.batch_size  # edited\n")
     assert run(copy)[0]["computed"] == ["ensemble", "weights", "closed_loop"]
 
     # the simulation: every stage (the data feed training)
