@@ -1,4 +1,4 @@
-"""Command line: ``python -m kmpc reproduce|report|bench|clean``."""
+"""Command line: ``python -m kmpc reproduce|report|bench|clean|assign|grade``."""
 from __future__ import annotations
 
 import argparse
@@ -277,6 +277,8 @@ def parser():
     b.add_argument("--system", default="pendulum")
     b.add_argument("--steps", type=int, default=200)
     b.add_argument("--profile", choices=profiles, help=f"default ${ENV_VAR}, else quick")
+    sub.add_parser("assign", help="write the student copies of the exercises (exercises/student/); see kmpc.course")
+    sub.add_parser("grade", help="grade a folder of submitted exercise notebooks: python -m kmpc grade FOLDER")
     c = sub.add_parser("clean",
                        help="remove stage-cache entries whose inputs (code, parameters, profile, seed) changed")
     c.add_argument("--profile", choices=profiles, help=f"default ${ENV_VAR}, else paper")
@@ -286,6 +288,10 @@ def parser():
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] in (["assign"], ["grade"]):  # the course's commands: kmpc.course
+        from .course import main as course_main
+        return course_main(argv)
     args = parser().parse_args(argv)
     check_environment()
     if args.cmd == "reproduce":

@@ -22,17 +22,16 @@ def run(system_name="pendulum", steps=200, profile=None):
     model = models["EnKNODE Different"]
     r = np.random.default_rng([0, 99])
     x0, x_ref = system.sample_task(r, (steps + c.N) * system.mpc_dt)
-    ours = c.solver
-    tag = lambda s: " (ours)" if s == ours else ""
-    h = "" if c.hessian == "exact" else f" ({c.hessian})"
-    # the reference: the paper-style formulation, exact Hessian, solved tightly
-    variants = {"Opti/MX/IPOPT (reference)": dict(method="opti", solver="ipopt", hessian="exact", tol=1e-12),
-                f"compiled model{h}, IPOPT" + tag("ipopt"): dict(method="fast", solver="ipopt"),
-                f"compiled model{h}, SQP + IPOPT fallback" + tag("sqpmethod"): dict(method="fast", solver="sqpmethod")}
+    # the reference: the paper-style formulation, exact Hessian, solved tightly; then ours and two routes beside it
+    variants = {"Opti/MX/IPOPT (reference)": dict(method="opti"),
+                "compiled SQP, exact Hessian, qrqp (ours)": dict(),
+                "compiled SQP, Gauss-Newton, HPIPM": dict(solver="hpipm", hessian="gauss-newton", max_iter=20),
+                "real-time iteration (another controller)": dict(rti=True)}
     ctrls, build = {}, {}
     for name, kw in variants.items():
         t0 = time.perf_counter()
-        ctrls[name] = pl.controller(system, model, **kw)
+        kw = dict(kw)
+        ctrls[name] = pl.controller(system, model, kw.pop("method", "fast"), **kw)
         build[name] = time.perf_counter() - t0
     ref_name = next(iter(variants))
     X = [x0]

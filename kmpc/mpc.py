@@ -72,15 +72,6 @@ class PredictionModel:
         return lambda x, u: rk4(fc, x, u, dt)
 
 
-QPSOL_OPTIONS = {  # quiet settings of the QP solvers tried inside sqpmethod
-    "qrqp": {"print_iter": False, "print_header": False},
-    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "polish": True, "max_iter": 20000}},
-    "proxqp": {"proxqp": {"eps_abs": 1e-10}},
-    "piqp": {},
-    "daqp": {},
-}
-
-
 @dataclass
 class SolveInfo:
     """What one solve did. ``X (N+1, nx)``, ``U (N, nu)``: the predicted plan (NaN if none)."""
@@ -107,8 +98,6 @@ class Nmpc:
         cfg = system.config.mpc if config is None else config
         if cfg.hessian not in ("exact", "gauss-newton"):
             raise ValueError(f"unknown Hessian {cfg.hessian!r}: use 'exact' or 'gauss-newton'")
-        if cfg.solver not in ("sqpmethod", "ipopt"):
-            raise ValueError(f"unknown solver {cfg.solver!r}: use 'sqpmethod' or 'ipopt'")
         self.system, self.model, self.config = system, model, cfg
         self.N, self.gamma, self.terminal_penalty = cfg.N, cfg.gamma, cfg.terminal_penalty
         self.solver, self.hessian, self.tol, self.max_iter = cfg.solver, cfg.hessian, cfg.tol, cfg.max_iter
@@ -182,7 +171,12 @@ class Nmpc:
 
 class ReferenceNmpc(Nmpc):
     """The paper's problem as written: CasADi Opti on MX, IPOPT with the exact Hessian, warm-started
-    with the shifted previous plan (``config.solver``, ``hessian`` and ``max_iter`` are not used)."""
+    with the shifted previous plan, solved tightly (``REFERENCE_TOL``; the solver settings of ``config``
+    are the compiled NMPC's and not used here; ``max_iter``: IPOPT's iteration limit)."""
+
+    def __init__(self, system, model, config=None, dt=None, max_iter=3000):
+        self.ipopt_max_iter = max_iter
+        super().__init__(system, model, config, dt)
 
     def _build(self):
         s, nx, nu, N = self.system, self.system.nx, self.system.nu, self.N
@@ -202,7 +196,8 @@ class ReferenceNmpc(Nmpc):
         opti.subject_to(X[:, 0] == x0)
         opti.subject_to(pN <= self.gamma + sl)
         opti.subject_to(sl >= 0)
-        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": self.tol})
+        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": REFERENCE_TOL,
+                                                     "max_iter": self.ipopt_max_iter})
         self._opti = dict(opti=opti, X=X, U=U, s=sl, x0=x0, Xr=Xr, Ur=Ur, P=Pm)
 
     def _solve(self, x0, Xr, Ur, P):
@@ -230,109 +225,339 @@ class ReferenceNmpc(Nmpc):
         return ok, stats, X, U, float(sl)
 
 
+def stage_derivatives(system, model, dt, exact=True):
+    """One RK4 step with its derivatives, written out from the one-hidden-layer structure of the MLP.
+
+    Returns a CasADi Function ``(x, u[, lam]) -> (x_next, J[, H])``: ``J = d x_next / d[x; u]`` and
+    (``exact``) ``H`` the Hessian of ``lam' x_next`` in ``[x; u]``. With ``h = tanh(W1 z + b1)`` the
+    MLP's Jacobian is ``W2 diag(1 - h^2) W1`` and the Hessian of ``m' mlp`` is
+    ``W1' diag((W2' m) (-2 h (1 - h^2))) W1``; the RK4 stage inputs are affine in the stage slopes, so
+    ``Hess(lam' x_next) = sum_i M_i' Hess(mu_i' f)(z_i) M_i`` with ``M_i = d z_i / d z`` and ``mu_i`` the
+    adjoint of slope i. Measured: the Jacobian costs about one evaluation of the step (CasADi's AD
+    of the same step 2.5-7x more, and its second derivatives take minutes of gcc for the quadrotor).
+    The MLP is written column by column so that gcc vectorises ``tanh``.
+    """
+    nx, nu = system.nx, system.nu
+    nz = nx + nu
+    x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+    if model.weights is None:  # no residual: AD of the first-principles step is cheap
+        xn = rk4(lambda a, b: system.f(a, b, model.params), x, u, dt)
+        z = ca.vertcat(x, u)
+        if not exact:
+            return ca.Function("FJ", [x, u], [xn, ca.jacobian(xn, z)])
+        lam = ca.MX.sym("lam", nx)
+        return ca.Function("FJH", [x, u, lam], [xn, ca.jacobian(xn, z), ca.hessian(ca.dot(lam, xn), z)[0]])
+    W1, b1, W2, b2 = (np.asarray(a, float) for a in model.weights)
+    zs, ms = ca.MX.sym("z", nz), ca.MX.sym("m", nx)
+    f_nom = system.f(zs[:nx], zs[nx:], model.params)
+    J_nom = ca.Function("J_nom", [zs], [ca.jacobian(f_nom, zs)])
+    H_nom = ca.Function("H_nom", [zs, ms], [ca.hessian(ca.dot(ms, f_nom), zs)[0]])
+    W1c = [ca.DM(W1[:, i]) for i in range(nz)]
+    W2r = [ca.DM(W2[k]) for k in range(nx)]
+    JW = [[ca.DM(W2[k] * W1[:, i]) for i in range(nz)] for k in range(nx)]
+    HW = {(i, j): ca.DM(W1[:, i] * W1[:, j]) for i in range(nz) for j in range(i, nz)}
+
+    def slope(y, v):  # f(z), its Jacobian, and what the Hessian needs
+        z = ca.vertcat(y, v)
+        h = ca.tanh(_hidden(z, W1c, b1))  # the hidden layer of casadi_bridge.mlp, kept for the derivatives
+        dh = 1 - h * h
+        f = system.f(y, v, model.params) + ca.vertcat(*[ca.dot(W2r[k], h) for k in range(nx)]) + ca.DM(b2)
+        J = J_nom(z) + ca.vertcat(*[ca.horzcat(*[ca.dot(JW[k][i], dh) for i in range(nz)]) for k in range(nx)])
+        return z, h, dh, f, J
+
+    def hessian_of(z, h, dh, m):  # Hessian of m' f at z
+        wm = W2r[0] * m[0]
+        for k in range(1, nx):
+            wm = wm + W2r[k] * m[k]
+        c = wm * (-2 * h * dh)
+        Hm = [[None] * nz for _ in range(nz)]
+        for i in range(nz):
+            for j in range(i, nz):
+                Hm[i][j] = Hm[j][i] = ca.dot(HW[(i, j)], c)
+        return H_nom(z, m) + ca.blockcat(Hm)
+
+    Sx, E = ca.DM.eye(nz)[:nx, :], ca.DM.eye(nz)[nx:, :]
+    c_in = [0, dt / 2, dt / 2, dt]
+    y, S, stages = x, ca.MX(Sx), []
+    for i in range(4):
+        z, h, dh, f, J = slope(y, u)
+        M = ca.vertcat(S, ca.MX(E))
+        D = ca.mtimes(J, M)
+        stages.append((z, h, dh, f, J, M, D))
+        if i < 3:
+            y, S = x + c_in[i + 1] * f, Sx + c_in[i + 1] * D
+    k, D = [st[3] for st in stages], [st[6] for st in stages]
+    xn = x + dt / 6 * (k[0] + 2 * k[1] + 2 * k[2] + k[3])
+    Jn = Sx + dt / 6 * (D[0] + 2 * D[1] + 2 * D[2] + D[3])
+    if not exact:
+        return ca.Function("FJ", [x, u], [xn, Jn])
+    lam = ca.MX.sym("lam", nx)
+    Jy = [st[4][:, :nx] for st in stages]
+    mu = [None] * 4  # adjoints of the four slopes for lam' x_next
+    mu[3] = dt / 6 * lam
+    mu[2] = dt / 3 * lam + dt * ca.mtimes(Jy[3].T, mu[3])
+    mu[1] = dt / 3 * lam + dt / 2 * ca.mtimes(Jy[2].T, mu[2])
+    mu[0] = dt / 6 * lam + dt / 2 * ca.mtimes(Jy[1].T, mu[1])
+    Hs = 0
+    for i in range(4):
+        z, h, dh, f, J, M, _ = stages[i]
+        Hs = Hs + ca.mtimes([M.T, hessian_of(z, h, dh, mu[i]), M])
+    return ca.Function("FJH", [x, u, lam], [xn, Jn, 0.5 * (Hs + Hs.T)])
+
+
+def step_function(system, model, dt):
+    """One RK4 step of ``model`` as a CasADi Function ``F(x, u)``, the MLP written column by column."""
+    x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
+    if model.weights is None:
+        f = lambda a, b: system.f(a, b, model.params)
+    else:
+        f = lambda a, b: system.f(a, b, model.params) + mlp(ca.vertcat(a, b), *model.weights, columnwise=True)
+    return ca.Function("F", [x, u], [rk4(f, x, u, dt)])
+
+
+def _hidden(z, W1c, b1):
+    """``W1 z + b1`` as a sum of columns (vector operations over the hidden units)."""
+    a = ca.DM(b1)
+    for i, col in enumerate(W1c):
+        a = a + col * z[i]
+    return a
+
+
 class CompiledNmpc(Nmpc):
-    """The same problem on a compiled model: the RK4 step as generated C (with its Jacobian and, for
-    ``hessian='exact'``, its second derivatives), gcc -O3, mapped over the horizon; the MLP written
-    column by column so that gcc vectorises it. ``hessian='gauss-newton'`` compiles the step and its
-    Jacobian only and gives the solver the Hessian without the dynamics' curvature (``hess_lag``;
-    exact and constant for this quadratic cost and terminal constraint). ``solver='sqpmethod'``: SQP
-    (``qpsol``, default qrqp, at most 100 iterations) warm-started with the previous primal-dual
-    solution, IPOPT re-solving when SQP stops short; ``solver='ipopt'``: warm-started IPOPT. Without
-    multipliers to start from (first step, after a failure) IPOPT starts cold, with its default
-    barrier parameter.
+    """The same problem, solved fast: a full-step SQP on one compiled C function per problem.
+
+    * Decision vector stage-wise, ``[x_0 u_0 | ... | x_{N-1} u_{N-1} s | x_N]``: the slack is an extra
+      input of the last stage and the terminal row is written in stage N-1 (the linearised dynamics
+      substituted), so the QP has the optimal-control structure.
+    * ``qpdata(w, p, mu, lam_dyn) -> (H, g, A, lba, uba, lbx, ubx)`` builds each QP in one call of
+      generated C (gcc -O3), from :func:`stage_derivatives` mapped over the horizon. ``hessian='exact'``:
+      the Hessian of the Lagrangian (the dynamics' curvature weighted by their multipliers, the
+      terminal constraint's by its own); ``'gauss-newton'``: without the dynamics' curvature.
+    * The QP (``config.solver``: ``'qrqp'``, an active-set solver that gives exact solutions and takes
+      the indefinite exact Hessian; ``'hpipm'``, Riccati-based, for Gauss-Newton only) is warm-started
+      with the last multipliers; an iteration whose QP fails is retried with the Gauss-Newton Hessian.
+    * Warm start: the previous primal-dual solution shifted by one step, the new tail simulated.
+    * Stops when the step, scaled by the input range, is below ``config.tol``, or when the quadratic
+      convergence predicts it (``n^3 / n_prev^2 < tol`` with ``n < 1e-2``; exact Hessian).
+    * The worst case is bounded: at most ``config.max_iter`` SQP iterations (three times as many
+      for the first solve and after a failed step) and 200 active-set iterations per QP. A step that does not converge within them is a failed step (the base class
+      applies the shifted previous plan and counts it). ``config.rti``: one iteration per sample,
+      the real-time iteration of acados (a different controller: it does not solve to convergence).
     """
 
-    def __init__(self, system, model, config=None, dt=None, qpsol="qrqp"):
-        self.qpsol = qpsol
-        super().__init__(system, model, config, dt)
-
     def _build(self):
-        s, nx, nu, N = self.system, self.system.nx, self.system.nu, self.N
-        gn = self.hessian == "gauss-newton"
-        Fe = compiled_step(self.system, self.model, self.dt, second_order=not gn)
-        # decision vector w = [x_0, ..., x_N, u_0, ..., u_{N-1}, s] (time-major, as numpy's ravel)
-        w = ca.MX.sym("w", nx * (N + 1) + nu * N + 1)
+        s, N, nx, nu = self.system, self.N, self.system.nx, self.system.nu
+        exact = self.hessian == "exact"
+        if self.solver not in QP_SOLVERS:
+            raise ValueError(f"unknown QP solver {self.solver!r}: use one of {sorted(QP_SOLVERS)}")
+        if self.solver == "hpipm" and exact:
+            raise ValueError("HPIPM needs a convex QP: use hessian='gauss-newton' with it (or solver='qrqp')")
+        self.nus = [nu] * (N - 1) + [nu + 1] + [0]
+        self.off = [int(v) for v in np.cumsum([0] + [nx + self.nus[k] for k in range(N)])]
+        self.nw = self.off[N] + nx
+        self.ix = np.array([self.off[k] + np.arange(nx) for k in range(N + 1)])
+        self.iu = np.array([self.off[k] + nx + np.arange(nu) for k in range(N)])
+        self.islk = self.off[N - 1] + nx + nu
+        self.gap_rows = np.arange(N * nx).reshape(N, nx)
+        FJ = stage_derivatives(s, self.model, self.dt, exact)
+        w = ca.MX.sym("w", self.nw)
         p = ca.MX.sym("p", nx + nx * (N + 1) + nu * N + nx * nx)
-        X = ca.reshape(w[: nx * (N + 1)], nx, N + 1)
-        U = ca.reshape(w[nx * (N + 1): -1], nu, N)
-        sl = w[-1]
-        x0, o = p[:nx], nx
-        Xr = ca.reshape(p[o: o + nx * (N + 1)], nx, N + 1)
+        mu, lam_dyn = ca.MX.sym("mu"), ca.MX.sym("lam_dyn", nx, N)
+        o = nx
+        Xr = ca.reshape(p[o:o + nx * (N + 1)], nx, N + 1)
         o += nx * (N + 1)
-        Ur = ca.reshape(p[o: o + nu * N], nu, N)
+        Ur = ca.reshape(p[o:o + nu * N], nu, N)
         o += nu * N
         Pm = ca.reshape(p[o:], nx, nx)
-        Xn = Fe.map(N)(X[:, :N], U)
-        E, V = X[:, :N] - Xr[:, :N], U - Ur
+        X = ca.horzcat(*[w[self.off[k]:self.off[k] + nx] for k in range(N + 1)])
+        U = ca.horzcat(*[w[self.off[k] + nx:self.off[k] + nx + nu] for k in range(N)])
+        sl = w[self.islk]
         eN = X[:, N] - Xr[:, N]
-        pN = ca.bilin(Pm, eN, eN)
-        J = ca.sumsqr(ca.mtimes(np.linalg.cholesky(self.Q).T, E)) + ca.sumsqr(ca.mtimes(np.linalg.cholesky(self.R).T, V)) \
-            + pN + self.terminal_penalty * sl
-        g = ca.vertcat(X[:, 0] - x0, ca.vec(Xn - X[:, 1:]), pN - sl)
-        nlp = {"x": w, "p": p, "f": J, "g": g}
-        hess = {}
-        if gn:
-            # Gauss-Newton: the Hessian of the Lagrangian without the dynamics' curvature. The cost and
-            # the terminal constraint are quadratic, so what is left is exact and constant in w.
-            lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.shape[0])
-            H = lam_f * ca.hessian(J, w)[0] + lam_g[-1] * ca.hessian(pN, w)[0]
-            hess = {"ipopt": {"hess_lag": ca.Function("H", [w, p, lam_f, lam_g], [ca.triu(H)])},
-                    "sqpmethod": {"hess_lag": ca.Function("H", [w, p, lam_f, lam_g], [H])}}
-        base = {"print_level": 0, "sb": "yes", "tol": self.tol, "max_iter": self.max_iter}
-        ipopt = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, {"print_time": False, **hess.get("ipopt", {}), "ipopt": base | {
-            "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9,
-            "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-6}})
-        # without multipliers from a previous solve (first step, after a failure) IPOPT starts with its
-        # default barrier parameter: mu_init = 1e-6 from a guess that is not near a solution stalls
-        self._cold = ca.nlpsol("nmpc_ipopt_cold", "ipopt", nlp, {"print_time": False, **hess.get("ipopt", {}), "ipopt": base})
-        if self.solver == "ipopt":
-            self._solvers = [ipopt]
+        Pe2 = 2 * ca.mtimes(Pm, eN)
+        if exact:  # the multiplier of F_{N-1} - x_N in the NLP: its gap multiplier plus mu 2 P e_N
+            res = FJ.map(N)(X[:, :N], U, ca.horzcat(lam_dyn[:, :N - 1], lam_dyn[:, N - 1] + mu * Pe2))
         else:
-            # SQP first; if it stops short of 'Solve_Succeeded', IPOPT re-solves from the same start
-            qp_opts = QPSOL_OPTIONS.get(self.qpsol, {}) | {"error_on_fail": False}
-            sqp = ca.nlpsol("nmpc_sqp", "sqpmethod", nlp, dict(
-                print_time=False, qpsol=self.qpsol, print_header=False, print_iteration=False, print_status=False,
-                qpsol_options=qp_opts,
-                tol_pr=self.tol, tol_du=self.tol, max_iter=100, **hess.get("sqpmethod", {})))
-            self._solvers = [sqp, ipopt]
-        ng = nx * (N + 1) + 1
-        self._lbg = np.r_[np.zeros(ng - 1), -np.inf]
-        self._ubg = np.r_[np.zeros(ng - 1), self.gamma]
-        self._lbw = np.r_[np.full(nx * (N + 1), -np.inf), np.tile(s.u_min, N), 0.0]
-        self._ubw = np.r_[np.full(nx * (N + 1), np.inf), np.tile(s.u_max, N), np.inf]
-        self._lam = None
+            res = FJ.map(N)(X[:, :N], U)
+        Xn, J = res[0], res[1]
+        nz = nx + nu
+        Wc = np.block([[2 * self.Q, np.zeros((nx, nu))], [np.zeros((nu, nx)), 2 * self.R]])
+        blocks = []
+        for k in range(N):
+            Hk = ca.MX(Wc) + (res[2][:, k * nz:(k + 1) * nz] if exact else 0)
+            blocks.append(ca.diagcat(Hk, ca.MX(1, 1)) if k == N - 1 else Hk)
+        blocks.append(2 * (1 + mu) * Pm)  # the exact curvature of e'Pe (cost and constraint)
+        H = ca.diagcat(*blocks)
+        g = ca.vertcat(*sum([[2 * ca.mtimes(self.Q, X[:, k] - Xr[:, k]), 2 * ca.mtimes(self.R, U[:, k] - Ur[:, k])]
+                             for k in range(N)], []), ca.MX(self.terminal_penalty), Pe2)
+        rows, rhs, eye = [], [], ca.MX(ca.DM.eye(nx))
+        for k in range(N):
+            row = ([ca.MX(nx, self.off[k])] if self.off[k] else []) + [J[:, k * nz:(k + 1) * nz]]
+            row += ([ca.MX(nx, 1)] if k == N - 1 else []) + [-eye]
+            if self.nw - self.off[k + 1] - nx:
+                row.append(ca.MX(nx, self.nw - self.off[k + 1] - nx))
+            rows.append(ca.horzcat(*row))
+            rhs.append(X[:, k + 1] - Xn[:, k])
+        cN = Xn[:, N - 1] - X[:, N]
+        rows.append(ca.horzcat(ca.MX(1, self.off[N - 1]), ca.mtimes(Pe2.T, J[:, (N - 1) * nz:]), ca.MX(-1), ca.MX(1, nx)))
+        A = ca.vertcat(*rows)
+        lba = ca.vertcat(*rhs, -1e20)
+        uba = ca.vertcat(*rhs, self.gamma - ca.bilin(Pm, eN, eN) + sl - ca.dot(Pe2, cN))
+        lbw, ubw = np.full(self.nw, -1e20), np.full(self.nw, 1e20)
+        lbw[self.iu.ravel()], ubw[self.iu.ravel()] = np.tile(s.u_min, N), np.tile(s.u_max, N)
+        lbw[self.islk] = 0.0
+        first = np.zeros(self.nw)
+        first[:nx] = 1  # x_0 is fixed by its bounds
+        d0 = ca.vertcat(p[:nx] - w[:nx], ca.MX(self.nw - nx, 1))
+        lbx = (1 - first) * ca.fmax(ca.DM(lbw) - w, -1e20) + first * d0
+        ubx = (1 - first) * ca.fmin(ca.DM(ubw) - w, 1e20) + first * d0
+        self.qpdata = compiled(ca.Function("qpdata", [w, p, mu, lam_dyn], [H, g, A, lba, uba, lbx, ubx]), self.model.name)
+        # the l1 merit function's parts: the cost, and the violation of the dynamics and the terminal set
+        cost = sum(ca.bilin(self.Q, X[:, k] - Xr[:, k], X[:, k] - Xr[:, k]) + ca.bilin(self.R, U[:, k] - Ur[:, k],
+                   U[:, k] - Ur[:, k]) for k in range(N)) + ca.bilin(Pm, eN, eN) + self.terminal_penalty * sl
+        Xn_only = step_function(s, self.model, self.dt).map(N)(X[:, :N], U)
+        violation = ca.sum1(ca.fabs(ca.vec(X[:, 1:] - Xn_only))) + ca.fmax(0, ca.bilin(Pm, eN, eN) - self.gamma - sl)
+        self.merit_parts = compiled(ca.Function("merit", [w, p], [cost, violation]), self.model.name)
+        self.na = A.shape[0]
+        struct = {"h": H.sparsity(), "a": A.sparsity()}
+        if self.solver == "hpipm":
+            opts = {"N": N, "nx": [nx] * (N + 1), "nu": self.nus, "ng": [0] * (N - 1) + [1, 0], "error_on_fail": False,
+                    "hpipm": {"mode": "robust", "iter_max": 50, "warm_start": 0,
+                              **{k: 1e-10 for k in ("res_g_max", "res_b_max", "res_d_max", "res_m_max")}}}
+        else:
+            opts = {"print_iter": False, "print_header": False, "error_on_fail": False, "max_iter": QP_MAX_ITER}
+        self.qp = ca.conic("nmpc_qp", self.solver, struct, opts)
+        self._prox = PROXIMAL * ca.DM.eye(self.nw)
+        self.qp_prox = ca.conic("nmpc_qp_prox", self.solver, {"h": (H + self._prox).sparsity(), "a": A.sparsity()}, opts)
+        self.sim = step_function(s, self.model, self.dt)
+        self.scale = np.ones(self.nw)
+        self.scale[self.iu.ravel()] = np.tile(s.u_max - s.u_min, N)
+        self._pd, self._converged, self._reference = None, False, None
+        self.stats.update(qp_failures=0, iterations=[])
+
+    def reset(self):
+        super().reset()
+        self._pd, self._converged = None, False
+
+    def _step(self, w, p, mu, lam_dyn, lam_a, lam_x):
+        """One SQP step's QP, with retries when the active-set solver fails (it can on an indefinite
+        Hessian or from poor multipliers): warm, then cold, then Gauss-Newton with a proximal term
+        ``PROXIMAL * I`` (which changes the step, not the solution the iteration converges to)."""
+        zero = np.zeros_like(lam_dyn)
+        for attempt in range(3):
+            if attempt != 1:  # attempt 1 retries the same QP from a cold start
+                d = self.qpdata(w, p, mu, lam_dyn if attempt == 0 else zero)
+            qp, H = (self.qp, d[0]) if attempt < 2 else (self.qp_prox, d[0] + self._prox)
+            warm = dict(lam_a0=lam_a, lam_x0=lam_x) if attempt == 0 else {}
+            sol = qp(h=H, g=d[1], a=d[2], lba=d[3], uba=d[4], lbx=d[5], ubx=d[6], **warm)
+            if qp.stats()["success"] and np.all(np.isfinite(np.asarray(sol["x"]))):
+                return sol
+            self.stats["qp_failures"] += 1
+        return None
+
+    def _second_opinion(self, x0, Xr, Ur, P):
+        """The reference formulation (IPOPT, exact Hessian) from the shifted last plan, at most
+        ``SECOND_OPINION_ITER`` iterations: ``(X, U, slack)`` if it solves, else ``None``. Needed on the
+        pendulum's transients, where the full-step SQP meets indefinite QPs it cannot solve."""
+        if self._reference is None:
+            self._reference = ReferenceNmpc(self.system, self.model, self.config, self.dt, SECOND_OPINION_ITER)
+        self._reference._warm = self._warm
+        ok, _, X, U, sl = self._reference._solve(x0, Xr, Ur, P)
+        return (X, U, sl) if ok and np.all(np.isfinite(U)) else None
+
+    def _line_search(self, w, dw, p, nu):
+        """The step length: the full step when it lowers the l1 merit ``cost + nu * violation`` (or is
+        already small: near the solution SQP converges quadratically with full steps), else the first
+        of 1/2, 1/4, 1/8 that does (else the full step). Keeps the full-step SQP from cycling when
+        the active set changes, e.g. as the terminal set stops binding."""
+        if np.max(np.abs(dw) / self.scale) < 1e-3 or self.config.rti:
+            return 1.0
+        merit = lambda v: (lambda c: float(c[0]) + nu * float(c[1]))(self.merit_parts(v, p))
+        m0 = merit(w)
+        for t in (1.0, 0.5, 0.25, 0.125):
+            if merit(w + t * dw) < m0:
+                return t
+        return 1.0
+
+    def _pack(self, X, U, sl):
+        w = np.zeros(self.nw)
+        w[self.ix.ravel()], w[self.iu.ravel()], w[self.islk] = X.ravel(), U.ravel(), sl
+        return w
+
+    def _start(self, x0, Xr, Ur):
+        """The first iterate: the shifted primal-dual solution, else a roll-out of the model from x0."""
+        nx, N = self.system.nx, self.N
+        if self._pd is not None:
+            wp, mu, lam_a, lam_x = self._pd
+            X, U, sl = wp[self.ix], wp[self.iu], wp[self.islk]
+            tail = np.asarray(self.sim(X[-1], U[-1])).ravel()
+            G = lam_a[self.gap_rows]
+            return self._pack(np.vstack([x0, X[2:], tail]), np.vstack([U[1:], U[-1]]), sl), mu, lam_a, lam_x, \
+                np.vstack([G[1:], G[-1]]).T
+        _, U = self._guess(x0, Xr, Ur)  # the shifted last plan after a failure, else u_ref
+        U = np.clip(U, self.system.u_min, self.system.u_max)
+        X = [x0]
+        for k in range(N):
+            X.append(np.asarray(self.sim(X[-1], U[k])).ravel())
+        return self._pack(np.array(X), U, 0.0), 0.0, np.zeros(self.na), np.zeros(self.nw), np.zeros((nx, N))
 
     def _solve(self, x0, Xr, Ur, P):
-        nx, nu, N = self.system.nx, self.system.nu, self.N
-        Xg, Ug = self._guess(x0, Xr, Ur)
-        w0 = np.r_[Xg.ravel(), Ug.ravel(), 0.0]
-        p = np.r_[x0, Xr.ravel(), Ur.ravel(), np.ravel(P, order="F")]
-        args = dict(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
-        if self._lam is not None:
-            args.update(lam_g0=self._lam[0], lam_x0=self._lam[1])
-        solvers = self._solvers if self._lam is not None else [self._cold]
-        for attempt, solver in enumerate(solvers):
-            try:
-                sol = solver(**args)
-                stats = solver.stats()
-                # sqpmethod can report success while stopping short ('Search_Direction_Becomes_Too_Small')
-                ok = bool(stats["success"]) and stats["return_status"] != "Search_Direction_Becomes_Too_Small"
-            except RuntimeError as err:  # a solver that throws is a failed step, not a crash
-                sol, stats, ok = None, {"return_status": f"error: {err}"[:200]}, False
-            if ok:
+        nx, N = self.system.nx, self.N
+        p = np.r_[x0, np.ravel(Xr), np.ravel(Ur), np.ravel(P, order="F")]
+        w, mu, lam_a, lam_x, lam_dyn = self._start(x0, Xr, Ur)
+        start = (w, mu, lam_a, lam_x) if self._pd is not None else None
+        exact, zero = self.hessian == "exact", np.zeros((nx, N))
+        ok, it, steps, status, nu_merit = False, 0, [], "iteration budget reached", 0.0
+        # a start from a converged plan gets the real-time budget; the first solve and the one after a
+        # failed step (the loop's start-up and recovery) get three times as much
+        budget = self.max_iter if self._converged else RECOVERY_BUDGET * self.max_iter
+        while it < budget:
+            it += 1
+            sol = self._step(w, p, mu, lam_dyn if exact else zero, lam_a, lam_x)
+            if sol is None:
+                status = "QP failed (every retry)"
                 break
-            if attempt + 1 < len(solvers):
+            dw = np.asarray(sol["x"]).ravel()
+            qp_a, qp_x = np.asarray(sol["lam_a"]).ravel(), np.asarray(sol["lam_x"]).ravel()
+            nu_merit = max(nu_merit, 2 * float(np.max(np.abs(qp_a))))
+            t = self._line_search(w, dw, p, nu_merit)
+            w = w + t * dw
+            lam_a, lam_x = lam_a + t * (qp_a - lam_a), lam_x + t * (qp_x - lam_x)
+            mu = max(float(lam_a[-1]), 0.0)
+            lam_dyn = lam_a[self.gap_rows].T
+            scale = self.scale.copy()
+            scale[self.islk] = max(1.0, abs(w[self.islk]))
+            n = float(np.max(np.abs(t * dw) / scale))
+            steps.append(n)
+            if self.config.rti:
+                ok, status = True, "one real-time iteration"
+                break
+            predicted = exact and len(steps) >= 2 and steps[-2] > 0 and n < 1e-2 and n ** 3 / steps[-2] ** 2 < self.tol
+            if n < self.tol or predicted:
+                ok, status = True, "converged"
+                break
+        ok = ok and bool(np.all(np.isfinite(w)))
+        if not ok:  # a second opinion, within its own budget, before the step counts as failed
+            second = self._second_opinion(x0, Xr, Ur, P)
+            if second is not None:
                 self.stats["retries"] += 1
-        if sol is None:
-            return False, stats, np.full((N + 1, nx), np.nan), np.full((N, nu), np.nan), np.nan
-        w = np.asarray(sol["x"]).ravel()
-        if ok:
-            self._lam = (np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel())
-        else:
-            self._lam = None
-        X = w[: nx * (N + 1)].reshape(N + 1, nx)
-        U = w[nx * (N + 1): nx * (N + 1) + nu * N].reshape(N, nu)
-        return ok, stats, X, U, float(w[-1])
+                X2, U2, sl2 = second
+                self._pd, self._converged = (self._pack(X2, U2, sl2), 0.0, np.zeros(self.na), np.zeros(self.nw)), False
+                self.stats["iterations"].append(it)
+                return True, {"return_status": "solved by IPOPT (second opinion)", "iter_count": it}, X2, U2, sl2
+        # after a failed step the next one starts from this one's start, the last converged plan shifted:
+        # a failed iterate can be far off (measured: QPs that fail from it in the steps after)
+        self._pd = (w, mu, lam_a, lam_x) if ok else start
+        self._converged = ok
+        self.stats["iterations"].append(it)
+        return ok, {"return_status": status, "iter_count": it}, w[self.ix], w[self.iu], float(w[self.islk])
+
+
+REFERENCE_TOL = 1e-12  # IPOPT's tolerance in the reference formulation
+QP_SOLVERS = ("qrqp", "hpipm")
+QP_MAX_ITER = 200  # active-set iterations per QP (bounds the worst case)
+PROXIMAL = 1e-6    # the proximal term of the last QP retry
+RECOVERY_BUDGET = 3  # SQP budget factor for a start that is not a converged plan
+SECOND_OPINION_ITER = 100  # IPOPT's budget when it re-solves a step the SQP could not
 
 
 NMPC_METHODS = {"opti": ReferenceNmpc, "fast": CompiledNmpc}
@@ -345,68 +570,49 @@ def make_nmpc(system, model, config=None, method="fast", **kwargs):
     return NMPC_METHODS[method](system, model, config, **kwargs)
 
 
-MAX_GENERATED_C = 5e6  # bytes; the pendulum's 960-unit ensemble needs about 1 MB
+MAX_GENERATED_C = 1e7  # bytes; the quadrotor ensemble's QP data are about 4 MB
 
 
-_COMPILED = {}  # per process: model digest -> compiled library (generating the C costs about a second)
+_COMPILED = {}  # per process: digest of the CasADi function -> compiled library
 
 
-def _model_digest(system, model, dt, second_order):
-    """A digest of everything the generated C depends on, to skip regenerating it within a process."""
-    h = hashlib.sha256(repr((system.name, sorted(system._params(model.params).items()), dt, second_order,
-                             ca.__version__)).encode())
-    for w in model.weights or ():
-        h.update(np.ascontiguousarray(w).tobytes())
-    return h.hexdigest()
+def compiled(fun, what="model"):
+    """``fun`` as generated C compiled with gcc (``build/casadi/``), loaded as a CasADi external.
 
-
-def compiled_step(system, model, dt, second_order=True):
-    """The RK4 step of ``model`` as a compiled CasADi external ``F(x, u)``, with ``jac_F`` and (if
-    ``second_order``) ``jac_jac_F``.
-
-    The library in ``build/casadi/`` is named by a digest of the generated C text itself (and the
-    compiler flags), so any change to the dynamics, the RK4 step, the MLP or the parameters compiles
-    a new one and an old library is never used for other dynamics. Concurrent workers compile to a
-    temporary name and rename.
+    The library is named by a digest of the generated C text itself and the compiler flags, so any
+    change to the dynamics, the RK4 step, the MLP, the problem or the parameters compiles a new one
+    and a library is never used for other code. Concurrent workers compile to a temporary name and
+    rename. Within a process, the same function (by its serialised form) is generated once.
     """
     from .profiles import ROOT
 
-    key = _model_digest(system, model, dt, second_order)
+    name = fun.name()
+    key = hashlib.sha256(fun.serialize().encode()).hexdigest()
     if key in _COMPILED:
-        return ca.external("F", _COMPILED[key])
-    x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
-    if model.weights is None:
-        fx = lambda xx, uu: system.f(xx, uu, model.params)
-    else:
-        fx = lambda xx, uu: system.f(xx, uu, model.params) + mlp(ca.vertcat(xx, uu), *model.weights, columnwise=True)
-    F = ca.Function("F", [x, u], [rk4(fx, x, u, dt)], ["x", "u"], ["xn"])
-    JF = F.jacobian()
+        return ca.external(name, _COMPILED[key])
     folder = ROOT / "build" / "casadi"
     folder.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
-        cg = ca.CodeGenerator("step.c")
-        for fun in (F, JF, JF.jacobian()) if second_order else (F, JF):
-            cg.add(fun)
+        cg = ca.CodeGenerator(f"{name}.c")
+        cg.add(fun)
         cg.generate(tmp + os.sep)
-        src = pathlib.Path(tmp) / "step.c"
+        src = pathlib.Path(tmp) / f"{name}.c"
         text = src.read_bytes()
         if len(text) > MAX_GENERATED_C:
-            raise RuntimeError(
-                f"{model.name}: the generated C for the MPC model is {len(text) / 1e6:.1f} MB (limit "
-                f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes. This happens for the learned "
-                f"quadrotor models (second derivatives of 13 outputs in 17 inputs): use hessian='gauss-newton'.")
-        lib = folder / f"step_{hashlib.sha256(text + ' '.join(GCC_FLAGS).encode()).hexdigest()[:20]}.so"
+            raise RuntimeError(f"{what}: the generated C for the MPC is {len(text) / 1e6:.1f} MB (limit "
+                               f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes")
+        lib = folder / f"{name}_{hashlib.sha256(text + ' '.join(GCC_FLAGS).encode()).hexdigest()[:20]}.so"
         if not lib.exists():
             if shutil.which("gcc") is None:
                 raise RuntimeError("gcc not found: the fast NMPC compiles its model with gcc. Install it "
                                    "(Debian: apt-get install gcc) or use the reference formulation, method='opti'.")
-            out = pathlib.Path(tmp) / "step.so"
+            out = pathlib.Path(tmp) / f"{name}.so"
             res = subprocess.run(["gcc", *GCC_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True)
             if res.returncode != 0:
-                raise RuntimeError(f"gcc failed to compile the MPC model:\n{res.stderr[-2000:]}")
+                raise RuntimeError(f"gcc failed to compile the MPC ({what}):\n{res.stderr[-2000:]}")
             os.replace(out, lib)
     _COMPILED[key] = str(lib)
-    return ca.external("F", str(lib))
+    return ca.external(name, str(lib))
 
 
 GCC_FLAGS = ("-fPIC", "-shared", "-O3", "-ffast-math", "-march=native")

@@ -57,10 +57,12 @@ class MpcConfig:
     rho: float                    # Proposition 1: rho > 1
     gamma: float                  # terminal set X_f = {e : e'Pe <= gamma}
     terminal_penalty: float       # CHOICE: exact-penalty weight on the terminal-set slack
-    solver: str                   # 'sqpmethod' (SQP, IPOPT as second opinion) or 'ipopt'
-    hessian: str                  # 'exact' or 'gauss-newton'
-    tol: float
-    max_iter: int                 # IPOPT's iteration budget (SQP stops at 100)
+    # how the compiled NMPC solves it (kmpc.mpc.CompiledNmpc); the reference solves with IPOPT to 1e-12
+    solver: str = "qrqp"          # CHOICE (measured): the QP solver of the SQP, 'qrqp' or 'hpipm'
+    hessian: str = "exact"        # CHOICE (measured): 'exact' (3 iterations a step) or 'gauss-newton' (7)
+    tol: float = 1e-10            # the SQP step, scaled by the input range, at convergence
+    max_iter: int = 10            # CHOICE: the SQP iteration budget per step (a step over it is a counted failure)
+    rti: bool = False             # True: one SQP iteration per sample (real-time iteration, another controller)
 
 
 @dataclass(frozen=True)
@@ -93,9 +95,7 @@ PENDULUM = CaseStudy(
     weights=WeightConfig(lr=2e-3, weight_decay=1e-9,
                          epochs=1500),  # CHOICE: not given for the pendulum; the quadrotor's 1500
     mpc=MpcConfig(N=10, Q=np.diag([1.0, 0.1]), R=np.diag([1e-5]), rho=1.1, gamma=0.01,
-                  terminal_penalty=1e4,
-                  solver="sqpmethod",  # CHOICE (measured, `python -m kmpc bench`): SQP with IPOPT as second opinion
-                  hessian="exact", tol=1e-12, max_iter=3000),  # exact second derivatives (about 1 MB of C)
+                  terminal_penalty=1e4),
 )
 
 QUADROTOR = CaseStudy(
@@ -128,10 +128,6 @@ QUADROTOR = CaseStudy(
     mpc=MpcConfig(
         N=20, Q=np.diag([0.05] * 6 + [0.1] * 7), R=np.diag([0.001] * 4), rho=1.1, gamma=0.5,
         terminal_penalty=1e3,
-        solver="ipopt",               # CHOICE (measured): qrqp's dense QPs are slow at 13 states x 20 steps
-        hessian="gauss-newton",       # CHOICE (measured): a learned model's exact second derivatives are 17.5 MB of C
-        tol=1e-8,                     # CHOICE: Gauss-Newton converges linearly; 1e-12 sits below its noise floor
-        max_iter=300,                 # CHOICE: a step that needs more is counted failed (shifted plan), not waited for
     ),
 )
 

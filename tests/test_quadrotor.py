@@ -77,8 +77,8 @@ def test_fast_nmpc_matches_the_opti_reference(quad, hessian):
     """Same problem, same optimum: the compiled formulation (exact or Gauss-Newton Hessian) against
     the paper-style Opti/MX one, both solved to 1e-12."""
     model = PredictionModel("nominal", "nominal")
-    ref = pl.controller(quad, model, method="opti", solver="ipopt", hessian="exact", tol=1e-12)
-    fast = pl.controller(quad, model, hessian=hessian, tol=1e-12, max_iter=3000)
+    ref = pl.controller(quad, model, method="opti")
+    fast = pl.controller(quad, model, hessian=hessian, max_iter=100)
     x, x_ref = quad.sample_task(np.random.default_rng(3), 2.0)
     for k in range(3):
         win = reference_window(x_ref, 10 * k, M.N, 10)
@@ -96,9 +96,9 @@ def test_bad_quadrotor_inputs_raise(quad):
         quad.f(np.zeros(13), np.zeros(3))
 
 
-def test_learned_equilibrium_lies_on_the_unit_sphere_and_the_gauss_newton_mpc_solves(quad):
-    """A learned residual moves the equilibrium; it is searched on |q| = 1, and the Gauss-Newton
-    NMPC (compiled first derivatives only) solves with the learned model."""
+def test_learned_equilibrium_lies_on_the_unit_sphere_and_the_compiled_mpc_solves(quad):
+    """A learned residual moves the equilibrium; it is searched on |q| = 1, and the compiled NMPC
+    (structured SQP, exact Hessian written from the MLP's structure) solves with the learned model."""
     from kmpc.casadi_bridge import wide_mlp
     from kmpc.knode import make_ensemble
     rng = np.random.default_rng(4)
@@ -115,7 +115,7 @@ def test_learned_equilibrium_lies_on_the_unit_sphere_and_the_gauss_newton_mpc_so
     assert abs(np.linalg.norm(quad.part(x_eq, "quaternion")) - 1) < 1e-9
     assert np.max(np.abs(np.asarray(model.continuous(quad, x_eq, u_eq)))) < 1e-8
     ctl = pl.controller(quad, model)
-    assert ctl.nmpc.hessian == "gauss-newton"
+    assert ctl.nmpc.hessian == "exact"
     x0, x_ref = quad.sample_task(np.random.default_rng(5), 2.0)
     for k in range(3):
         u_k, info = ctl(x0, reference_window(x_ref, 10 * k, M.N, 10))

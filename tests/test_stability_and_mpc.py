@@ -46,10 +46,15 @@ def test_descent_condition_holds_on_the_true_model(pendulum):
 
 
 def small_ensemble_model(pendulum):
+    """Two small KNODE models trained briefly on transitions of the true pendulum, as an ensemble."""
+    from kmpc.knode import train
+    from kmpc.systems import rk4
     rng = np.random.default_rng(0)
-    ens = make_ensemble(pendulum, [16, 32], seed=1, x=rng.normal(size=(50, 2)), u=rng.normal(size=(50, 1)))
-    W1, b1, W2, b2 = wide_mlp(ens)
-    return PredictionModel("small", "nominal", (W1, b1, 0.1 * W2, 0.1 * b2))
+    x, u = rng.uniform(-1, 1, (512, 2)) * [0.8, 3.0], rng.uniform(-8, 8, (512, 1))
+    xn = rk4(lambda a, b: pendulum.f(a, b, "true"), x, u, pendulum.dt)
+    ens = make_ensemble(pendulum, [16, 32], seed=1, x=x, u=u)
+    train(pendulum, ens, x, u, xn, replace(pendulum.config.training, epochs=100), seed=0)
+    return PredictionModel("small", "nominal", wide_mlp(ens))
 
 
 @pytest.mark.parametrize("which", ["nominal", "ensemble"])
