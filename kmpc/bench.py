@@ -22,10 +22,9 @@ def run(system_name="pendulum", steps=200, profile=None):
     model = models["EnKNODE Different"]
     r = np.random.default_rng([0, 99])
     x0, x_ref = system.sample_task(r, (steps + c.N) * system.mpc_dt)
-    # the reference: the paper-style formulation, exact Hessian, solved tightly; then ours and two routes beside it
+    # the reference: the paper-style formulation, exact Hessian, solved tightly; then ours and the real-time iteration beside it
     variants = {"Opti/MX/IPOPT (reference)": dict(method="opti"),
                 "compiled SQP, exact Hessian, qrqp (ours)": dict(),
-                "compiled SQP, Gauss-Newton, HPIPM": dict(solver="hpipm", hessian="gauss-newton", max_iter=20),
                 "real-time iteration (another controller)": dict(rti=True)}
     ctrls, build = {}, {}
     for name, kw in variants.items():
