@@ -243,6 +243,19 @@ def clean(args):
     print(f"{verb} {len(removed)} stale cache entries ({name}, seeds {', '.join(map(str, seeds))})")
 
 
+def sensitivity(args):
+    """Run the named variants' prediction claims over seeds, merge them into figures/sensitivity.json, rewrite
+    the report."""
+    from .report import figures_dir, write_report
+    from .sensitivity import VARIANTS, run
+    names = list(VARIANTS) if args.variants == ["all"] else args.variants
+    try:
+        run(names, range(args.seeds), "paper", scheduler=args.scheduler)
+    except ValueError as err:
+        raise SystemExit(f"python -m kmpc: {err}") from None
+    print(f"report: {write_report(figures_dir(ROOT))}")
+
+
 def cached_seeds(name):
     """The seeds of profile ``name`` that have a stage cache."""
     base = ROOT / "build" / name
@@ -277,6 +290,11 @@ def parser():
     b.add_argument("--system", default="pendulum")
     b.add_argument("--steps", type=int, default=200)
     b.add_argument("--profile", choices=profiles, help=f"default ${ENV_VAR}, else quick")
+    v = sub.add_parser("sensitivity", help="the prediction claims (F1, F2) under named variants of our choices")
+    v.add_argument("--variants", nargs="+", default=["headline"], metavar="NAME",
+                   help="variants of kmpc.sensitivity.VARIANTS (default: headline); 'all' for every one")
+    v.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1 (default 3)")
+    v.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://HOST:8786); default 2 local processes")
     sub.add_parser("assign", help="write the student copies of the exercises (exercises/student/); see kmpc.course")
     sub.add_parser("grade", help="grade a folder of submitted exercise notebooks: python -m kmpc grade FOLDER")
     c = sub.add_parser("clean",
@@ -300,6 +318,8 @@ def main(argv=None):
         report(args)
     elif args.cmd == "clean":
         clean(args)
+    elif args.cmd == "sensitivity":
+        sensitivity(args)
     else:
         if args.profile:
             os.environ[ENV_VAR] = args.profile

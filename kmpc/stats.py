@@ -1,0 +1,43 @@
+"""The uncertainty of a verdict: intervals for our numbers, and what the paper's own n = 30 runs allow.
+
+A share of runs ("Different beats Equal in 60 % of the runs") is a binomial count: ours gets a
+Wilson interval, the paper's a two-sided binomial test against a coin flip. A reduction of medians
+("Equal's median MSE 18 % below the single models'") gets a bootstrap interval over test runs; the
+paper gives no per-run values, so its own noise cannot be computed.
+"""
+from __future__ import annotations
+
+from math import comb
+
+import numpy as np
+
+
+def binomial_two_sided_p(k, n, p0=0.5):
+    """Exact two-sided binomial test of ``k`` successes in ``n`` trials against ``p0``."""
+    pk = [comb(n, i) * p0 ** i * (1 - p0) ** (n - i) for i in range(n + 1)]
+    return float(min(1.0, sum(q for q in pk if q <= pk[k] * (1 + 1e-12))))
+
+
+def wilson_interval(k, n, z=1.96):
+    """The 95 % Wilson score interval of the share ``k / n``, in %."""
+    if n == 0:
+        return float("nan"), float("nan")
+    ph = k / n
+    centre = (ph + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(ph * (1 - ph) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100 * (centre - half), 100 * (centre + half)
+
+
+def reduction_pct(singles, ensemble):
+    """``100 (1 - median(ensemble) / median(singles))``: ``singles (L, n)`` pooled, ``ensemble (n,)``."""
+    return float(100 * (1 - np.median(ensemble) / np.median(singles)))
+
+
+def bootstrap_reduction(singles, ensemble, n_boot=2000, seed=0):
+    """95 % bootstrap interval of :func:`reduction_pct`, resampling test runs (columns) with replacement."""
+    singles, ensemble = np.asarray(singles, float), np.asarray(ensemble, float)
+    n = ensemble.size
+    idx = np.random.default_rng(seed).integers(0, n, (n_boot, n))
+    pooled = singles[:, idx].transpose(1, 0, 2).reshape(n_boot, -1)
+    red = 100 * (1 - np.median(ensemble[idx], axis=1) / np.median(pooled, axis=1))
+    return float(np.percentile(red, 2.5)), float(np.percentile(red, 97.5))
