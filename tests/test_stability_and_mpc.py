@@ -95,18 +95,23 @@ def test_bad_solver_inputs_raise(pendulum):
         make_nmpc(pendulum, nominal, method="magic")
     with pytest.raises(ValueError, match="unknown Hessian"):
         CompiledNmpc(pendulum, nominal, replace(C, hessian="bfgs"))
-    with pytest.raises(ValueError, match="unknown solver"):
+    with pytest.raises(ValueError, match="unknown QP solver"):
         CompiledNmpc(pendulum, nominal, replace(C, solver="snopt"))
     with pytest.raises(ValueError, match="Q must be"):
         CompiledNmpc(pendulum, nominal, replace(C, Q=np.eye(3)))
 
 
 def test_failed_solve_is_counted_and_falls_back(pendulum):
+    """Over the SQP's budget IPOPT re-solves (a counted retry); if that fails too, the step is a
+    counted failure and the shifted previous plan is applied."""
     m = CompiledNmpc(pendulum, PredictionModel("nominal", "nominal"))
     win, ur, P = np.tile([0.2, 0.0], (C.N + 1, 1)), np.zeros((C.N, 1)), np.diag([36.0, 0.12])
     u_ok, info = m.solve(np.array([0.1, 0.0]), win, ur, P)
-    assert info.success
-    m._lbg[0], m._ubg[0] = 1.0, -1.0
+    assert info.success and m.stats["retries"] == 0
+    m.max_iter = 0  # no SQP iteration allowed: the second opinion must solve it
+    u_2, info = m.solve(np.array([0.1, 0.0]), win, ur, P)
+    assert info.success and "second opinion" in info.status and m.stats["retries"] == 1
+    m._second_opinion = lambda *args: None  # and now neither solves
     u_fb, info = m.solve(np.array([0.1, 0.0]), win, ur, P)
     assert info.fallback and not info.success
     assert m.stats["failures"] == 1 and m.stats["fallbacks"] == 1
