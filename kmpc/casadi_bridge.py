@@ -37,14 +37,20 @@ def mlp(z, W1, b1, W2, b2, columnwise=False):
         if not columnwise:
             return ca.mtimes(W2, ca.tanh(ca.mtimes(W1, z) + b1)) + b2
         W1, b1, W2, b2 = (np.asarray(w, float) for w in (W1, b1, W2, b2))
-        a = ca.DM(b1)
-        for i in range(W1.shape[1]):
-            a = a + ca.DM(W1[:, i]) * z[i]
-        h = ca.tanh(a)
+        h = ca.tanh(hidden_columnwise(z, W1, b1))
         return ca.vertcat(*[ca.dot(ca.DM(W2[k]), h) for k in range(W2.shape[0])]) + ca.DM(b2)
     tanh = getattr(z, "tanh", None)
     h = (z @ W1.T + b1).tanh() if tanh is not None else np.tanh(z @ W1.T + b1)
     return h @ W2.T + b2
+
+
+def hidden_columnwise(z, W1, b1):
+    """``W1 z + b1`` for a CasADi column ``z`` as a sum of columns of ``W1`` (numeric): vector
+    operations over the hidden units, which gcc vectorises in generated C."""
+    a = ca.DM(b1)
+    for i in range(W1.shape[1]):
+        a = a + ca.DM(W1[:, i]) * z[i]
+    return a
 
 
 def residual_function(nx, nu, weights, name="d"):

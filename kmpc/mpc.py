@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .casadi_bridge import mlp
+from .casadi_bridge import hidden_columnwise, mlp
 from .systems import rk4
 
 
@@ -109,7 +109,7 @@ class Nmpc:
         if not np.all(system.u_min <= system.u_max):
             raise ValueError(f"input bounds are empty: u_min {system.u_min} > u_max {system.u_max}")
         self.stats = dict(solves=0, failures=0, fallbacks=0, retries=0, slack_active=0, times=[])
-        self._warm, self._lam = None, None
+        self._warm = None
         self._build()
 
     def _build(self):  # pragma: no cover - abstract
@@ -126,7 +126,7 @@ class Nmpc:
         return np.vstack([x0] + [Xr[k] for k in range(1, self.N + 1)]), Ur.copy()
 
     def reset(self):
-        self._warm, self._lam = None, None
+        self._warm = None
 
     def solve(self, x0, x_ref, u_ref, P):
         """First input for state ``x0`` given references ``x_ref (N+1, nx)``, ``u_ref (N, nu)`` and terminal ``P``.
@@ -252,14 +252,13 @@ def stage_derivatives(system, model, dt, exact=True):
     f_nom = system.f(zs[:nx], zs[nx:], model.params)
     J_nom = ca.Function("J_nom", [zs], [ca.jacobian(f_nom, zs)])
     H_nom = ca.Function("H_nom", [zs, ms], [ca.hessian(ca.dot(ms, f_nom), zs)[0]])
-    W1c = [ca.DM(W1[:, i]) for i in range(nz)]
     W2r = [ca.DM(W2[k]) for k in range(nx)]
     JW = [[ca.DM(W2[k] * W1[:, i]) for i in range(nz)] for k in range(nx)]
     HW = {(i, j): ca.DM(W1[:, i] * W1[:, j]) for i in range(nz) for j in range(i, nz)}
 
     def slope(y, v):  # f(z), its Jacobian, and what the Hessian needs
         z = ca.vertcat(y, v)
-        h = ca.tanh(_hidden(z, W1c, b1))  # the hidden layer of casadi_bridge.mlp, kept for the derivatives
+        h = ca.tanh(hidden_columnwise(z, W1, b1))  # the hidden layer of casadi_bridge.mlp, kept for the derivatives
         dh = 1 - h * h
         f = system.f(y, v, model.params) + ca.vertcat(*[ca.dot(W2r[k], h) for k in range(nx)]) + ca.DM(b2)
         J = J_nom(z) + ca.vertcat(*[ca.horzcat(*[ca.dot(JW[k][i], dh) for i in range(nz)]) for k in range(nx)])
@@ -313,14 +312,6 @@ def step_function(system, model, dt):
     else:
         f = lambda a, b: system.f(a, b, model.params) + mlp(ca.vertcat(a, b), *model.weights, columnwise=True)
     return ca.Function("F", [x, u], [rk4(f, x, u, dt)])
-
-
-def _hidden(z, W1c, b1):
-    """``W1 z + b1`` as a sum of columns (vector operations over the hidden units)."""
-    a = ca.DM(b1)
-    for i, col in enumerate(W1c):
-        a = a + col * z[i]
-    return a
 
 
 class CompiledNmpc(Nmpc):

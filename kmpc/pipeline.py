@@ -26,6 +26,7 @@ from .casadi_bridge import wide_mlp
 from .cluster import run_tasks
 from .ensemble import adam_weights, exact_weights, gram
 from .knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
+from .metrics import single_names
 from .mpc import PredictionModel
 from .profiles import get_profile
 from .progress import progress
@@ -350,10 +351,6 @@ def closed_loop_runs(system_name, names=None, profile=None, processes=2, schedul
             res[name][i] = out
         return res
     return _cached(prof, system_name, "closed_loop", make, extra=() if everything else tuple(names))
-
-
-def single_names(models):
-    return [n for n in models if n.startswith("KNODE")]
 
 
 def prediction_study(system_name, profile=None):

@@ -18,6 +18,7 @@ import numpy as np
 
 from .paper_claims import CLAIMS
 from .profiles import PROFILES, ROOT, output_root
+from .metrics import ensembles_below_singles
 from .stats import binomial_two_sided_p, bootstrap_reduction, reduction_pct, wilson_interval
 
 
@@ -54,10 +55,7 @@ def _value(d, where):
 
 def _f4_single_case(d):
     sc = _get(d, "F4_cl_quad", "single_case")
-    if sc is None:
-        return None
-    singles = [v for k, v in sc.items() if k.startswith("KNODE")]
-    return bool(max(sc["EnKNODE Equal"], sc["EnKNODE Different"]) < min(singles))
+    return None if sc is None else ensembles_below_singles(sc)
 
 
 # (claim key, figure, what is claimed, kind, where ours is in one seed's results: a key path or a function)
