@@ -441,9 +441,9 @@ class CompiledNmpc(Nmpc):
             warm = dict(lam_a0=lam_a, lam_x0=lam_x) if attempt == 0 else {}
             sol = qp(h=H, g=d[1], a=d[2], lba=d[3], uba=d[4], lbx=d[5], ubx=d[6], **warm)
             if qp.stats()["success"] and np.all(np.isfinite(np.asarray(sol["x"]))):
-                return sol
+                return sol, d
             self.stats["qp_failures"] += 1
-        return None
+        return None, None
 
     def _second_opinion(self, x0, Xr, Ur, P):
         """The reference formulation (IPOPT, exact Hessian) from the shifted last plan, at most
@@ -455,15 +455,25 @@ class CompiledNmpc(Nmpc):
         ok, _, X, U, sl = self._reference._solve(x0, Xr, Ur, P)
         return (X, U, sl) if ok and np.all(np.isfinite(U)) else None
 
-    def _line_search(self, w, dw, p, nu):
-        """The step length: the full step when it lowers the l1 merit ``cost + nu * violation`` (or is
-        already small: near the solution SQP converges quadratically with full steps), else the first
-        of 1/2, 1/4, 1/8 that does (else the full step). Keeps the full-step SQP from cycling when
-        the active set changes, e.g. as the terminal set stops binding."""
+    def _merit_at_iterate(self, w, d, Xr, Ur, P, nu):
+        """The l1 merit at the current iterate from this iteration's QP data (its equality rows hold
+        the dynamics' gaps), without another pass of the model over the horizon."""
+        X, U, sl = w[self.ix], w[self.iu], w[self.islk]
+        e, v, eN = X[:-1] - Xr[:-1], U - Ur, X[-1] - Xr[-1]
+        terminal = float(eN @ P @ eN)
+        cost = float(np.sum((e @ self.Q) * e) + np.sum((v @ self.R) * v)) + terminal + self.terminal_penalty * sl
+        gaps = np.asarray(d[3]).ravel()[:self.N * self.system.nx]
+        return cost + nu * (float(np.sum(np.abs(gaps))) + max(0.0, terminal - self.gamma - sl))
+
+    def _line_search(self, w, dw, p, nu, m0):
+        """The step length: the full step when it lowers the l1 merit ``cost + nu * violation`` (``m0`` at
+        ``w``; or when the step is already small: near the solution SQP converges quadratically with
+        full steps), else the first of 1/2, 1/4, 1/8 that does (else the full step). Keeps the
+        full-step SQP from cycling when the active set changes, e.g. as the terminal set stops binding."""
         if np.max(np.abs(dw) / self.scale) < 1e-3 or self.config.rti:
             return 1.0
         merit = lambda v: (lambda c: float(c[0]) + nu * float(c[1]))(self.merit_parts(v, p))
-        m0 = merit(w)
+        m0 = m0()
         for t in (1.0, 0.5, 0.25, 0.125):
             if merit(w + t * dw) < m0:
                 return t
@@ -503,14 +513,14 @@ class CompiledNmpc(Nmpc):
         budget = self.max_iter if self._converged else RECOVERY_BUDGET * self.max_iter
         while it < budget:
             it += 1
-            sol = self._step(w, p, mu, lam_dyn if exact else zero, lam_a, lam_x)
+            sol, d = self._step(w, p, mu, lam_dyn if exact else zero, lam_a, lam_x)
             if sol is None:
                 status = "QP failed (every retry)"
                 break
             dw = np.asarray(sol["x"]).ravel()
             qp_a, qp_x = np.asarray(sol["lam_a"]).ravel(), np.asarray(sol["lam_x"]).ravel()
             nu_merit = max(nu_merit, 2 * float(np.max(np.abs(qp_a))))
-            t = self._line_search(w, dw, p, nu_merit)
+            t = self._line_search(w, dw, p, nu_merit, lambda: self._merit_at_iterate(w, d, Xr, Ur, P, nu_merit))
             w = w + t * dw
             lam_a, lam_x = lam_a + t * (qp_a - lam_a), lam_x + t * (qp_x - lam_x)
             mu = max(float(lam_a[-1]), 0.0)

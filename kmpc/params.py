@@ -33,7 +33,8 @@ class TrainConfig:
     batch_size: int               # CHOICE: not given; mini-batches, shuffled per epoch
     input_std_floor: object = 1e-3  # CHOICE: smallest spread that standardises the inputs [x, u]
     standardise_inputs: bool = True   # CHOICE: the MLP sees (z - mean) / spread (the paper does not say)
-    keep_best_epoch: bool = True  # CHOICE: each model keeps its best epoch (the paper: not said; literal: the last)
+    keep_best_epoch: bool = False  # the paper's text: "trained for 500 epochs", so each model keeps its last epoch;
+                                   # True: each model keeps its best epoch (a variant, kmpc.sensitivity)
     full_batch: bool = False      # True: one Adam step per epoch on all samples
     bootstrap: bool = False       # True: each model trains on its own resample of the data (deep ensembles)
 

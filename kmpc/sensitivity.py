@@ -25,9 +25,10 @@ class Variant:
 
 
 VARIANTS = {v.name: v for v in [
-    Variant("headline", "our reading (best epoch, mini-batches of 128, standardised inputs, Adam weights)", {}),
-    Variant("last-epoch", "the paper's text read literally: each model keeps its last epoch, not its best",
-            {"training": {"keep_best_epoch": False}}),
+    Variant("headline", "the paper's text (last epoch, Adam weights); where it is silent ours (mini-batches of 128, "
+            "standardised inputs)", {}),
+    Variant("best-epoch", "each model keeps its best epoch, not its last (Adam at the paper's learning rate can jump "
+            "out of a low loss late in training)", {"training": {"keep_best_epoch": True}}),
     Variant("full-batch", "one Adam step per epoch on all samples (the paper does not mention mini-batches)",
             {"training": {"full_batch": True}}),
     Variant("raw-inputs", "no input standardisation (the paper does not mention it)",

@@ -30,9 +30,9 @@ def test_bootstrap_interval_holds_the_value_and_narrows_with_runs():
 
 
 def test_a_variant_changes_only_its_settings():
-    v = VARIANTS["last-epoch"]
+    v = VARIANTS["best-epoch"]
     case = variant_config(params.PENDULUM, v)
-    assert case.training.keep_best_epoch is False
+    assert case.training.keep_best_epoch is True
     assert replace(case, training=params.PENDULUM.training) == params.PENDULUM
     with pytest.raises(ValueError, match="no such settings"):
         variant_config(params.PENDULUM, Variant("bad", "", {"plant": {"m_true": 1.0}}))
