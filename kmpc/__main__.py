@@ -244,13 +244,17 @@ def clean(args):
 
 
 def sensitivity(args):
-    """Run the named variants' prediction claims over seeds, merge them into figures/sensitivity.json, rewrite
-    the report."""
+    """Run the named variants' prediction claims (or, with --closed-loop, the closed-loop claims) over seeds,
+    merge them into figures/sensitivity.json, rewrite the report."""
     from .report import figures_dir, write_report
-    from .sensitivity import VARIANTS, run
-    names = list(VARIANTS) if args.variants == ["all"] else args.variants
+    from .sensitivity import PREDICTION_VARIANTS, run, run_closed_loop
+    names = PREDICTION_VARIANTS if args.variants == ["all"] else args.variants
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
     try:
-        run(names, range(args.seeds), "paper", scheduler=args.scheduler)
+        if args.closed_loop:
+            run_closed_loop(names, seeds, args.systems, "paper", scheduler=args.scheduler)
+        else:
+            run(names, seeds, "paper", scheduler=args.scheduler)
     except ValueError as err:
         raise SystemExit(f"python -m kmpc: {err}") from None
     print(f"report: {write_report(figures_dir(ROOT))}")
@@ -290,10 +294,15 @@ def parser():
     b.add_argument("--system", default="pendulum")
     b.add_argument("--steps", type=int, default=200)
     b.add_argument("--profile", choices=profiles, help=f"default ${ENV_VAR}, else quick")
-    v = sub.add_parser("sensitivity", help="the prediction claims (F1, F2) under named variants of our choices")
+    v = sub.add_parser("sensitivity", help="the paper's claims under named variants of our choices (prediction; --closed-loop)")
     v.add_argument("--variants", nargs="+", default=["headline"], metavar="NAME",
                    help="variants of kmpc.sensitivity.VARIANTS (default: headline); 'all' for every one")
-    v.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1 (default 3)")
+    v.add_argument("--seeds", type=int, default=3, help="number of seeds (default 3)")
+    v.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    v.add_argument("--closed-loop", action="store_true",
+                   help="the closed-loop claims (F3, F4) instead: every controller's closed-loop study under the variant")
+    v.add_argument("--systems", nargs="+", default=["pendulum", "quadrotor"], choices=["pendulum", "quadrotor"],
+                   help="with --closed-loop: the case studies (default both)")
     v.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://HOST:8786); default 2 local processes")
     sub.add_parser("assign", help="write the student copies of the exercises (exercises/student/); see kmpc.course")
     sub.add_parser("grade", help="grade a folder of submitted exercise notebooks: python -m kmpc grade FOLDER")

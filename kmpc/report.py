@@ -249,10 +249,10 @@ def sensitivity_lines(folder):
     path = folder / "sensitivity.json"
     if not path.exists():
         return []
-    from .sensitivity import CLAIMS as S_CLAIMS, VARIANTS, table
+    from .sensitivity import CLAIMS as S_CLAIMS, CLOSED_LOOP_CLAIMS, VARIANTS, closed_loop_table, effects, table
     rows = table(json.loads(path.read_text()))
     claims = list(S_CLAIMS)
-    lines = ["", "## Sensitivity: what the prediction claims depend on", "",
+    lines = ["", "## Sensitivity: what the claims depend on", "",
              "Each variant changes one of our choices (`kmpc.sensitivity.VARIANTS`); median over the seeds run and the "
              "range in brackets. Written by `python -m kmpc sensitivity`.", "",
              "| variant | what it tests | " + " | ".join(claims) + " | seeds |", "|---|---|" + "---|" * len(claims) + "---|"]
@@ -261,6 +261,28 @@ def sensitivity_lines(folder):
                  f"{np.median(rows[name][c]):.1f} [{min(rows[name][c]):.1f} .. {max(rows[name][c]):.1f}]" for c in claims]
         n = max((len(v) for v in rows[name].values()), default=0)
         lines.append(f"| {name} | {VARIANTS[name].hypothesis} | " + " | ".join(cells) + f" | {n} |")
+    data = json.loads(path.read_text())
+    cl = closed_loop_table(data)
+    if cl:
+        claims = [c for c in CLOSED_LOOP_CLAIMS if any(cl[n][c] for n in cl)]
+        lines += ["", "Closed loop (`python -m kmpc sensitivity --closed-loop`): every controller's closed-loop study "
+                  "under the variant; F3's yes/no claim as 1 (holds) or 0.", "",
+                  "| variant | " + " | ".join(claims) + " | seeds |", "|---|" + "---|" * len(claims) + "---|"]
+        for name in [v for v in VARIANTS if v in cl]:
+            cells = ["-" if not cl[name][c] else
+                     f"{np.median(cl[name][c]):.1f} [{min(cl[name][c]):.1f} .. {max(cl[name][c]):.1f}]" for c in claims]
+            n = max((len(v) for v in cl[name].values()), default=0)
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {n} |")
+    eff = effects(data)
+    if eff:
+        lines += ["", "What each variant does to the claims with a paper value (`kmpc.sensitivity.effect`): the median "
+                  "change over the seeds both have, beside the headline's own range over seeds; 'closes the gap': every "
+                  "seed moves towards the paper and the median lands within half the headline's distance of it; 'no "
+                  "effect': the change is within the seed range; 'no gap': the headline's seeds already bracket the "
+                  "paper's value.", "", "| variant | claim | change | seed range | effect | seeds |", "|---|---|---|---|---|---|"]
+        for name in [v for v in VARIANTS if v in eff]:
+            for claim, e in eff[name].items():
+                lines.append(f"| {name} | {claim} | {e['shift']:+.1f} | {e['noise']:.1f} | {e['verdict']} | {e['seeds']} |")
     return lines
 
 

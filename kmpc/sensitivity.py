@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, replace
 
+import numpy as np
+
 from . import params
 from .cluster import run_tasks
 
@@ -44,7 +46,15 @@ VARIANTS = {v.name: v for v in [
             {"data": {"state_noise": 1e-3}}),
     Variant("four-circles", "the quadrotor's 4000 samples over four random circles, the hold-out a circle of its own",
             {"data": {"runs": 4}}, ("quadrotor",)),
+    # closed-loop variants: the trained models of the headline, another terminal set
+    Variant("no-terminal-set", "the terminal set carries much of the closed-loop result (the paper's gamma against "
+            "a set that never binds)", {"mpc": {"gamma": 1e9}}),
+    Variant("terminal-set-x10", "the terminal set carries much of the closed-loop result (gamma ten times the paper's)",
+            {"mpc": {"gamma_scale": 10.0}}),
 ]}
+
+# the variants that change the trained models (the others change only the controller: --closed-loop)
+PREDICTION_VARIANTS = [n for n, v in VARIANTS.items() if set(v.changes) != {"mpc"}]
 
 ORIGINAL = {"PENDULUM": params.PENDULUM, "QUADROTOR": params.QUADROTOR}  # before any variant is applied
 
@@ -60,11 +70,15 @@ CLAIMS = {  # our number of each prediction claim, in a prediction study's summa
 
 
 def variant_config(case, variant):
-    """``case`` (a :class:`kmpc.params.CaseStudy`) with ``variant``'s changes."""
+    """``case`` (a :class:`kmpc.params.CaseStudy`) with ``variant``'s changes (``gamma_scale``: the
+    terminal set's gamma times this factor)."""
     unknown = set(variant.changes) - {"training", "weights", "data", "mpc"}
     if unknown:
         raise ValueError(f"variant {variant.name}: no such settings {sorted(unknown)}")
-    return replace(case, **{k: replace(getattr(case, k), **v) for k, v in variant.changes.items()})
+    changes = {k: dict(v) for k, v in variant.changes.items()}
+    if "gamma_scale" in changes.get("mpc", {}):
+        changes["mpc"]["gamma"] = case.mpc.gamma * changes["mpc"].pop("gamma_scale")
+    return replace(case, **{k: replace(getattr(case, k), **v) for k, v in changes.items()})
 
 
 def _task(args):
@@ -89,6 +103,10 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise ValueError(f"unknown variants {unknown}: choose from {list(VARIANTS)}")
+    controller_only = [v for v in variants if v not in PREDICTION_VARIANTS]
+    if controller_only:
+        raise ValueError(f"variants {controller_only} change only the controller, not the predictions: "
+                         "run them with --closed-loop")
     tasks = [(v, s, profile_name, k) for v in variants for s in VARIANTS[v].systems for k in seeds]
     path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
     data = json.loads(path.read_text()) if path.exists() else {}
@@ -104,9 +122,189 @@ def table(data):
     """``{variant: {claim: [value per seed]}}`` from the merged results."""
     out = {}
     for name, per_system in data.items():
+        if name == "closed_loop":
+            continue
         row = {}
         for claim, (system_name, summary, key) in CLAIMS.items():
             seeds = per_system.get(system_name, {})
             row[claim] = [seeds[k][summary][key] for k in sorted(seeds, key=int)]
         out[name] = row
     return out
+
+
+# ---------------- the closed-loop claims (F3, F4) under a variant ----------------
+
+CLOSED_LOOP_CLAIMS = {  # our number of each closed-loop claim, in a closed-loop summary
+    "F3 Equal below singles, median steady-state error [%]": ("pendulum", "equal_ss_reduction_pct"),
+    "F3 Different below singles, median steady-state error [%]": ("pendulum", "different_ss_reduction_pct"),
+    "F3 both ensembles: lower median and narrower band [1 = yes]": ("pendulum", "ensembles_lower_both"),
+    "F4 Equal below KNODE-MPC, position MSE [%]": ("quadrotor", "position_reduction_equal_pct"),
+    "F4 Different below KNODE-MPC, position MSE [%]": ("quadrotor", "position_reduction_different_pct"),
+    "F4 Equal below KNODE-MPC, velocity MSE [%]": ("quadrotor", "velocity_reduction_equal_pct"),
+    "F4 Different below KNODE-MPC, velocity MSE [%]": ("quadrotor", "velocity_reduction_different_pct"),
+}
+
+
+def closed_loop_summary(system_name, runs):
+    """The closed-loop claims' numbers from ``runs`` (:func:`kmpc.pipeline.closed_loop_runs`), computed
+    as notebooks 04 (F3) and 06 (F4) compute them, with the solver's failed steps beside them."""
+    from . import metrics
+    from . import pipeline as pl
+    from .systems import make_system
+    system = make_system(system_name)
+    singles = metrics.single_names(runs)
+    solver = pl.solver_summary(runs, system.mpc_dt)
+    out = dict(fallbacks=sum(v["fallbacks"] for v in solver.values()),
+               median_solve_ms=float(np.median([v["median_solve_ms"] for v in solver.values()])))
+    if system_name == "pendulum":
+        err = metrics.tracking_errors(system, runs)
+        ss = {n: metrics.steady_state_error(e, system.dt, system.config.task["cl_step_period"], window=1.0,
+                                            skip=system.config.mpc.N) for n, e in err.items()}
+        ss[metrics.POOLED] = metrics.pool(ss, singles)
+        table = metrics.steady_state_table(ss, {n: {} for n in ss}, list(ss))
+        verdict = metrics.steady_state_verdict(table)
+        base = ss[metrics.POOLED]
+        out.update(equal_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.EQUAL], base),
+                   different_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.DIFFERENT], base),
+                   ensembles_lower_both=float(verdict["ensembles_lower_median"] and verdict["ensembles_lower_spread"]),
+                   **{k: float(v) for k, v in verdict.items()})
+    else:
+        pos = metrics.part_mse_runs(system, runs, "position")
+        vel = metrics.part_mse_runs(system, runs, "velocity")
+        out.update(metrics.mse_reductions(pos, vel, singles))
+    return out
+
+
+def run_closed_loop(variants, seeds, systems=("pendulum", "quadrotor"), profile_name="paper", processes=2,
+                    scheduler=None, path=None):
+    """The closed-loop claims of each (variant, system, seed), one after another, each study's runs as
+    tasks (:func:`kmpc.pipeline.closed_loop_runs`); merged into ``path`` under ``"closed_loop"``."""
+    from . import pipeline as pl
+    from .profiles import get_profile
+    from .results import clean
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variants {unknown}: choose from {list(VARIANTS)}")
+    path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
+    for name in variants:
+        for system_name in [s for s in systems if s in VARIANTS[name].systems]:
+            for seed in seeds:
+                attr, prof = system_name.upper(), get_profile(profile_name, seed)
+                models_of = pl.prediction_models
+                if set(VARIANTS[name].changes) == {"mpc"}:
+                    # only the controller changes: the headline's trained models (the MPC settings are
+                    # also read by the data stage, whose nominal MPC must stay the headline's)
+                    models = pl.prediction_models(system_name, prof)
+                    pl.prediction_models = lambda *args, **kwargs: models
+                setattr(params, attr, variant_config(ORIGINAL[attr], VARIANTS[name]))
+                try:
+                    runs = pl.closed_loop_runs(system_name, profile=prof, processes=processes, scheduler=scheduler)
+                    summary = closed_loop_summary(system_name, runs)
+                finally:
+                    setattr(params, attr, ORIGINAL[attr])
+                    pl.prediction_models = models_of
+                data = json.loads(path.read_text()) if path.exists() else {}
+                data.setdefault("closed_loop", {}).setdefault(name, {}).setdefault(system_name, {})[str(seed)] = \
+                    clean(summary)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(json.dumps(data, indent=1, sort_keys=True))
+    return json.loads(path.read_text())
+
+
+def closed_loop_table(data):
+    """``{variant: {claim: [value per seed]}}`` of the closed-loop results (``data["closed_loop"]``)."""
+    out = {}
+    for name, per_system in data.get("closed_loop", {}).items():
+        row = {}
+        for claim, (system_name, key) in CLOSED_LOOP_CLAIMS.items():
+            seeds = per_system.get(system_name, {})
+            row[claim] = [seeds[k][key] for k in sorted(seeds, key=int)]
+        out[name] = row
+    return out
+
+
+# ---------------- what a variant does to a claim, against the paper's value ----------------
+
+PAPER_VALUE = {  # the claim of this study -> the key of its reference value in kmpc.paper_claims
+    "F1 Equal below singles, one-step [%]": "F1_equal_vs_individual_median_reduction_pct",
+    "F1 Different below singles, one-step [%]": "F1_different_vs_individual_median_reduction_pct",
+    "F2 Different beats Equal, one-step [% of runs]": "F2_different_beats_equal_share_pct",
+    "F2 Equal beats the average model [% of runs]": "F2_equal_beats_average_share_pct",
+    "F2 Different beats the average model [% of runs]": "F2_different_beats_average_share_pct",
+    "F4 Equal below KNODE-MPC, position MSE [%]": "F4_position_mse_reduction_equal_pct",
+    "F4 Different below KNODE-MPC, position MSE [%]": "F4_position_mse_reduction_different_pct",
+    "F4 Equal below KNODE-MPC, velocity MSE [%]": "F4_velocity_mse_reduction_equal_pct",
+    "F4 Different below KNODE-MPC, velocity MSE [%]": "F4_velocity_mse_reduction_different_pct",
+}
+
+
+def effect(headline, variant, paper):
+    """What a variant does to one claim, from per-seed values of the headline and the variant (the same
+    seeds, in order) and the paper's value. Returns ``dict(shift, noise, verdict)``:
+
+    * ``shift``: the median over seeds of the paired change ``variant - headline``;
+    * ``noise``: the headline's range over seeds (what a change of seed alone does);
+    * ``verdict``: ``'closes the gap'`` when every seed moves towards the paper and the variant's median
+      lies within half of the headline's distance from it; ``'no effect'`` when ``|shift|`` is within the
+      seed noise; ``'away from the paper'`` when it moves the other way; else ``'partly'``; ``'no gap'``
+      when the headline's seeds already bracket the paper's value (``'no gap; the variant moves away'``
+      when the variant then moves by more than the seed noise).
+    """
+    h, v = np.asarray(headline, float), np.asarray(variant, float)
+    if h.size == 0 or h.size != v.size:
+        raise ValueError(f"need the same seeds for headline and variant, got {h.size} and {v.size} values")
+    d = v - h
+    shift, noise, gap = float(np.median(d)), float(np.ptp(h)), paper - float(np.median(h))
+    if h.min() <= paper <= h.max():
+        verdict = "no gap" if abs(shift) <= noise else "no gap; the variant moves away"
+    elif abs(shift) <= noise:
+        verdict = "no effect"
+    elif np.sign(shift) != np.sign(gap):
+        verdict = "away from the paper"
+    elif np.all(np.sign(d) == np.sign(gap)) and abs(paper - float(np.median(v))) <= 0.5 * abs(gap):
+        verdict = "closes the gap"
+    else:
+        verdict = "partly"
+    return dict(shift=shift, noise=noise, verdict=verdict)
+
+
+def effects(data):
+    """``{variant: {claim: effect(...)}}`` for every variant and every claim with a paper value, over the
+    seeds both the variant and the headline have (prediction and closed-loop claims)."""
+    from .paper_claims import CLAIMS as PAPER
+    out = {}
+    for rows, seeds_of in ((table(data), _seeds_prediction), (closed_loop_table(data), _seeds_closed_loop)):
+        head = rows.get("headline", {})
+        for name, row in rows.items():
+            if name == "headline":
+                continue
+            for claim, vals in row.items():
+                if claim not in PAPER_VALUE or not vals or not head.get(claim):
+                    continue
+                common = sorted(set(seeds_of(data, name, claim)) & set(seeds_of(data, "headline", claim)), key=int)
+                if not common:
+                    continue
+                hv = [_value_of(data, "headline", claim, k) for k in common]
+                vv = [_value_of(data, name, claim, k) for k in common]
+                out.setdefault(name, {})[claim] = effect(hv, vv, PAPER[PAPER_VALUE[claim]]) | dict(seeds=len(common))
+    return out
+
+
+def _seeds_prediction(data, name, claim):
+    if claim not in CLAIMS:
+        return []
+    return list(data.get(name, {}).get(CLAIMS[claim][0], {}))
+
+
+def _seeds_closed_loop(data, name, claim):
+    if claim not in CLOSED_LOOP_CLAIMS:
+        return []
+    return list(data.get("closed_loop", {}).get(name, {}).get(CLOSED_LOOP_CLAIMS[claim][0], {}))
+
+
+def _value_of(data, name, claim, seed):
+    if claim in CLAIMS:
+        system_name, summary, key = CLAIMS[claim]
+        return data[name][system_name][seed][summary][key]
+    system_name, key = CLOSED_LOOP_CLAIMS[claim]
+    return data["closed_loop"][name][system_name][seed][key]

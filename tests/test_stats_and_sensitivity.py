@@ -45,3 +45,49 @@ def test_the_table_reads_every_claim_per_seed():
     data = {"headline": {"pendulum": {"0": summary, "1": summary}, "quadrotor": {"0": summary}}}
     rows = table(data)["headline"]
     assert len(rows["F1 Equal below singles, one-step [%]"]) == 2 and len(rows["F2 Equal beats the average model [% of runs]"]) == 1
+
+
+def test_a_controller_variant_scales_the_terminal_set_and_stays_out_of_the_prediction_study():
+    from kmpc.sensitivity import PREDICTION_VARIANTS, run
+    case = variant_config(params.QUADROTOR, VARIANTS["terminal-set-x10"])
+    assert case.mpc.gamma == pytest.approx(10 * params.QUADROTOR.mpc.gamma)
+    assert replace(case, mpc=params.QUADROTOR.mpc) == params.QUADROTOR
+    assert "no-terminal-set" not in PREDICTION_VARIANTS and "best-epoch" in PREDICTION_VARIANTS
+    with pytest.raises(ValueError, match="--closed-loop"):
+        run(["no-terminal-set"], [0])
+
+
+def test_the_effect_of_a_variant_is_judged_against_the_seed_noise():
+    from kmpc.sensitivity import effect
+    head = [28.0, 27.0, 35.0]                       # a gap to the paper's 56.2, seed range 8
+    assert effect(head, [50.0, 52.0, 55.0], 56.2)["verdict"] == "closes the gap"
+    assert effect(head, [29.0, 26.0, 36.0], 56.2)["verdict"] == "no effect"
+    assert effect(head, [18.0, 15.0, 20.0], 56.2)["verdict"] == "away from the paper"
+    assert effect(head, [38.0, 30.0, 44.0], 56.2)["verdict"] == "partly"
+    assert effect([50.0, 60.0, 70.0], [50.0, 61.0, 69.0], 60.0)["verdict"] == "no gap"
+    e = effect(head, [50.0, 52.0, 55.0], 56.2)
+    assert e["shift"] == pytest.approx(22.0) and e["noise"] == pytest.approx(8.0)
+    with pytest.raises(ValueError, match="same seeds"):
+        effect(head, [1.0], 56.2)
+
+
+def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
+    """F4's reductions from synthetic runs whose position errors are known."""
+    from kmpc.sensitivity import closed_loop_summary
+    from kmpc.systems import make_system
+    quad = make_system("quadrotor")
+    K = 20
+
+    def run(offset):
+        x_ref = np.zeros((K + 1, quad.nx))
+        x_ref[:, 6] = 1.0                       # a unit quaternion
+        x = x_ref.copy()
+        x[:, 0] += offset                       # a constant position error: MSE = offset**2
+        return dict(x=x, x_ref=x_ref, u=np.zeros((K, quad.nu)), solve_time=np.full(K, 1e-3),
+                    slack=np.zeros(K), fallback=np.zeros(K, bool))
+    runs = {f"KNODE {j}": [run(1.0), run(1.0)] for j in range(1, 4)}
+    runs |= {"EnKNODE Equal": [run(0.5), run(0.5)], "EnKNODE Different": [run(1.0), run(1.0)]}
+    out = closed_loop_summary("quadrotor", runs)
+    assert out["position_reduction_equal_pct"] == pytest.approx(75.0)
+    assert out["position_reduction_different_pct"] == pytest.approx(0.0)
+    assert out["fallbacks"] == 0
