@@ -247,8 +247,14 @@ def sensitivity(args):
     """Run the named variants' prediction claims (or, with --closed-loop, the closed-loop claims) over seeds,
     merge them into figures/sensitivity.json, rewrite the report."""
     from .report import figures_dir, write_report
-    from .sensitivity import PREDICTION_VARIANTS, run, run_closed_loop
-    names = PREDICTION_VARIANTS if args.variants == ["all"] else args.variants
+    from .sensitivity import PREDICTION_VARIANTS, VARIANTS, run, run_closed_loop
+    if args.variants == ["all"]:
+        names = list(VARIANTS) if args.closed_loop else PREDICTION_VARIANTS
+    else:
+        names = args.variants
+    if args.systems != ["pendulum", "quadrotor"] and not args.closed_loop:
+        raise SystemExit("python -m kmpc: --systems applies to --closed-loop only (a prediction variant runs "
+                         "the systems it names)")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     try:
         if args.closed_loop:
@@ -296,7 +302,8 @@ def parser():
     b.add_argument("--profile", choices=profiles, help=f"default ${ENV_VAR}, else quick")
     v = sub.add_parser("sensitivity", help="the paper's claims under named variants of our choices (prediction; --closed-loop)")
     v.add_argument("--variants", nargs="+", default=["headline"], metavar="NAME",
-                   help="variants of kmpc.sensitivity.VARIANTS (default: headline); 'all' for every one")
+                   help="variants of kmpc.sensitivity.VARIANTS (default: headline); 'all': every one that changes the "
+                        "trained models (with --closed-loop: every one)")
     v.add_argument("--seeds", type=int, default=3, help="number of seeds (default 3)")
     v.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
     v.add_argument("--closed-loop", action="store_true",

@@ -254,8 +254,10 @@ def sensitivity_lines(folder):
     claims = list(S_CLAIMS)
     lines = ["", "## Sensitivity: what the claims depend on", "",
              "Each variant changes one of our choices (`kmpc.sensitivity.VARIANTS`); median over the seeds run and the "
-             "range in brackets. Written by `python -m kmpc sensitivity`.", "",
-             "| variant | what it tests | " + " | ".join(claims) + " | seeds |", "|---|---|" + "---|" * len(claims) + "---|"]
+             "range in brackets. Written by `python -m kmpc sensitivity`.", ""]
+    if rows:
+        lines += ["| variant | what it tests | " + " | ".join(claims) + " | seeds |",
+                  "|---|---|" + "---|" * len(claims) + "---|"]
     for name in [v for v in VARIANTS if v in rows]:
         cells = ["-" if not rows[name][c] else
                  f"{np.median(rows[name][c]):.1f} [{min(rows[name][c]):.1f} .. {max(rows[name][c]):.1f}]" for c in claims]
@@ -276,10 +278,12 @@ def sensitivity_lines(folder):
     eff = effects(data)
     if eff:
         lines += ["", "What each variant does to the claims with a paper value (`kmpc.sensitivity.effect`): the median "
-                  "change over the seeds both have, beside the headline's own range over seeds; 'closes the gap': every "
-                  "seed moves towards the paper and the median lands within half the headline's distance of it; 'no "
-                  "effect': the change is within the seed range; 'no gap': the headline's seeds already bracket the "
-                  "paper's value.", "", "| variant | claim | change | seed range | effect | seeds |", "|---|---|---|---|---|---|"]
+                  "paired change over the seeds both have (`seeds`), beside the headline's own range over all its seeds; "
+                  "'closes the gap': every seed moves towards the paper and the median lands within half the headline's "
+                  "distance of it; 'partly': towards it by less; 'past the paper': beyond it by more than half the gap; "
+                  "'no effect': the change is within the seed range; 'no gap': the headline's seeds already bracket the "
+                  "paper's value. A closed-loop variant run on one seed is judged on that seed's change against "
+                  "the headline's range over three.", "", "| variant | claim | change | seed range | effect | seeds |", "|---|---|---|---|---|---|"]
         for name in [v for v in VARIANTS if v in eff]:
             for claim, e in eff[name].items():
                 lines.append(f"| {name} | {claim} | {e['shift']:+.1f} | {e['noise']:.1f} | {e['verdict']} | {e['seeds']} |")

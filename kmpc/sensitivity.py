@@ -9,6 +9,7 @@ them into ``figures/sensitivity.json``; ``python -m kmpc report`` puts them in R
 """
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, replace
 
@@ -190,14 +191,15 @@ def run_closed_loop(variants, seeds, systems=("pendulum", "quadrotor"), profile_
         for system_name in [s for s in systems if s in VARIANTS[name].systems]:
             for seed in seeds:
                 attr, prof = system_name.upper(), get_profile(profile_name, seed)
-                models_of = pl.prediction_models
-                if set(VARIANTS[name].changes) == {"mpc"}:
-                    # only the controller changes: the headline's trained models (the MPC settings are
-                    # also read by the data stage, whose nominal MPC must stay the headline's)
-                    models = pl.prediction_models(system_name, prof)
-                    pl.prediction_models = lambda *args, **kwargs: models
-                setattr(params, attr, variant_config(ORIGINAL[attr], VARIANTS[name]))
+                case, models_of = variant_config(ORIGINAL[attr], VARIANTS[name]), pl.prediction_models
                 try:
+                    if set(VARIANTS[name].changes) == {"mpc"}:
+                        # only the controller changes: the headline's trained models (the MPC settings are
+                        # also read by the data stage, whose nominal MPC must stay the headline's); wrapped,
+                        # so that the closed-loop key still digests the source of prediction_models
+                        models = models_of(system_name, prof)
+                        pl.prediction_models = functools.wraps(models_of)(lambda *args, **kwargs: models)
+                    setattr(params, attr, case)
                     runs = pl.closed_loop_runs(system_name, profile=prof, processes=processes, scheduler=scheduler)
                     summary = closed_loop_summary(system_name, runs)
                 finally:
@@ -238,24 +240,28 @@ PAPER_VALUE = {  # the claim of this study -> the key of its reference value in 
 }
 
 
-def effect(headline, variant, paper):
+def effect(headline, variant, paper, headline_all=None):
     """What a variant does to one claim, from per-seed values of the headline and the variant (the same
     seeds, in order) and the paper's value. Returns ``dict(shift, noise, verdict)``:
 
     * ``shift``: the median over seeds of the paired change ``variant - headline``;
-    * ``noise``: the headline's range over seeds (what a change of seed alone does);
+    * ``noise``: the headline's range over ``headline_all`` (every seed the headline ran, default
+      ``headline``): what a change of seed alone does; with fewer than two seeds nothing is judged;
     * ``verdict``: ``'closes the gap'`` when every seed moves towards the paper and the variant's median
       lies within half of the headline's distance from it; ``'no effect'`` when ``|shift|`` is within the
-      seed noise; ``'away from the paper'`` when it moves the other way; else ``'partly'``; ``'no gap'``
+      seed noise; ``'away from the paper'`` when it moves the other way; ``'past the paper'`` when its
+      median overshoots the paper's value by more than half the gap; else ``'partly'``; ``'no gap'``
       when the headline's seeds already bracket the paper's value (``'no gap; the variant moves away'``
       when the variant then moves by more than the seed noise).
     """
     h, v = np.asarray(headline, float), np.asarray(variant, float)
     if h.size == 0 or h.size != v.size:
         raise ValueError(f"need the same seeds for headline and variant, got {h.size} and {v.size} values")
-    d = v - h
-    shift, noise, gap = float(np.median(d)), float(np.ptp(h)), paper - float(np.median(h))
-    if h.min() <= paper <= h.max():
+    d, every = v - h, np.asarray(h if headline_all is None else headline_all, float)
+    shift, noise, gap = float(np.median(d)), float(np.ptp(every)), paper - float(np.median(every))
+    if every.size < 2:
+        verdict = "not judged (one headline seed)"
+    elif every.min() <= paper <= every.max():
         verdict = "no gap" if abs(shift) <= noise else "no gap; the variant moves away"
     elif abs(shift) <= noise:
         verdict = "no effect"
@@ -263,6 +269,8 @@ def effect(headline, variant, paper):
         verdict = "away from the paper"
     elif np.all(np.sign(d) == np.sign(gap)) and abs(paper - float(np.median(v))) <= 0.5 * abs(gap):
         verdict = "closes the gap"
+    elif np.sign(paper - float(np.median(v))) != np.sign(gap):
+        verdict = "past the paper"
     else:
         verdict = "partly"
     return dict(shift=shift, noise=noise, verdict=verdict)
@@ -286,7 +294,9 @@ def effects(data):
                     continue
                 hv = [_value_of(data, "headline", claim, k) for k in common]
                 vv = [_value_of(data, name, claim, k) for k in common]
-                out.setdefault(name, {})[claim] = effect(hv, vv, PAPER[PAPER_VALUE[claim]]) | dict(seeds=len(common))
+                every = [_value_of(data, "headline", claim, k) for k in seeds_of(data, "headline", claim)]
+                out.setdefault(name, {})[claim] = effect(hv, vv, PAPER[PAPER_VALUE[claim]], every) | dict(
+                    seeds=len(common))
     return out
 
 

@@ -64,7 +64,13 @@ def test_the_effect_of_a_variant_is_judged_against_the_seed_noise():
     assert effect(head, [29.0, 26.0, 36.0], 56.2)["verdict"] == "no effect"
     assert effect(head, [18.0, 15.0, 20.0], 56.2)["verdict"] == "away from the paper"
     assert effect(head, [38.0, 30.0, 44.0], 56.2)["verdict"] == "partly"
+    assert effect(head, [80.0, 85.0, 90.0], 56.2)["verdict"] == "past the paper"
     assert effect([50.0, 60.0, 70.0], [50.0, 61.0, 69.0], 60.0)["verdict"] == "no gap"
+    assert effect([50.0, 60.0, 70.0], [10.0, 20.0, 30.0], 60.0)["verdict"] == "no gap; the variant moves away"
+    # one seed of a variant against the headline's three: the noise is the headline's range over all three
+    one = effect([28.0], [29.0], 56.2, headline_all=head)
+    assert one["noise"] == pytest.approx(8.0) and one["verdict"] == "no effect"
+    assert effect([28.0], [50.0], 56.2)["verdict"] == "not judged (one headline seed)"
     e = effect(head, [50.0, 52.0, 55.0], 56.2)
     assert e["shift"] == pytest.approx(22.0) and e["noise"] == pytest.approx(8.0)
     with pytest.raises(ValueError, match="same seeds"):
@@ -83,6 +89,7 @@ def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
         x_ref[:, 6] = 1.0                       # a unit quaternion
         x = x_ref.copy()
         x[:, 0] += offset                       # a constant position error: MSE = offset**2
+        x[:, 3] += 2 * offset                   # and velocity error: MSE = 4 offset**2
         return dict(x=x, x_ref=x_ref, u=np.zeros((K, quad.nu)), solve_time=np.full(K, 1e-3),
                     slack=np.zeros(K), fallback=np.zeros(K, bool))
     runs = {f"KNODE {j}": [run(1.0), run(1.0)] for j in range(1, 4)}
@@ -90,4 +97,45 @@ def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
     out = closed_loop_summary("quadrotor", runs)
     assert out["position_reduction_equal_pct"] == pytest.approx(75.0)
     assert out["position_reduction_different_pct"] == pytest.approx(0.0)
+    assert out["velocity_reduction_equal_pct"] == pytest.approx(75.0)
     assert out["fallbacks"] == 0
+
+
+def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():
+    """F3 from synthetic runs: constant angle errors, so the steady-state error is that constant."""
+    from kmpc.sensitivity import closed_loop_summary
+    from kmpc.systems import make_system
+    pen = make_system("pendulum")
+    K = int(round(2 * pen.config.task["cl_step_period"] / pen.dt))
+
+    def run(err):
+        x_ref = np.zeros((K + 1, pen.nx))
+        x = x_ref.copy()
+        x[:, 0] = err
+        return dict(x=x, x_ref=x_ref, u=np.zeros((K, 1)), solve_time=np.full(K, 1e-3), slack=np.zeros(K),
+                    fallback=np.zeros(K, bool))
+    runs = {"KNODE 1": [run(1e-3), run(3e-3)], "KNODE 2": [run(2e-3), run(4e-3)],
+            "EnKNODE Equal": [run(1e-3), run(1.5e-3)], "EnKNODE Different": [run(2e-3), run(2e-3)],
+            "nominal": [run(1e-2), run(1e-2)]}
+    out = closed_loop_summary("pendulum", runs)
+    assert out["equal_ss_reduction_pct"] == pytest.approx(100 * (1 - 1.25 / 2.5))
+    assert out["different_ss_reduction_pct"] == pytest.approx(100 * (1 - 2 / 2.5))
+    assert out["ensembles_lower_median"] == 1.0 and out["ensembles_lower_spread"] == 1.0
+    assert out["ensembles_lower_both"] == 1.0 and out["learned_beats_nominal"] == 1.0
+
+
+def test_a_failed_closed_loop_variant_restores_the_settings_and_the_pipeline(monkeypatch, tmp_path):
+    from kmpc import pipeline as pl
+    from kmpc import sensitivity as S
+    before_params = params.PENDULUM
+    monkeypatch.setattr(pl, "prediction_models", lambda *a, **k: {})
+    patched = pl.prediction_models
+
+    def boom(*args, **kwargs):
+        assert params.PENDULUM.mpc.gamma == 1e9      # the variant is in place while its runs are made
+        raise RuntimeError("closed loop failed")
+    monkeypatch.setattr(pl, "closed_loop_runs", boom)
+    with pytest.raises(RuntimeError, match="closed loop failed"):
+        S.run_closed_loop(["no-terminal-set"], [0], ("pendulum",), "quick", path=tmp_path / "s.json")
+    assert params.PENDULUM is before_params and pl.prediction_models is patched
+    assert not (tmp_path / "s.json").exists()
