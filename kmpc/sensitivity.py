@@ -110,9 +110,10 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
                          "run them with --closed-loop")
     tasks = [(v, s, profile_name, k) for v in variants for s in VARIANTS[v].systems for k in seeds]
     path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
-    data = json.loads(path.read_text()) if path.exists() else {}
     from .results import clean
-    for name, system_name, seed, summary in run_tasks(_task, tasks, processes, "sensitivity", scheduler):
+    results = list(run_tasks(_task, tasks, processes, "sensitivity", scheduler))
+    data = json.loads(path.read_text()) if path.exists() else {}  # read now: another study may have written
+    for name, system_name, seed, summary in results:
         data.setdefault(name, {}).setdefault(system_name, {})[str(seed)] = clean(summary)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=1, sort_keys=True))
