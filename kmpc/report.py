@@ -250,8 +250,13 @@ def sensitivity_lines(folder):
     if not path.exists():
         return []
     from .sensitivity import CLAIMS as S_CLAIMS, CLOSED_LOOP_CLAIMS, VARIANTS, closed_loop_table, effects, table
-    rows = table(json.loads(path.read_text()))
+    data = json.loads(path.read_text())
+    rows = table(data)
     claims = list(S_CLAIMS)
+
+    def cells(row, claims):  # median [min .. max] over seeds, "-" where a claim was not run
+        return ["-" if not row[c] else f"{np.median(row[c]):.1f} [{min(row[c]):.1f} .. {max(row[c]):.1f}]"
+                for c in claims]
     lines = ["", "## Sensitivity: what the claims depend on", "",
              "Each variant changes one of our choices (`kmpc.sensitivity.VARIANTS`); median over the seeds run and the "
              "range in brackets. Written by `python -m kmpc sensitivity`.", ""]
@@ -259,11 +264,8 @@ def sensitivity_lines(folder):
         lines += ["| variant | what it tests | " + " | ".join(claims) + " | seeds |",
                   "|---|---|" + "---|" * len(claims) + "---|"]
     for name in [v for v in VARIANTS if v in rows]:
-        cells = ["-" if not rows[name][c] else
-                 f"{np.median(rows[name][c]):.1f} [{min(rows[name][c]):.1f} .. {max(rows[name][c]):.1f}]" for c in claims]
         n = max((len(v) for v in rows[name].values()), default=0)
-        lines.append(f"| {name} | {VARIANTS[name].hypothesis} | " + " | ".join(cells) + f" | {n} |")
-    data = json.loads(path.read_text())
+        lines.append(f"| {name} | {VARIANTS[name].hypothesis} | " + " | ".join(cells(rows[name], claims)) + f" | {n} |")
     cl = closed_loop_table(data)
     if cl:
         claims = [c for c in CLOSED_LOOP_CLAIMS if any(cl[n][c] for n in cl)]
@@ -271,10 +273,8 @@ def sensitivity_lines(folder):
                   "under the variant; F3's yes/no claim as 1 (holds) or 0.", "",
                   "| variant | " + " | ".join(claims) + " | seeds |", "|---|" + "---|" * len(claims) + "---|"]
         for name in [v for v in VARIANTS if v in cl]:
-            cells = ["-" if not cl[name][c] else
-                     f"{np.median(cl[name][c]):.1f} [{min(cl[name][c]):.1f} .. {max(cl[name][c]):.1f}]" for c in claims]
             n = max((len(v) for v in cl[name].values()), default=0)
-            lines.append(f"| {name} | " + " | ".join(cells) + f" | {n} |")
+            lines.append(f"| {name} | " + " | ".join(cells(cl[name], claims)) + f" | {n} |")
     eff = effects(data)
     if eff:
         lines += ["", "What each variant does to the claims with a paper value (`kmpc.sensitivity.effect`): the median "

@@ -70,6 +70,12 @@ CLAIMS = {  # our number of each prediction claim, in a prediction study's summa
 }
 
 
+def _check_known(variants):
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variants {unknown}: choose from {list(VARIANTS)}")
+
+
 def variant_config(case, variant):
     """``case`` (a :class:`kmpc.params.CaseStudy`) with ``variant``'s changes (``gamma_scale``: the
     terminal set's gamma times this factor)."""
@@ -101,9 +107,7 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
     """Run every (variant, system, seed) and merge the summaries into ``path`` (default
     ``figures/sensitivity.json`` for the paper profile); returns the merged results."""
     from .profiles import get_profile
-    unknown = [v for v in variants if v not in VARIANTS]
-    if unknown:
-        raise ValueError(f"unknown variants {unknown}: choose from {list(VARIANTS)}")
+    _check_known(variants)
     controller_only = [v for v in variants if v not in PREDICTION_VARIANTS]
     if controller_only:
         raise ValueError(f"variants {controller_only} change only the controller, not the predictions: "
@@ -184,9 +188,7 @@ def run_closed_loop(variants, seeds, systems=("pendulum", "quadrotor"), profile_
     from . import pipeline as pl
     from .profiles import get_profile
     from .results import clean
-    unknown = [v for v in variants if v not in VARIANTS]
-    if unknown:
-        raise ValueError(f"unknown variants {unknown}: choose from {list(VARIANTS)}")
+    _check_known(variants)
     path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
     for name in variants:
         for system_name in [s for s in systems if s in VARIANTS[name].systems]:
