@@ -24,7 +24,8 @@ def run(system_name="pendulum", steps=200, profile=None):
     x0, x_ref = system.sample_task(r, (steps + c.N) * system.mpc_dt)
     # the reference: the paper-style formulation, exact Hessian, solved tightly; then ours and the real-time iteration beside it
     variants = {"Opti/MX/IPOPT (reference)": dict(method="opti"),
-                "compiled SQP, exact Hessian, qrqp (ours)": dict(),
+                f"compiled SQP, exact Hessian, {c.solver} (ours)": dict(),
+                "ours, the MPC period as wall-time budget": dict(time_budget=system.mpc_dt),
                 "real-time iteration (another controller)": dict(rti=True)}
     ctrls, build = {}, {}
     for name, kw in variants.items():

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .casadi_bridge import hidden_columnwise, mlp
+from .casadi_bridge import mlp, mlp_derivative_source
 from .systems import rk4
 
 
@@ -235,7 +235,7 @@ def stage_derivatives(system, model, dt, exact=True):
     ``Hess(lam' x_next) = sum_i M_i' Hess(mu_i' f)(z_i) M_i`` with ``M_i = d z_i / d z`` and ``mu_i`` the
     adjoint of slope i. Measured: the Jacobian costs about one evaluation of the step (CasADi's AD
     of the same step 2.5-7x more, and its second derivatives take minutes of gcc for the quadrotor).
-    The MLP is written column by column so that gcc vectorises ``tanh``.
+    The MLP and its derivatives are C kernels (:func:`mlp_kernels`) that the generated C calls.
     """
     nx, nu = system.nx, system.nu
     nz = nx + nu
@@ -247,51 +247,37 @@ def stage_derivatives(system, model, dt, exact=True):
             return ca.Function("FJ", [x, u], [xn, ca.jacobian(xn, z)])
         lam = ca.MX.sym("lam", nx)
         return ca.Function("FJH", [x, u, lam], [xn, ca.jacobian(xn, z), ca.hessian(ca.dot(lam, xn), z)[0]])
-    W1, b1, W2, b2 = (np.asarray(a, float) for a in model.weights)
     zs, ms = ca.MX.sym("z", nz), ca.MX.sym("m", nx)
     f_nom = system.f(zs[:nx], zs[nx:], model.params)
     J_nom = ca.Function("J_nom", [zs], [ca.jacobian(f_nom, zs)])
     H_nom = ca.Function("H_nom", [zs, ms], [ca.hessian(ca.dot(ms, f_nom), zs)[0]])
-    W2r = [ca.DM(W2[k]) for k in range(nx)]
-    JW = [[ca.DM(W2[k] * W1[:, i]) for i in range(nz)] for k in range(nx)]
-    HW = {(i, j): ca.DM(W1[:, i] * W1[:, j]) for i in range(nz) for j in range(i, nz)}
+    mlp_fwd, mlp_hess = mlp_kernels(model.weights)
 
-    def slope(y, v):  # f(z), its Jacobian, and what the Hessian needs
+    def slope(y, v):  # f(z), its Jacobian, and the hidden layer (what the Hessian needs)
         z = ca.vertcat(y, v)
-        h = ca.tanh(hidden_columnwise(z, W1, b1))  # the hidden layer of casadi_bridge.mlp, kept for the derivatives
-        dh = 1 - h * h
-        f = system.f(y, v, model.params) + ca.vertcat(*[ca.dot(W2r[k], h) for k in range(nx)]) + ca.DM(b2)
-        J = J_nom(z) + ca.vertcat(*[ca.horzcat(*[ca.dot(JW[k][i], dh) for i in range(nz)]) for k in range(nx)])
-        return z, h, dh, f, J
+        fm, Jm, h = mlp_fwd(z)
+        return z, h, system.f(y, v, model.params) + fm, J_nom(z) + Jm
 
-    def hessian_of(z, h, dh, m):  # Hessian of m' f at z
-        wm = W2r[0] * m[0]
-        for k in range(1, nx):
-            wm = wm + W2r[k] * m[k]
-        c = wm * (-2 * h * dh)
-        Hm = [[None] * nz for _ in range(nz)]
-        for i in range(nz):
-            for j in range(i, nz):
-                Hm[i][j] = Hm[j][i] = ca.dot(HW[(i, j)], c)
-        return H_nom(z, m) + ca.blockcat(Hm)
+    def hessian_of(z, h, m):  # Hessian of m' f at z
+        return H_nom(z, m) + mlp_hess(h, m)
 
     Sx, E = ca.DM.eye(nz)[:nx, :], ca.DM.eye(nz)[nx:, :]
     c_in = [0, dt / 2, dt / 2, dt]
     y, S, stages = x, ca.MX(Sx), []
     for i in range(4):
-        z, h, dh, f, J = slope(y, u)
+        z, h, f, J = slope(y, u)
         M = ca.vertcat(S, ca.MX(E))
         D = ca.mtimes(J, M)
-        stages.append((z, h, dh, f, J, M, D))
+        stages.append((z, h, f, J, M, D))
         if i < 3:
             y, S = x + c_in[i + 1] * f, Sx + c_in[i + 1] * D
-    k, D = [st[3] for st in stages], [st[6] for st in stages]
+    k, D = [st[2] for st in stages], [st[5] for st in stages]
     xn = x + dt / 6 * (k[0] + 2 * k[1] + 2 * k[2] + k[3])
     Jn = Sx + dt / 6 * (D[0] + 2 * D[1] + 2 * D[2] + D[3])
     if not exact:
         return ca.Function("FJ", [x, u], [xn, Jn])
     lam = ca.MX.sym("lam", nx)
-    Jy = [st[4][:, :nx] for st in stages]
+    Jy = [st[3][:, :nx] for st in stages]
     mu = [None] * 4  # adjoints of the four slopes for lam' x_next
     mu[3] = dt / 6 * lam
     mu[2] = dt / 3 * lam + dt * ca.mtimes(Jy[3].T, mu[3])
@@ -299,8 +285,8 @@ def stage_derivatives(system, model, dt, exact=True):
     mu[0] = dt / 6 * lam + dt / 2 * ca.mtimes(Jy[1].T, mu[1])
     Hs = 0
     for i in range(4):
-        z, h, dh, f, J, M, _ = stages[i]
-        Hs = Hs + ca.mtimes([M.T, hessian_of(z, h, dh, mu[i]), M])
+        z, h, f, J, M, _ = stages[i]
+        Hs = Hs + ca.mtimes([M.T, hessian_of(z, h, mu[i]), M])
     return ca.Function("FJH", [x, u, lam], [xn, Jn, 0.5 * (Hs + Hs.T)])
 
 
@@ -324,16 +310,23 @@ class CompiledNmpc(Nmpc):
       generated C (gcc -O3), from :func:`stage_derivatives` mapped over the horizon. ``hessian='exact'``:
       the Hessian of the Lagrangian (the dynamics' curvature weighted by their multipliers, the
       terminal constraint's by its own); ``'gauss-newton'``: without the dynamics' curvature.
-    * The QP (``config.solver``: ``'qrqp'``, an active-set solver that gives exact solutions and takes
-      the indefinite exact Hessian; ``'hpipm'``, Riccati-based, for Gauss-Newton only) is warm-started
-      with the last multipliers; an iteration whose QP fails is retried with the Gauss-Newton Hessian.
+    * The QP (``config.solver``): ``'qrqp'``, an active-set solver that gives exact solutions and
+      takes the indefinite exact Hessian, warm-started with the last multipliers; or ``'hpipm'``,
+      Riccati-based (0.6-0.8 ms against qrqp's 1.2 ms on the quadrotor's 354 variables), with qrqp as
+      its retry when it fails (it can on an indefinite Hessian). An iteration whose QP fails every
+      retry is retried with the Gauss-Newton Hessian.
     * Warm start: the previous primal-dual solution shifted by one step, the new tail simulated.
-    * Stops when the step, scaled by the input range, is below ``config.tol``, or when the quadratic
-      convergence predicts it (``n^3 / n_prev^2 < tol`` with ``n < 1e-2``; exact Hessian).
+    * Stops when the step, scaled by the input range, is below ``config.tol``, or when quadratic
+      convergence predicts the next one below ``config.predicted_tol`` (exact Hessian; see
+      :meth:`_predicted_converged`): measured, one iteration a step in the pendulum's steady
+      tracking and two in the quadrotor's, first inputs within 5e-7 (relative) of the reference.
     * The worst case is bounded: at most ``config.max_iter`` SQP iterations (three times as many
-      for the first solve and after a failed step) and 200 active-set iterations per QP. A step that does not converge within them is a failed step (the base class
-      applies the shifted previous plan and counts it). ``config.rti``: one iteration per sample,
-      the real-time iteration of acados (a different controller: it does not solve to convergence).
+      for the first solve and after a failed step), ``QP_MAX_ITER`` active-set and ``HPIPM_MAX_ITER``
+      interior-point iterations per QP, and ``config.time_budget`` seconds of wall time if set (off in
+      the studies, so that their numbers do not depend on the machine's load). A step that does not
+      converge within them is a failed step (the base class applies the shifted previous plan and
+      counts it). ``config.rti``: one iteration per sample, the real-time iteration of acados (a
+      different controller: it does not solve to convergence).
     """
 
     def _build(self):
@@ -341,8 +334,6 @@ class CompiledNmpc(Nmpc):
         exact = self.hessian == "exact"
         if self.solver not in QP_SOLVERS:
             raise ValueError(f"unknown QP solver {self.solver!r}: use one of {sorted(QP_SOLVERS)}")
-        if self.solver == "hpipm" and exact:
-            raise ValueError("HPIPM needs a convex QP: use hessian='gauss-newton' with it (or solver='qrqp')")
         self.nus = [nu] * (N - 1) + [nu + 1] + [0]
         self.off = [int(v) for v in np.cumsum([0] + [nx + self.nus[k] for k in range(N)])]
         self.nw = self.off[N] + nx
@@ -410,36 +401,48 @@ class CompiledNmpc(Nmpc):
         self.merit_parts = compiled(ca.Function("merit", [w, p], [cost, violation]), self.model.name)
         self.na = A.shape[0]
         struct = {"h": H.sparsity(), "a": A.sparsity()}
-        if self.solver == "hpipm":
-            opts = {"N": N, "nx": [nx] * (N + 1), "nu": self.nus, "ng": [0] * (N - 1) + [1, 0], "error_on_fail": False,
-                    "hpipm": {"mode": "robust", "iter_max": 50, "warm_start": 0,
-                              **{k: 1e-10 for k in ("res_g_max", "res_b_max", "res_d_max", "res_m_max")}}}
-        else:
-            opts = {"print_iter": False, "print_header": False, "error_on_fail": False, "max_iter": QP_MAX_ITER}
-        self.qp = ca.conic("nmpc_qp", self.solver, struct, opts)
+        qrqp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
+                     "max_iter": QP_MAX_ITER}
+        self.qrqp = ca.conic("nmpc_qp", "qrqp", struct, qrqp_opts)
+        if self.solver == "hpipm":  # first choice; qrqp is the retry (the exact Hessian need not be convex)
+            self.hpipm = ca.conic("nmpc_hpipm", "hpipm", struct, {
+                "N": N, "nx": [nx] * (N + 1), "nu": self.nus, "ng": [0] * (N - 1) + [1, 0], "error_on_fail": False,
+                "hpipm": {"mode": "balance", "iter_max": HPIPM_MAX_ITER, "warm_start": 0}})
         self._prox = PROXIMAL * ca.DM.eye(self.nw)
-        self.qp_prox = ca.conic("nmpc_qp_prox", self.solver, {"h": (H + self._prox).sparsity(), "a": A.sparsity()}, opts)
-        self.sim = step_function(s, self.model, self.dt)
+        self.qp_prox = ca.conic("nmpc_qp_prox", "qrqp", {"h": (H + self._prox).sparsity(), "a": A.sparsity()}, qrqp_opts)
+        self.sim = compiled(step_function(s, self.model, self.dt), self.model.name)
         self.scale = np.ones(self.nw)
         self.scale[self.iu.ravel()] = np.tile(s.u_max - s.u_min, N)
         self._pd, self._converged, self._reference = None, False, None
+        self._C, self._C_uses = None, 0  # the last measured Newton contraction, and solves that reused it
         self.stats.update(qp_failures=0, iterations=[])
 
     def reset(self):
         super().reset()
         self._pd, self._converged = None, False
+        self._C, self._C_uses = None, 0
 
-    def _step(self, w, p, mu, lam_dyn, lam_a, lam_x):
-        """One SQP step's QP, with retries when the active-set solver fails (it can on an indefinite
-        Hessian or from poor multipliers): warm, then cold, then Gauss-Newton with a proximal term
-        ``PROXIMAL * I`` (which changes the step, not the solution the iteration converges to)."""
-        zero = np.zeros_like(lam_dyn)
-        for attempt in range(3):
-            if attempt != 1:  # attempt 1 retries the same QP from a cold start
-                d = self.qpdata(w, p, mu, lam_dyn if attempt == 0 else zero)
-            qp, H = (self.qp, d[0]) if attempt < 2 else (self.qp_prox, d[0] + self._prox)
-            warm = dict(lam_a0=lam_a, lam_x0=lam_x) if attempt == 0 else {}
-            sol = qp(h=H, g=d[1], a=d[2], lba=d[3], uba=d[4], lbx=d[5], ubx=d[6], **warm)
+    def _step(self, w, p, mu, lam_dyn, lam_a, lam_x, d=None):
+        """One SQP step's QP, with retries when the solver fails (the active set can on an indefinite
+        Hessian or from poor multipliers): HPIPM first if it is the chosen solver (its interior point
+        needs finite bounds: ``HPIPM_INF`` stands for none), then qrqp warm, then cold, then
+        Gauss-Newton with a proximal term ``PROXIMAL * I`` (which changes the step, not the solution
+        the iteration converges to). ``d``: the QP data at ``w`` if already computed."""
+        if d is None:
+            d = self.qpdata(w, p, mu, lam_dyn)
+        attempts = ["hpipm"] if self.solver == "hpipm" else []
+        for attempt in attempts + ["warm", "cold", "proximal"]:
+            if attempt == "proximal":
+                d = self.qpdata(w, p, mu, np.zeros_like(lam_dyn))
+            if attempt == "hpipm":
+                qp = self.hpipm
+                sol = qp(h=d[0], g=d[1], a=d[2], lba=ca.fmax(d[3], -HPIPM_INF), uba=d[4],
+                         lbx=ca.fmax(d[5], -HPIPM_INF), ubx=ca.fmin(d[6], HPIPM_INF))
+            else:
+                qp = self.qp_prox if attempt == "proximal" else self.qrqp
+                warm = dict(lam_a0=lam_a, lam_x0=lam_x) if attempt == "warm" else {}
+                H = d[0] + self._prox if attempt == "proximal" else d[0]
+                sol = qp(h=H, g=d[1], a=d[2], lba=d[3], uba=d[4], lbx=d[5], ubx=d[6], **warm)
             if qp.stats()["success"] and np.all(np.isfinite(np.asarray(sol["x"]))):
                 return sol, d
             self.stats["qp_failures"] += 1
@@ -465,19 +468,48 @@ class CompiledNmpc(Nmpc):
         gaps = np.asarray(d[3]).ravel()[:self.N * self.system.nx]
         return cost + nu * (float(np.sum(np.abs(gaps))) + max(0.0, terminal - self.gamma - sl))
 
-    def _line_search(self, w, dw, p, nu, m0):
-        """The step length: the full step when it lowers the l1 merit ``cost + nu * violation`` (``m0`` at
-        ``w``; or when the step is already small: near the solution SQP converges quadratically with
-        full steps), else the first of 1/2, 1/4, 1/8 that does (else the full step). Keeps the
-        full-step SQP from cycling when the active set changes, e.g. as the terminal set stops binding."""
+    def _line_search(self, w, dw, p, nu, m0, trial):
+        """The step length and, for a full step, the QP data at the new iterate (else ``None``): the
+        full step when it lowers the l1 merit ``cost + nu * violation`` (``m0()`` at ``w``; or when the
+        step is already small: near the solution SQP converges quadratically with full steps), else the
+        first of 1/2, 1/4, 1/8 that does (else the full step). Keeps the full-step SQP from cycling
+        when the active set changes, e.g. as the terminal set stops binding. ``trial(v) -> (merit, d)``
+        takes the merit of the full step from the next iteration's QP data, so an accepted step costs
+        no extra pass of the model."""
         if np.max(np.abs(dw) / self.scale) < 1e-3 or self.config.rti:
-            return 1.0
-        merit = lambda v: (lambda c: float(c[0]) + nu * float(c[1]))(self.merit_parts(v, p))
+            return 1.0, None
         m0 = m0()
-        for t in (1.0, 0.5, 0.25, 0.125):
+        m1, d1 = trial(w + dw)
+        if m1 < m0:
+            return 1.0, d1
+        merit = lambda v: (lambda c: float(c[0]) + nu * float(c[1]))(self.merit_parts(v, p))
+        for t in (0.5, 0.25, 0.125):
             if merit(w + t * dw) < m0:
-                return t
-        return 1.0
+                return t, None
+        return 1.0, d1
+
+    def _predicted_converged(self, steps, t):
+        """Whether the next step, predicted from quadratic convergence, is below ``predicted_tol``.
+
+        Near the solution Newton-type steps contract as ``n_{k+1} ~ C n_k^2``. ``C`` is measured from
+        this solve's last two steps, ``n_k / n_{k-1}^2``; that is conservative early on (the first pair
+        is not yet in the quadratic regime). When the last solve converged within ``STEADY_STEPS``
+        steps, its last measured ``C`` also serves for a full step below 1e-3 (steady tracking, where
+        the warm start is close), at most ``C_REUSE`` solves in a row, so that ``C`` stays current;
+        a step after a transient, a failure or a reset measures its own.
+        """
+        n = steps[-1]
+        reuse = (self._C is not None and self._C_uses < C_REUSE and t == 1.0 and n < 1e-3
+                 and self._C * n ** 2 < self.config.predicted_tol)
+        if reuse:
+            self._C_uses += 1
+            return True
+        if len(steps) >= 2 and steps[-2] > 0 and n < 1e-2:
+            C = n / steps[-2] ** 2
+            if C * n ** 2 < self.config.predicted_tol:
+                self._C, self._C_uses = (C, 0) if len(steps) <= STEADY_STEPS else (None, 0)
+                return True
+        return False
 
     def _pack(self, X, U, sl):
         w = np.zeros(self.nw)
@@ -511,16 +543,26 @@ class CompiledNmpc(Nmpc):
         # a start from a converged plan gets the real-time budget; the first solve and the one after a
         # failed step (the loop's start-up and recovery) get three times as much
         budget = self.max_iter if self._converged else RECOVERY_BUDGET * self.max_iter
+        deadline = None if self.config.time_budget is None else time.perf_counter() + self.config.time_budget
+        d = None  # the QP data at w, when the line search has computed them
         while it < budget:
+            if deadline is not None and it and time.perf_counter() > deadline:
+                status = "over the wall-time budget"
+                break
             it += 1
-            sol, d = self._step(w, p, mu, lam_dyn if exact else zero, lam_a, lam_x)
+            sol, d = self._step(w, p, mu, lam_dyn if exact else zero, lam_a, lam_x, d)
             if sol is None:
                 status = "QP failed (every retry)"
                 break
             dw = np.asarray(sol["x"]).ravel()
             qp_a, qp_x = np.asarray(sol["lam_a"]).ravel(), np.asarray(sol["lam_x"]).ravel()
             nu_merit = max(nu_merit, 2 * float(np.max(np.abs(qp_a))))
-            t = self._line_search(w, dw, p, nu_merit, lambda: self._merit_at_iterate(w, d, Xr, Ur, P, nu_merit))
+
+            def trial(v, nu=nu_merit):  # the merit of the full step, from the QP data there
+                m = max(float(qp_a[-1]), 0.0)
+                d1 = self.qpdata(v, p, m, qp_a[self.gap_rows].T if exact else zero)
+                return self._merit_at_iterate(v, d1, Xr, Ur, P, nu), d1
+            t, d = self._line_search(w, dw, p, nu_merit, lambda w0=w, d0=d: self._merit_at_iterate(w0, d0, Xr, Ur, P, nu_merit), trial)
             w = w + t * dw
             lam_a, lam_x = lam_a + t * (qp_a - lam_a), lam_x + t * (qp_x - lam_x)
             mu = max(float(lam_a[-1]), 0.0)
@@ -532,12 +574,16 @@ class CompiledNmpc(Nmpc):
             if self.config.rti:
                 ok, status = True, "one real-time iteration"
                 break
-            predicted = exact and len(steps) >= 2 and steps[-2] > 0 and n < 1e-2 and n ** 3 / steps[-2] ** 2 < self.tol
-            if n < self.tol or predicted:
+            if exact and self._predicted_converged(steps, t):
                 ok, status = True, "converged"
                 break
+            if n < self.tol:
+                ok, status = True, "converged"
+                self._C = None if len(steps) > STEADY_STEPS else self._C
+                break
         ok = ok and bool(np.all(np.isfinite(w)))
-        if not ok:  # a second opinion, within its own budget, before the step counts as failed
+        over = deadline is not None and time.perf_counter() > deadline
+        if not ok and not over:  # a second opinion, within its own budget, before the step counts as failed
             second = self._second_opinion(x0, Xr, Ur, P)
             if second is not None:
                 self.stats["retries"] += 1
@@ -549,6 +595,8 @@ class CompiledNmpc(Nmpc):
         # a failed iterate can be far off (measured: QPs that fail from it in the steps after)
         self._pd = (w, mu, lam_a, lam_x) if ok else start
         self._converged = ok
+        if not ok:
+            self._C = None
         self.stats["iterations"].append(it)
         return ok, {"return_status": status, "iter_count": it}, w[self.ix], w[self.iu], float(w[self.islk])
 
@@ -556,7 +604,11 @@ class CompiledNmpc(Nmpc):
 REFERENCE_TOL = 1e-12  # IPOPT's tolerance in the reference formulation
 QP_SOLVERS = ("qrqp", "hpipm")
 QP_MAX_ITER = 200  # active-set iterations per QP (bounds the worst case)
+HPIPM_INF = 1e8   # HPIPM's infinity (1e20 stalls its interior point)
+HPIPM_MAX_ITER = 50  # interior-point iterations per QP (measured: 4-6 on the quadrotor)
 PROXIMAL = 1e-6    # the proximal term of the last QP retry
+C_REUSE = 4        # solves in a row that may stop on the last solve's measured contraction
+STEADY_STEPS = 3   # a solve that converged within this many steps measured a contraction for the next
 RECOVERY_BUDGET = 3  # SQP budget factor for a start that is not a converged plan
 SECOND_OPINION_ITER = 100  # IPOPT's budget when it re-solves a step the SQP could not
 
@@ -575,45 +627,73 @@ MAX_GENERATED_C = 1e7  # bytes; the quadrotor ensemble's QP data are about 4 MB
 
 
 _COMPILED = {}  # per process: digest of the CasADi function -> compiled library
+_KERNELS = {}   # symbol prefix -> C source of an MLP kernel (linked into every library that calls it)
+
+
+def mlp_kernels(weights):
+    """The MLP ``weights = (W1, b1, W2, b2)`` with its derivatives as CasADi externals ``(fwd, hess)``
+    (:func:`kmpc.casadi_bridge.mlp_derivative_source`): callable in an MX graph, and linked as C into
+    the library of every function :func:`compiled` generates from such a graph."""
+    weights = tuple(np.ascontiguousarray(w, float) for w in weights)
+    digest = hashlib.sha256(b"".join(w.tobytes() + str(w.shape).encode() for w in weights)).hexdigest()[:16]
+    name = f"kmpc_mlp_{digest}"
+    if name not in _KERNELS:
+        _KERNELS[name] = mlp_derivative_source(*weights, name)
+    lib = _compile_c(f"{name}.c", _KERNELS[name].encode(), "the MLP kernel", [])
+    return ca.external(name + "_fwd", lib), ca.external(name + "_hess", lib)
 
 
 def compiled(fun, what="model"):
     """``fun`` as generated C compiled with gcc (``build/casadi/``), loaded as a CasADi external.
 
-    The library is named by a digest of the generated C text itself and the compiler flags, so any
-    change to the dynamics, the RK4 step, the MLP, the problem or the parameters compiles a new one
-    and a library is never used for other code. Concurrent workers compile to a temporary name and
-    rename. Within a process, the same function (by its serialised form) is generated once.
+    The library is named by a digest of the generated C text itself (with the MLP kernels it calls)
+    and the compiler flags, so any change to the dynamics, the RK4 step, the MLP, the problem or the
+    parameters compiles a new one and a library is never used for other code. Concurrent workers
+    compile to a temporary name and rename. Within a process, the same function (by its serialised
+    form) is generated once.
     """
-    from .profiles import ROOT
-
     name = fun.name()
     key = hashlib.sha256(fun.serialize().encode()).hexdigest()
     if key in _COMPILED:
         return ca.external(name, _COMPILED[key])
-    folder = ROOT / "build" / "casadi"
-    folder.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c")
         cg.add(fun)
         cg.generate(tmp + os.sep)
-        src = pathlib.Path(tmp) / f"{name}.c"
-        text = src.read_bytes()
-        if len(text) > MAX_GENERATED_C:
-            raise RuntimeError(f"{what}: the generated C for the MPC is {len(text) / 1e6:.1f} MB (limit "
-                               f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes")
-        lib = folder / f"{name}_{hashlib.sha256(text + ' '.join(GCC_FLAGS).encode()).hexdigest()[:20]}.so"
-        if not lib.exists():
-            if shutil.which("gcc") is None:
-                raise RuntimeError("gcc not found: the fast NMPC compiles its model with gcc. Install it "
-                                   "(Debian: apt-get install gcc) or use the reference formulation, method='opti'.")
-            out = pathlib.Path(tmp) / f"{name}.so"
-            res = subprocess.run(["gcc", *GCC_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True)
-            if res.returncode != 0:
-                raise RuntimeError(f"gcc failed to compile the MPC ({what}):\n{res.stderr[-2000:]}")
-            os.replace(out, lib)
-    _COMPILED[key] = str(lib)
-    return ca.external(name, str(lib))
+        text = (pathlib.Path(tmp) / f"{name}.c").read_bytes()
+    if len(text) > MAX_GENERATED_C:
+        raise RuntimeError(f"{what}: the generated C for the MPC is {len(text) / 1e6:.1f} MB (limit "
+                           f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes")
+    kernels = [(f"{k}.c", src.encode()) for k, src in _KERNELS.items() if k.encode() + b"_" in text]
+    _COMPILED[key] = _compile_c(f"{name}.c", text, what, kernels)
+    return ca.external(name, _COMPILED[key])
+
+
+def _compile_c(filename, text, what, extra):
+    """The path of a shared library compiled from C ``text`` (and the ``extra`` ``(filename, text)``
+    sources), in ``build/casadi/``, named by a digest of all of it and the compiler flags."""
+    from .profiles import ROOT
+
+    folder = ROOT / "build" / "casadi"
+    digest = hashlib.sha256(text + b"".join(t for _, t in extra) + " ".join(GCC_FLAGS).encode()).hexdigest()[:20]
+    lib = folder / f"{pathlib.Path(filename).stem}_{digest}.so"
+    if lib.exists():
+        return str(lib)
+    if shutil.which("gcc") is None:
+        raise RuntimeError("gcc not found: the fast NMPC compiles its model with gcc. Install it "
+                           "(Debian: apt-get install gcc) or use the reference formulation, method='opti'.")
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        sources = []
+        for fname, t in [(filename, text), *extra]:
+            sources.append(pathlib.Path(tmp) / fname)
+            sources[-1].write_bytes(t)
+        out = pathlib.Path(tmp) / "lib.so"
+        res = subprocess.run(["gcc", *GCC_FLAGS, *map(str, sources), "-o", str(out), "-lm"], capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"gcc failed to compile the MPC ({what}):\n{res.stderr[-2000:]}")
+        os.replace(out, lib)
+    return str(lib)
 
 
 GCC_FLAGS = ("-fPIC", "-shared", "-O3", "-ffast-math", "-march=native")

@@ -59,11 +59,13 @@ class MpcConfig:
     gamma: float                  # terminal set X_f = {e : e'Pe <= gamma}
     terminal_penalty: float       # CHOICE: exact-penalty weight on the terminal-set slack
     # how the compiled NMPC solves it (kmpc.mpc.CompiledNmpc); the reference solves with IPOPT to 1e-12
-    solver: str = "qrqp"          # CHOICE (measured): the QP solver of the SQP, 'qrqp' or 'hpipm'
-    hessian: str = "exact"        # CHOICE (measured): 'exact' (3 iterations a step) or 'gauss-newton' (7)
+    solver: str = "qrqp"          # CHOICE (measured): the QP solver of the SQP, 'qrqp' or 'hpipm' (qrqp its retry)
+    hessian: str = "exact"        # CHOICE (measured): 'exact' (1-2 iterations a step) or 'gauss-newton' (4-6)
     tol: float = 1e-10            # the SQP step, scaled by the input range, at convergence
+    predicted_tol: float = 1e-8   # or the next step, predicted from quadratic convergence (exact Hessian; CompiledNmpc)
     max_iter: int = 10            # CHOICE: the SQP iteration budget per step (a step over it is a counted failure)
     rti: bool = False             # True: one SQP iteration per sample (real-time iteration, another controller)
+    time_budget: float | None = None  # seconds of wall time per solve (None: iteration budgets only, deterministic)
 
 
 @dataclass(frozen=True)
@@ -129,6 +131,7 @@ QUADROTOR = CaseStudy(
     mpc=MpcConfig(
         N=20, Q=np.diag([0.05] * 6 + [0.1] * 7), R=np.diag([0.001] * 4), rho=1.1, gamma=0.5,
         terminal_penalty=1e3,
+        solver="hpipm",               # CHOICE (measured): its Riccati interior point, 0.6-0.8 ms a QP against qrqp's 1.2
     ),
 )
 

@@ -116,3 +116,71 @@ def test_failed_solve_is_counted_and_falls_back(pendulum):
     assert info.fallback and not info.success
     assert m.stats["failures"] == 1 and m.stats["fallbacks"] == 1
     assert np.all(np.abs(u_fb) <= pendulum.u_max)
+
+
+@pytest.mark.parametrize("system_name", ["pendulum", "quadrotor"])
+def test_mlp_kernels_give_the_derivatives_of_the_rk4_step(system_name):
+    """The C kernels of the MLP (its Jacobian and the Hessian of m' mlp) inside the RK4 step's
+    derivatives agree with CasADi's automatic differentiation of the same step."""
+    import casadi as ca
+    from kmpc.mpc import stage_derivatives, step_function
+    system = make_system(system_name)
+    nx, nu = system.nx, system.nu
+    rng = np.random.default_rng(4)
+    weights = (rng.normal(size=(12, nx + nu)) * 0.3, rng.normal(size=12) * 0.1,
+               rng.normal(size=(nx, 12)) * 0.1, rng.normal(size=nx) * 0.01)
+    model = PredictionModel("random MLP", "nominal", weights)
+    FJH = stage_derivatives(system, model, system.mpc_dt, exact=True)
+    x, u, lam = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("lam", nx)
+    xn = step_function(system, model, system.mpc_dt)(x, u)
+    z = ca.vertcat(x, u)
+    ad = ca.Function("ad", [x, u, lam], [xn, ca.jacobian(xn, z), ca.hessian(ca.dot(lam, xn), z)[0]])
+    for _ in range(3):
+        x0 = np.clip(rng.normal(size=nx) * 0.3, -1, 1)
+        if system_name == "quadrotor":
+            x0[6:10] = [1, 0, 0, 0] + x0[6:10] * 0.1
+        u0 = 0.5 * (system.u_min + system.u_max) + 0.1 * (system.u_max - system.u_min) * rng.normal(size=nu)
+        l0 = rng.normal(size=nx)
+        for ours, theirs in zip(FJH(x0, u0, l0), ad(x0, u0, l0)):
+            ours, theirs = np.asarray(ours), np.asarray(theirs)
+            assert np.max(np.abs(ours - theirs)) <= 1e-10 * max(1.0, np.max(np.abs(theirs)))
+
+
+def test_wall_time_budget_is_a_counted_failure(pendulum):
+    """A solve over its wall-time budget is a failure with the fallback, and no second opinion is
+    tried (there is no time left for one); a budget of zero is always exceeded."""
+    m = CompiledNmpc(pendulum, PredictionModel("nominal", "nominal"), replace(C, time_budget=0.0))
+    m._second_opinion = lambda *args: pytest.fail("the second opinion ran over the budget")
+    win, ur, P = np.tile([0.2, 0.0], (C.N + 1, 1)), np.zeros((C.N, 1)), np.diag([36.0, 0.12])
+    u, info = m.solve(np.array([0.1, 0.0]), win, ur, P)
+    assert not info.success and info.fallback and "wall-time budget" in info.status
+    assert m.stats["failures"] == 1 and np.all(np.abs(u) <= pendulum.u_max)
+
+
+def test_stopping_on_the_predicted_step_keeps_the_converged_answer(pendulum):
+    """The SQP stops once the next step is predicted below predicted_tol (fewer iterations): its first
+    inputs are those of the same SQP iterated until the step itself is below 1e-10."""
+    model = small_ensemble_model(pendulum)
+    early = TrackingController(pendulum, model)
+    strict = TrackingController(pendulum, model, replace(C, predicted_tol=0.0, max_iter=30))
+    x, win = np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C.N + 1, 1))
+    for _ in range(40):
+        u_e, i_e = early(x, win)
+        u_s, i_s = strict(x, win)
+        assert i_e.success and i_s.success
+        assert abs(u_e[0] - u_s[0]) <= 1e-6 * max(abs(u_s[0]), 1e-3 * 8), (u_e, u_s)
+        x = plant_step(pendulum, x, u_s)
+    assert sum(early.nmpc.stats["iterations"]) < sum(strict.nmpc.stats["iterations"])
+
+
+def test_hpipm_first_gives_the_same_answer(pendulum):
+    """HPIPM as the SQP's QP solver (qrqp its retry) converges to the qrqp answer."""
+    model = small_ensemble_model(pendulum)
+    a, b = TrackingController(pendulum, model), TrackingController(pendulum, model, replace(C, solver="hpipm"))
+    x, win = np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C.N + 1, 1))
+    for _ in range(15):
+        u_a, i_a = a(x, win)
+        u_b, i_b = b(x, win)
+        assert i_a.success and i_b.success
+        assert abs(u_a[0] - u_b[0]) <= 1e-5 * max(abs(u_a[0]), 1e-3 * 8), (u_a, u_b)
+        x = plant_step(pendulum, x, u_a)
