@@ -415,22 +415,23 @@ class CompiledNmpc(Nmpc):
         self.scale[self.iu.ravel()] = np.tile(s.u_max - s.u_min, N)
         self._pd, self._converged, self._reference = None, False, None
         self._C, self._C_uses = None, 0  # the last measured Newton contraction, and solves that reused it
+        self._steady = False  # the last solve converged within STEADY_STEPS iterations, every QP solved first time
         self.stats.update(qp_failures=0, iterations=[])
 
     def reset(self):
         super().reset()
-        self._pd, self._converged = None, False
+        self._pd, self._converged, self._steady = None, False, False
         self._C, self._C_uses = None, 0
 
-    def _step(self, w, p, mu, lam_dyn, lam_a, lam_x, d=None):
+    def _step(self, w, p, mu, lam_dyn, lam_a, lam_x, d=None, hpipm=False):
         """One SQP step's QP, with retries when the solver fails (the active set can on an indefinite
-        Hessian or from poor multipliers): HPIPM first if it is the chosen solver (its interior point
-        needs finite bounds: ``HPIPM_INF`` stands for none), then qrqp warm, then cold, then
+        Hessian or from poor multipliers): HPIPM first if ``hpipm`` (its interior point needs finite
+        bounds: ``HPIPM_INF`` stands for none), then qrqp warm, then cold, then
         Gauss-Newton with a proximal term ``PROXIMAL * I`` (which changes the step, not the solution
         the iteration converges to). ``d``: the QP data at ``w`` if already computed."""
         if d is None:
             d = self.qpdata(w, p, mu, lam_dyn)
-        attempts = ["hpipm"] if self.solver == "hpipm" else []
+        attempts = ["hpipm"] if hpipm else []
         for attempt in attempts + ["warm", "cold", "proximal"]:
             if attempt == "proximal":
                 d = self.qpdata(w, p, mu, np.zeros_like(lam_dyn))
@@ -544,13 +545,20 @@ class CompiledNmpc(Nmpc):
         # failed step (the loop's start-up and recovery) get three times as much
         budget = self.max_iter if self._converged else RECOVERY_BUDGET * self.max_iter
         deadline = None if self.config.time_budget is None else time.perf_counter() + self.config.time_budget
+        # HPIPM (if chosen) in steady tracking only, after a solve that converged within STEADY_STEPS
+        # iterations with no HPIPM failure, and only until it fails: from a start far off (start-up,
+        # transients) the exact Hessian can be indefinite and HPIPM takes its whole budget to fail
+        # (measured: first steps of 50-170 ms on the quadrotor, against 10-15 ms with qrqp)
+        hpipm = self.solver == "hpipm" and self._steady
+        failures = self.stats["qp_failures"]
         d = None  # the QP data at w, when the line search has computed them
         while it < budget:
             if deadline is not None and it and time.perf_counter() > deadline:
                 status = "over the wall-time budget"
                 break
             it += 1
-            sol, d = self._step(w, p, mu, lam_dyn if exact else zero, lam_a, lam_x, d)
+            sol, d = self._step(w, p, mu, lam_dyn if exact else zero, lam_a, lam_x, d, hpipm=hpipm)
+            hpipm = hpipm and self.stats["qp_failures"] == failures
             if sol is None:
                 status = "QP failed (every retry)"
                 break
@@ -589,12 +597,14 @@ class CompiledNmpc(Nmpc):
                 self.stats["retries"] += 1
                 X2, U2, sl2 = second
                 self._pd, self._converged = (self._pack(X2, U2, sl2), 0.0, np.zeros(self.na), np.zeros(self.nw)), False
+                self._steady = False
                 self.stats["iterations"].append(it)
                 return True, {"return_status": "solved by IPOPT (second opinion)", "iter_count": it}, X2, U2, sl2
         # after a failed step the next one starts from this one's start, the last converged plan shifted:
         # a failed iterate can be far off (measured: QPs that fail from it in the steps after)
         self._pd = (w, mu, lam_a, lam_x) if ok else start
         self._converged = ok
+        self._steady = ok and it <= STEADY_STEPS and self.stats["qp_failures"] == failures
         if not ok:
             self._C = None
         self.stats["iterations"].append(it)
@@ -605,7 +615,7 @@ REFERENCE_TOL = 1e-12  # IPOPT's tolerance in the reference formulation
 QP_SOLVERS = ("qrqp", "hpipm")
 QP_MAX_ITER = 200  # active-set iterations per QP (bounds the worst case)
 HPIPM_INF = 1e8   # HPIPM's infinity (1e20 stalls its interior point)
-HPIPM_MAX_ITER = 50  # interior-point iterations per QP (measured: 4-6 on the quadrotor)
+HPIPM_MAX_ITER = 15  # interior-point iterations per QP (measured: 4-6 in the quadrotor's steady tracking)
 PROXIMAL = 1e-6    # the proximal term of the last QP retry
 C_REUSE = 4        # solves in a row that may stop on the last solve's measured contraction
 STEADY_STEPS = 3   # a solve that converged within this many steps measured a contraction for the next
