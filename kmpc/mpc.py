@@ -318,8 +318,9 @@ class CompiledNmpc(Nmpc):
     * Warm start: the previous primal-dual solution shifted by one step, the new tail simulated.
     * Stops when the step, scaled by the input range, is below ``config.tol``, or when quadratic
       convergence predicts the next one below ``config.predicted_tol`` (exact Hessian; see
-      :meth:`_predicted_converged`): measured, one iteration a step in the pendulum's steady
-      tracking and two in the quadrotor's, first inputs within 5e-7 (relative) of the reference.
+      :meth:`_predicted_converged`): measured, two iterations on most steps of steady tracking (one
+      where the warm start is close enough: the quick profile's pendulum), first inputs within 5e-7
+      (relative) of the reference.
     * The worst case is bounded: at most ``config.max_iter`` SQP iterations (three times as many
       for the first solve and after a failed step), ``QP_MAX_ITER`` active-set and ``HPIPM_MAX_ITER``
       interior-point iterations per QP, and ``config.time_budget`` seconds of wall time if set (off in
