@@ -85,8 +85,8 @@ def mlp_derivative_source(W1, b1, W2, b2, name):
     ``<name>_hess(h, m) -> H``      the Hessian of ``m' mlp``: ``W1' diag((W2' m) (-2 h (1 - h^2))) W1``
 
     The same formulas as :func:`mlp`; written as loops over the hidden units (which gcc vectorises,
-    ``tanh`` included), one pass each, instead of one CasADi dot product per entry of ``J`` and ``H``
-    (measured: 3-5x faster on the quadrotor's 17 x 120 layer).
+    ``tanh`` included) instead of one CasADi dot product per entry of ``J`` and ``H``. Measured: 5-10 %
+    of the QP data's time (CasADi's dot products were already vectorised); tested against CasADi's AD.
     """
     W1, b1, W2, b2 = (np.asarray(w, float) for w in (W1, b1, W2, b2))
     nh, nz = W1.shape

@@ -460,6 +460,11 @@ class CompiledNmpc(Nmpc):
         ok, _, X, U, sl = self._reference._solve(x0, Xr, Ur, P)
         return (X, U, sl) if ok and np.all(np.isfinite(U)) else None
 
+    def _multipliers(self, lam_a):
+        """What the QP data take of the constraint multipliers ``lam_a``: the terminal set's (``mu``,
+        at least 0) and the dynamics gaps' as ``(nx, N)``."""
+        return max(float(lam_a[-1]), 0.0), lam_a[self.gap_rows].T
+
     def _merit_at_iterate(self, w, d, Xr, Ur, P, nu):
         """The l1 merit at the current iterate from this iteration's QP data (its equality rows hold
         the dynamics' gaps), without another pass of the model over the horizon."""
@@ -568,14 +573,13 @@ class CompiledNmpc(Nmpc):
             nu_merit = max(nu_merit, 2 * float(np.max(np.abs(qp_a))))
 
             def trial(v, nu=nu_merit):  # the merit of the full step, from the QP data there
-                m = max(float(qp_a[-1]), 0.0)
-                d1 = self.qpdata(v, p, m, qp_a[self.gap_rows].T if exact else zero)
+                m, l_dyn = self._multipliers(qp_a)
+                d1 = self.qpdata(v, p, m, l_dyn if exact else zero)
                 return self._merit_at_iterate(v, d1, Xr, Ur, P, nu), d1
             t, d = self._line_search(w, dw, p, nu_merit, lambda w0=w, d0=d: self._merit_at_iterate(w0, d0, Xr, Ur, P, nu_merit), trial)
             w = w + t * dw
             lam_a, lam_x = lam_a + t * (qp_a - lam_a), lam_x + t * (qp_x - lam_x)
-            mu = max(float(lam_a[-1]), 0.0)
-            lam_dyn = lam_a[self.gap_rows].T
+            mu, lam_dyn = self._multipliers(lam_a)
             scale = self.scale.copy()
             scale[self.islk] = max(1.0, abs(w[self.islk]))
             n = float(np.max(np.abs(t * dw) / scale))

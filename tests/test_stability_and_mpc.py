@@ -57,18 +57,24 @@ def small_ensemble_model(pendulum):
     return PredictionModel("small", "nominal", wide_mlp(ens))
 
 
+def assert_same_first_inputs(pendulum, ref, other, steps, rel):
+    """Both controllers succeed along the closed loop that ``ref`` drives (from 0.1 rad towards a
+    0.2 rad command), and ``other``'s first input is ``ref``'s within ``rel`` (relative, floored at
+    1e-3 of the torque bound)."""
+    x, win = np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C.N + 1, 1))
+    for _ in range(steps):
+        u_ref, i_ref = ref(x, win)
+        u_other, i_other = other(x, win)
+        assert i_ref.success and i_other.success
+        assert abs(u_other[0] - u_ref[0]) <= rel * max(abs(u_ref[0]), 1e-3 * 8), (u_other, u_ref)
+        x = plant_step(pendulum, x, u_ref)
+
+
 @pytest.mark.parametrize("which", ["nominal", "ensemble"])
 def test_fast_nmpc_matches_the_opti_reference(pendulum, which):
     model = PredictionModel("nominal", "nominal") if which == "nominal" else small_ensemble_model(pendulum)
     ref = TrackingController(pendulum, model, replace(C, solver="ipopt"), method="opti")
-    fast = TrackingController(pendulum, model)
-    x, win = np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C.N + 1, 1))
-    for _ in range(15):
-        u_ref, i_ref = ref(x, win)
-        u_fast, i_fast = fast(x, win)
-        assert i_ref.success and i_fast.success
-        assert abs(u_fast[0] - u_ref[0]) <= 1e-5 * max(abs(u_ref[0]), 1e-3 * 8), (u_fast, u_ref)
-        x = plant_step(pendulum, x, u_ref)
+    assert_same_first_inputs(pendulum, ref, TrackingController(pendulum, model), 15, 1e-5)
 
 
 def test_nominal_mpc_regression(pendulum):
@@ -163,13 +169,7 @@ def test_stopping_on_the_predicted_step_keeps_the_converged_answer(pendulum):
     model = small_ensemble_model(pendulum)
     early = TrackingController(pendulum, model)
     strict = TrackingController(pendulum, model, replace(C, predicted_tol=0.0, max_iter=30))
-    x, win = np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C.N + 1, 1))
-    for _ in range(40):
-        u_e, i_e = early(x, win)
-        u_s, i_s = strict(x, win)
-        assert i_e.success and i_s.success
-        assert abs(u_e[0] - u_s[0]) <= 1e-6 * max(abs(u_s[0]), 1e-3 * 8), (u_e, u_s)
-        x = plant_step(pendulum, x, u_s)
+    assert_same_first_inputs(pendulum, strict, early, 40, 1e-6)
     assert sum(early.nmpc.stats["iterations"]) < sum(strict.nmpc.stats["iterations"])
 
 
@@ -177,10 +177,4 @@ def test_hpipm_first_gives_the_same_answer(pendulum):
     """HPIPM as the SQP's QP solver (qrqp its retry) converges to the qrqp answer."""
     model = small_ensemble_model(pendulum)
     a, b = TrackingController(pendulum, model), TrackingController(pendulum, model, replace(C, solver="hpipm"))
-    x, win = np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C.N + 1, 1))
-    for _ in range(15):
-        u_a, i_a = a(x, win)
-        u_b, i_b = b(x, win)
-        assert i_a.success and i_b.success
-        assert abs(u_a[0] - u_b[0]) <= 1e-5 * max(abs(u_a[0]), 1e-3 * 8), (u_a, u_b)
-        x = plant_step(pendulum, x, u_a)
+    assert_same_first_inputs(pendulum, a, b, 15, 1e-5)
