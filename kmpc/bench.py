@@ -1,8 +1,11 @@
 """Benchmark: per-step NMPC solve time of the paper-style formulation against ours, in one run.
 
 Both solve the same problem at the same sequence of states (taken from a closed loop driven by
-the reference formulation); each warm-starts from its own previous solution. Times are only
-compared with each other (the machine is shared), never asserted in tests.
+the reference formulation); each warm-starts from its own previous solution. Each formulation goes
+through the whole sequence in a pass of its own, as it would on a controller: interleaved, every
+solve would start with caches that the others' solves had filled (measured: the solve after
+IPOPT's took 25-30 % longer). Times are only compared with each other (the machine is shared),
+never asserted in tests.
 """
 from __future__ import annotations
 
@@ -37,12 +40,13 @@ def run(system_name="pendulum", steps=200, profile=None):
     X = [x0]
     U = {n: [] for n in variants}
     every = system.control_every
-    for k in range(steps):
-        win = reference_window(x_ref, k * every, c.N, every)
-        for n, ctl in ctrls.items():
-            u, _ = ctl(X[-1], win)
-            U[n].append(u)
+    windows = [reference_window(x_ref, k * every, c.N, every) for k in range(steps)]
+    for k in range(steps):  # the reference's closed loop gives the states
+        U[ref_name].append(ctrls[ref_name](X[-1], windows[k])[0])
         X.append(plant_hold(system, X[-1], U[ref_name][-1], every)[-1])
+    for n, ctl in ctrls.items():  # then each of the others, in a pass of its own through the same states
+        if n != ref_name:
+            U[n] = [ctl(X[k], windows[k])[0] for k in range(steps)]
     u_ref = np.array(U[ref_name])
     scale = np.maximum(np.abs(u_ref), 1e-3 * system.u_max)
     out = {}

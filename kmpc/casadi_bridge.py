@@ -81,12 +81,15 @@ def mlp_derivative_source(W1, b1, W2, b2, name):
     Two functions in CasADi's external API (so that an MX graph can call them and CasADi's generated
     C links them), the weights compiled in as constants:
 
+    ``<name>_val(z) -> f``          the MLP alone (the simulation and the merit function)
     ``<name>_fwd(z) -> (f, J, h)``  the MLP, its Jacobian ``W2 diag(1 - h^2) W1`` and the hidden layer
     ``<name>_hess(h, m) -> H``      the Hessian of ``m' mlp``: ``W1' diag((W2' m) (-2 h (1 - h^2))) W1``
 
-    The same formulas as :func:`mlp`; written as loops over the hidden units (which gcc vectorises,
-    ``tanh`` included) instead of one CasADi dot product per entry of ``J`` and ``H``. Measured: 5-10 %
-    of the QP data's time (CasADi's dot products were already vectorised); tested against CasADi's AD.
+    The same formulas as :func:`mlp`; written as loops over the hidden units, which gcc vectorises,
+    instead of one CasADi dot product per entry of ``J`` and ``H``. ``tanh(a)`` is computed as
+    ``1 - 2 / (1 + exp(2a))`` (``|a|`` clamped to 20, where tanh rounds to 1): within 4e-16 of libm's
+    tanh, and its vectorised exp is 2.4x faster than the vectorised tanh (measured, 960 units).
+    Tested against CasADi's AD.
     """
     W1, b1, W2, b2 = (np.asarray(w, float) for w in (W1, b1, W2, b2))
     nh, nz = W1.shape
@@ -103,17 +106,42 @@ def mlp_derivative_source(W1, b1, W2, b2, name):
     W1p[:, :nz] = W1
     return f"""/* {name}: one-hidden-layer MLP ({nz} -> {nh} -> {nx}) with its derivatives (kmpc.casadi_bridge) */
 #include <math.h>
+/* the kernels' loops in 512-bit vectors where the CPU has them (measured: 30 % faster than 256 on AVX-512) */
+#pragma GCC target("prefer-vector-width=512")
 typedef double casadi_real;
 typedef long long int casadi_int;
 #define NZ {nz}
 #define NZP {nzp}
 #define NH {nh}
 #define NX {nx}
-static const casadi_real W1T[NZ][NH] __attribute__((aligned(32))) = {arr(W1.T)};
-static const casadi_real W1R[NH][NZP] __attribute__((aligned(32))) = {arr(W1p)};
-static const casadi_real B1[1][NH] __attribute__((aligned(32))) = {arr(b1)};
-static const casadi_real W2[NX][NH] __attribute__((aligned(32))) = {arr(W2)};
+static const casadi_real W1T[NZ][NH] __attribute__((aligned(64))) = {arr(W1.T)};
+static const casadi_real W1R[NH][NZP] __attribute__((aligned(64))) = {arr(W1p)};
+static const casadi_real B1[1][NH] __attribute__((aligned(64))) = {arr(b1)};
+static const casadi_real W2[NX][NH] __attribute__((aligned(64))) = {arr(W2)};
 static const casadi_real B2[1][NX] = {arr(b2)};
+/* tanh(a) = 1 - 2 / (1 + exp(2a)); |a| clamped to 20 (tanh(20) rounds to 1, and exp cannot overflow) */
+static inline casadi_real kmpc_tanh(casadi_real a) {{
+  a = a > 20 ? 20 : (a < -20 ? -20 : a);
+  return 1 - 2 / (1 + exp(2 * a));
+}}
+
+/* h = tanh(W1 z + b1) */
+static void hidden(const casadi_real* z, casadi_real* h) {{
+  int i, j;
+  for (j = 0; j < NH; ++j) h[j] = B1[0][j];
+  if (z) for (i = 0; i < NZ; ++i) {{ const casadi_real zi = z[i]; for (j = 0; j < NH; ++j) h[j] += W1T[i][j] * zi; }}
+  for (j = 0; j < NH; ++j) h[j] = kmpc_tanh(h[j]);
+}}
+
+/* f = W2 h + b2 */
+static void output(const casadi_real* h, casadi_real* f) {{
+  int j, k;
+  for (k = 0; k < NX; ++k) {{
+    casadi_real s = 0; for (j = 0; j < NH; ++j) s += W2[k][j] * h[j];
+    f[k] = s + B2[0][k];
+  }}
+}}
+
 static const casadi_int sp_z[3] = {{NZ, 1, 1}}, sp_f[3] = {{NX, 1, 1}}, sp_J[3] = {{NX, NZ, 1}};
 static const casadi_int sp_h[3] = {{NH, 1, 1}}, sp_m[3] = {{NX, 1, 1}}, sp_H[3] = {{NZ, NZ, 1}};
 
@@ -122,7 +150,7 @@ static const casadi_int sp_h[3] = {{NH, 1, 1}}, sp_m[3] = {{NX, 1, 1}}, sp_H[3] 
 static void times_w1(const casadi_real* L, int rows, casadi_real out[][NZP]) {{
   int r, i, j;
   for (r = 0; r + 1 < rows; r += 2) {{
-    casadi_real a0[NZP] __attribute__((aligned(32))) = {{0}}, a1[NZP] __attribute__((aligned(32))) = {{0}};
+    casadi_real a0[NZP] __attribute__((aligned(64))) = {{0}}, a1[NZP] __attribute__((aligned(64))) = {{0}};
     const casadi_real *l0 = L + (long)r * NH, *l1 = l0 + NH;
     for (j = 0; j < NH; ++j) {{
       const casadi_real t0 = l0[j], t1 = l1[j];
@@ -131,27 +159,29 @@ static void times_w1(const casadi_real* L, int rows, casadi_real out[][NZP]) {{
     for (i = 0; i < NZP; ++i) {{ out[r][i] = a0[i]; out[r + 1][i] = a1[i]; }}
   }}
   if (r < rows) {{
-    casadi_real a0[NZP] __attribute__((aligned(32))) = {{0}};
+    casadi_real a0[NZP] __attribute__((aligned(64))) = {{0}};
     const casadi_real *l0 = L + (long)r * NH;
     for (j = 0; j < NH; ++j) {{ const casadi_real t0 = l0[j]; for (i = 0; i < NZP; ++i) a0[i] += t0 * W1R[j][i]; }}
     for (i = 0; i < NZP; ++i) out[r][i] = a0[i];
   }}
 }}
 
+int {name}_val(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
+  casadi_real h[NH] __attribute__((aligned(64)));
+  if (!res[0]) return 0;
+  hidden(arg[0], h);
+  output(h, res[0]);
+  return 0;
+}}
+
 int {name}_fwd(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
-  const casadi_real* z = arg[0];
-  static __thread casadi_real T[NX][NH] __attribute__((aligned(32)));
-  casadi_real h[NH] __attribute__((aligned(32))), dh[NH] __attribute__((aligned(32)));
-  casadi_real J[NX][NZP] __attribute__((aligned(32)));
+  casadi_real T[NX][NH] __attribute__((aligned(64)));
+  casadi_real h[NH] __attribute__((aligned(64))), dh[NH] __attribute__((aligned(64)));
+  casadi_real J[NX][NZP] __attribute__((aligned(64)));
   int i, j, k;
-  for (j = 0; j < NH; ++j) h[j] = B1[0][j];
-  if (z) for (i = 0; i < NZ; ++i) {{ const casadi_real zi = z[i]; for (j = 0; j < NH; ++j) h[j] += W1T[i][j] * zi; }}
-  for (j = 0; j < NH; ++j) h[j] = tanh(h[j]);
+  hidden(arg[0], h);
   for (j = 0; j < NH; ++j) dh[j] = 1 - h[j] * h[j];
-  if (res[0]) for (k = 0; k < NX; ++k) {{
-    casadi_real s = 0; for (j = 0; j < NH; ++j) s += W2[k][j] * h[j];
-    res[0][k] = s + B2[0][k];
-  }}
+  if (res[0]) output(h, res[0]);
   if (res[1]) {{  /* J = (W2 diag(dh)) W1 */
     for (k = 0; k < NX; ++k) for (j = 0; j < NH; ++j) T[k][j] = W2[k][j] * dh[j];
     times_w1(&T[0][0], NX, J);
@@ -163,7 +193,7 @@ int {name}_fwd(const casadi_real** arg, casadi_real** res, casadi_int* iw, casad
 
 int {name}_hess(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {{
   const casadi_real *hv = arg[0], *m = arg[1];
-  casadi_real c[NH] __attribute__((aligned(32))), u[NH] __attribute__((aligned(32)));
+  casadi_real c[NH] __attribute__((aligned(64))), u[NH] __attribute__((aligned(64)));
   int i, j, k;
   if (!res[0]) return 0;
   for (j = 0; j < NH; ++j) c[j] = 0;
@@ -180,6 +210,13 @@ int {name}_hess(const casadi_real** arg, casadi_real** res, casadi_int* iw, casa
   return 0;
 }}
 
+casadi_int {name}_val_n_in(void) {{ return 1; }}
+casadi_int {name}_val_n_out(void) {{ return 1; }}
+const casadi_int* {name}_val_sparsity_in(casadi_int i) {{ return i == 0 ? sp_z : 0; }}
+const casadi_int* {name}_val_sparsity_out(casadi_int i) {{ return i == 0 ? sp_f : 0; }}
+int {name}_val_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {{
+  if (sz_arg) *sz_arg = 1; if (sz_res) *sz_res = 1; if (sz_iw) *sz_iw = 0; if (sz_w) *sz_w = 0; return 0;
+}}
 casadi_int {name}_fwd_n_in(void) {{ return 1; }}
 casadi_int {name}_fwd_n_out(void) {{ return 3; }}
 const casadi_int* {name}_fwd_sparsity_in(casadi_int i) {{ return i == 0 ? sp_z : 0; }}

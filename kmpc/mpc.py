@@ -251,7 +251,7 @@ def stage_derivatives(system, model, dt, exact=True):
     f_nom = system.f(zs[:nx], zs[nx:], model.params)
     J_nom = ca.Function("J_nom", [zs], [ca.jacobian(f_nom, zs)])
     H_nom = ca.Function("H_nom", [zs, ms], [ca.hessian(ca.dot(ms, f_nom), zs)[0]])
-    mlp_fwd, mlp_hess = mlp_kernels(model.weights)
+    _, mlp_fwd, mlp_hess = mlp_kernels(model.weights)
 
     def slope(y, v):  # f(z), its Jacobian, and the hidden layer (what the Hessian needs)
         z = ca.vertcat(y, v)
@@ -290,11 +290,15 @@ def stage_derivatives(system, model, dt, exact=True):
     return ca.Function("FJH", [x, u, lam], [xn, Jn, 0.5 * (Hs + Hs.T)])
 
 
-def step_function(system, model, dt):
-    """One RK4 step of ``model`` as a CasADi Function ``F(x, u)``, the MLP written column by column."""
+def step_function(system, model, dt, kernel=False):
+    """One RK4 step of ``model`` as a CasADi Function ``F(x, u)``: the MLP written column by column,
+    or (``kernel``) as the C kernel of :func:`mlp_kernels` (what the compiled NMPC simulates with)."""
     x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
     if model.weights is None:
         f = lambda a, b: system.f(a, b, model.params)
+    elif kernel:
+        val = mlp_kernels(model.weights)[0]
+        f = lambda a, b: system.f(a, b, model.params) + val(ca.vertcat(a, b))
     else:
         f = lambda a, b: system.f(a, b, model.params) + mlp(ca.vertcat(a, b), *model.weights, columnwise=True)
     return ca.Function("F", [x, u], [rk4(f, x, u, dt)])
@@ -397,7 +401,7 @@ class CompiledNmpc(Nmpc):
         # the l1 merit function's parts: the cost, and the violation of the dynamics and the terminal set
         cost = sum(ca.bilin(self.Q, X[:, k] - Xr[:, k], X[:, k] - Xr[:, k]) + ca.bilin(self.R, U[:, k] - Ur[:, k],
                    U[:, k] - Ur[:, k]) for k in range(N)) + ca.bilin(Pm, eN, eN) + self.terminal_penalty * sl
-        Xn_only = step_function(s, self.model, self.dt).map(N)(X[:, :N], U)
+        Xn_only = step_function(s, self.model, self.dt, kernel=True).map(N)(X[:, :N], U)
         violation = ca.sum1(ca.fabs(ca.vec(X[:, 1:] - Xn_only))) + ca.fmax(0, ca.bilin(Pm, eN, eN) - self.gamma - sl)
         self.merit_parts = compiled(ca.Function("merit", [w, p], [cost, violation]), self.model.name)
         self.na = A.shape[0]
@@ -411,7 +415,7 @@ class CompiledNmpc(Nmpc):
                 "hpipm": {"mode": "balance", "iter_max": HPIPM_MAX_ITER, "warm_start": 0}})
         self._prox = PROXIMAL * ca.DM.eye(self.nw)
         self.qp_prox = ca.conic("nmpc_qp_prox", "qrqp", {"h": (H + self._prox).sparsity(), "a": A.sparsity()}, qrqp_opts)
-        self.sim = compiled(step_function(s, self.model, self.dt), self.model.name)
+        self.sim = compiled(step_function(s, self.model, self.dt, kernel=True), self.model.name)
         self.scale = np.ones(self.nw)
         self.scale[self.iu.ravel()] = np.tile(s.u_max - s.u_min, N)
         self._pd, self._converged, self._reference = None, False, None
@@ -646,7 +650,7 @@ _KERNELS = {}   # symbol prefix -> C source of an MLP kernel (linked into every 
 
 
 def mlp_kernels(weights):
-    """The MLP ``weights = (W1, b1, W2, b2)`` with its derivatives as CasADi externals ``(fwd, hess)``
+    """The MLP ``weights = (W1, b1, W2, b2)`` with its derivatives as CasADi externals ``(val, fwd, hess)``
     (:func:`kmpc.casadi_bridge.mlp_derivative_source`): callable in an MX graph, and linked as C into
     the library of every function :func:`compiled` generates from such a graph."""
     weights = tuple(np.ascontiguousarray(w, float) for w in weights)
@@ -655,7 +659,7 @@ def mlp_kernels(weights):
     if name not in _KERNELS:
         _KERNELS[name] = mlp_derivative_source(*weights, name)
     lib = _compile_c(f"{name}.c", _KERNELS[name].encode(), "the MLP kernel", [])
-    return ca.external(name + "_fwd", lib), ca.external(name + "_hess", lib)
+    return tuple(ca.external(name + part, lib) for part in ("_val", "_fwd", "_hess"))
 
 
 def compiled(fun, what="model"):

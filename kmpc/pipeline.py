@@ -323,15 +323,17 @@ def _compile(args):
     controller(make_system(system_name, config), model)
 
 
-def closed_loop_runs(system_name, names=None, profile=None, processes=2, scheduler=None):
+def closed_loop_runs(system_name, names=None, profile=None, processes=2, scheduler=None, models=None):
     """``profile.n_closed_loop`` runs per controller, the same initial states and references for all.
 
     The runs are independent tasks (:func:`kmpc.cluster.run_tasks`): ``processes`` local worker
     processes (one core each), or the Dask cluster at ``scheduler`` / ``$KMPC_SCHEDULER``; the
-    numbers are the same either way. Returns ``{name: [run, ...]}``.
+    numbers are the same either way. ``models``: the prediction models to control with (default
+    :func:`prediction_models` of the current settings; a controller-only variant passes the
+    headline's). Returns ``{name: [run, ...]}``.
     """
     prof = profile or get_profile()
-    models = prediction_models(system_name, prof)
+    models = prediction_models(system_name, prof) if models is None else models
     everything = names is None
     names = list(models) if everything else list(names)
     unknown = [n for n in names if n not in models]

@@ -9,7 +9,6 @@ them into ``figures/sensitivity.json``; ``python -m kmpc report`` puts them in R
 """
 from __future__ import annotations
 
-import functools
 import json
 from dataclasses import dataclass, replace
 
@@ -194,20 +193,17 @@ def run_closed_loop(variants, seeds, systems=("pendulum", "quadrotor"), profile_
         for system_name in [s for s in systems if s in VARIANTS[name].systems]:
             for seed in seeds:
                 attr, prof = system_name.upper(), get_profile(profile_name, seed)
-                case, models_of = variant_config(ORIGINAL[attr], VARIANTS[name]), pl.prediction_models
+                case = variant_config(ORIGINAL[attr], VARIANTS[name])
+                # only the controller changes: the headline's trained models (the MPC settings are also
+                # read by the data stage, whose nominal MPC must stay the headline's)
+                models = pl.prediction_models(system_name, prof) if set(VARIANTS[name].changes) == {"mpc"} else None
                 try:
-                    if set(VARIANTS[name].changes) == {"mpc"}:
-                        # only the controller changes: the headline's trained models (the MPC settings are
-                        # also read by the data stage, whose nominal MPC must stay the headline's); wrapped,
-                        # so that the closed-loop key still digests the source of prediction_models
-                        models = models_of(system_name, prof)
-                        pl.prediction_models = functools.wraps(models_of)(lambda *args, **kwargs: models)
                     setattr(params, attr, case)
-                    runs = pl.closed_loop_runs(system_name, profile=prof, processes=processes, scheduler=scheduler)
+                    runs = pl.closed_loop_runs(system_name, profile=prof, processes=processes, scheduler=scheduler,
+                                               models=models)
                     summary = closed_loop_summary(system_name, runs)
                 finally:
                     setattr(params, attr, ORIGINAL[attr])
-                    pl.prediction_models = models_of
                 data = json.loads(path.read_text()) if path.exists() else {}
                 data.setdefault("closed_loop", {}).setdefault(name, {}).setdefault(system_name, {})[str(seed)] = \
                     clean(summary)

@@ -126,8 +126,9 @@ def test_failed_solve_is_counted_and_falls_back(pendulum):
 
 @pytest.mark.parametrize("system_name", ["pendulum", "quadrotor"])
 def test_mlp_kernels_give_the_derivatives_of_the_rk4_step(system_name):
-    """The C kernels of the MLP (its Jacobian and the Hessian of m' mlp) inside the RK4 step's
-    derivatives agree with CasADi's automatic differentiation of the same step."""
+    """The C kernels of the MLP (its value, its Jacobian and the Hessian of m' mlp) inside the RK4
+    step and its derivatives agree with CasADi's expression of the same step and its automatic
+    differentiation."""
     import casadi as ca
     from kmpc.mpc import stage_derivatives, step_function
     system = make_system(system_name)
@@ -139,6 +140,7 @@ def test_mlp_kernels_give_the_derivatives_of_the_rk4_step(system_name):
     FJH = stage_derivatives(system, model, system.mpc_dt, exact=True)
     x, u, lam = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("lam", nx)
     xn = step_function(system, model, system.mpc_dt)(x, u)
+    xn_kernel = step_function(system, model, system.mpc_dt, kernel=True)
     z = ca.vertcat(x, u)
     ad = ca.Function("ad", [x, u, lam], [xn, ca.jacobian(xn, z), ca.hessian(ca.dot(lam, xn), z)[0]])
     for _ in range(3):
@@ -147,7 +149,7 @@ def test_mlp_kernels_give_the_derivatives_of_the_rk4_step(system_name):
             x0[6:10] = [1, 0, 0, 0] + x0[6:10] * 0.1
         u0 = 0.5 * (system.u_min + system.u_max) + 0.1 * (system.u_max - system.u_min) * rng.normal(size=nu)
         l0 = rng.normal(size=nx)
-        for ours, theirs in zip(FJH(x0, u0, l0), ad(x0, u0, l0)):
+        for ours, theirs in zip([xn_kernel(x0, u0), *FJH(x0, u0, l0)], ad(x0, u0, l0)[:1] + ad(x0, u0, l0)):
             ours, theirs = np.asarray(ours), np.asarray(theirs)
             assert np.max(np.abs(ours - theirs)) <= 1e-10 * max(1.0, np.max(np.abs(theirs)))
 

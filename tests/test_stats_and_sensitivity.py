@@ -124,18 +124,19 @@ def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():
     assert out["ensembles_lower_both"] == 1.0 and out["learned_beats_nominal"] == 1.0
 
 
-def test_a_failed_closed_loop_variant_restores_the_settings_and_the_pipeline(monkeypatch, tmp_path):
+def test_a_failed_closed_loop_variant_restores_the_settings(monkeypatch, tmp_path):
     from kmpc import pipeline as pl
     from kmpc import sensitivity as S
     before_params = params.PENDULUM
-    monkeypatch.setattr(pl, "prediction_models", lambda *a, **k: {})
-    patched = pl.prediction_models
+    headline = {"KNODE 1": object()}
+    monkeypatch.setattr(pl, "prediction_models", lambda *a, **k: headline)
 
-    def boom(*args, **kwargs):
+    def boom(*args, models=None, **kwargs):
         assert params.PENDULUM.mpc.gamma == 1e9      # the variant is in place while its runs are made
+        assert models is headline                    # with the headline's models (a controller-only variant)
         raise RuntimeError("closed loop failed")
     monkeypatch.setattr(pl, "closed_loop_runs", boom)
     with pytest.raises(RuntimeError, match="closed loop failed"):
         S.run_closed_loop(["no-terminal-set"], [0], ("pendulum",), "quick", path=tmp_path / "s.json")
-    assert params.PENDULUM is before_params and pl.prediction_models is patched
+    assert params.PENDULUM is before_params
     assert not (tmp_path / "s.json").exists()
