@@ -106,8 +106,11 @@ def mlp_derivative_source(W1, b1, W2, b2, name):
     W1p[:, :nz] = W1
     return f"""/* {name}: one-hidden-layer MLP ({nz} -> {nh} -> {nx}) with its derivatives (kmpc.casadi_bridge) */
 #include <math.h>
-/* the kernels' loops in 512-bit vectors where the CPU has them (measured: 30 % faster than 256 on AVX-512) */
+/* the kernels' loops in 512-bit vectors where the CPU has them (measured: 30 % faster than 256 on
+   AVX-512); an x86 option of gcc, so only there */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
 #pragma GCC target("prefer-vector-width=512")
+#endif
 typedef double casadi_real;
 typedef long long int casadi_int;
 #define NZ {nz}
