@@ -26,31 +26,17 @@ def wide_mlp(ensemble, alpha=None, members=None):
     return W1, b1, W2, b2
 
 
-def mlp(z, W1, b1, W2, b2, columnwise=False):
+def mlp(z, W1, b1, W2, b2):
     """The KNODE residual ``W2 tanh(W1 z + b1) + b2``, written once for every backend.
 
-    ``z``: a CasADi column ``(n_in, 1)``, or numpy / torch rows ``(..., n_in)``. ``columnwise``
-    (CasADi, numeric weights): the same sum written as vector operations over the hidden units, so
-    that gcc vectorises ``tanh`` in generated C.
+    ``z``: a CasADi column ``(n_in, 1)``, or numpy / torch rows ``(..., n_in)``. The compiled NMPC
+    calls the same formulas as C (:func:`mlp_derivative_source`), tested against this one.
     """
     if isinstance(z, (ca.SX, ca.MX, ca.DM)):
-        if not columnwise:
-            return ca.mtimes(W2, ca.tanh(ca.mtimes(W1, z) + b1)) + b2
-        W1, b1, W2, b2 = (np.asarray(w, float) for w in (W1, b1, W2, b2))
-        h = ca.tanh(hidden_columnwise(z, W1, b1))
-        return ca.vertcat(*[ca.dot(ca.DM(W2[k]), h) for k in range(W2.shape[0])]) + ca.DM(b2)
+        return ca.mtimes(W2, ca.tanh(ca.mtimes(W1, z) + b1)) + b2
     tanh = getattr(z, "tanh", None)
     h = (z @ W1.T + b1).tanh() if tanh is not None else np.tanh(z @ W1.T + b1)
     return h @ W2.T + b2
-
-
-def hidden_columnwise(z, W1, b1):
-    """``W1 z + b1`` for a CasADi column ``z`` as a sum of columns of ``W1`` (numeric): vector
-    operations over the hidden units, which gcc vectorises in generated C."""
-    a = ca.DM(b1)
-    for i in range(W1.shape[1]):
-        a = a + ca.DM(W1[:, i]) * z[i]
-    return a
 
 
 def residual_function(nx, nu, weights, name="d"):

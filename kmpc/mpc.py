@@ -290,17 +290,16 @@ def stage_derivatives(system, model, dt, exact=True):
     return ca.Function("FJH", [x, u, lam], [xn, Jn, 0.5 * (Hs + Hs.T)])
 
 
-def step_function(system, model, dt, kernel=False):
-    """One RK4 step of ``model`` as a CasADi Function ``F(x, u)``: the MLP written column by column,
-    or (``kernel``) as the C kernel of :func:`mlp_kernels` (what the compiled NMPC simulates with)."""
+def step_function(system, model, dt):
+    """One RK4 step of ``model`` as a CasADi Function ``F(x, u)``, the MLP as the C kernel of
+    :func:`mlp_kernels` (what the compiled NMPC simulates with; ``model.step_function`` is the same
+    step with CasADi's expression of the MLP)."""
     x, u = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu)
     if model.weights is None:
         f = lambda a, b: system.f(a, b, model.params)
-    elif kernel:
+    else:
         val = mlp_kernels(model.weights)[0]
         f = lambda a, b: system.f(a, b, model.params) + val(ca.vertcat(a, b))
-    else:
-        f = lambda a, b: system.f(a, b, model.params) + mlp(ca.vertcat(a, b), *model.weights, columnwise=True)
     return ca.Function("F", [x, u], [rk4(f, x, u, dt)])
 
 
@@ -401,7 +400,7 @@ class CompiledNmpc(Nmpc):
         # the l1 merit function's parts: the cost, and the violation of the dynamics and the terminal set
         cost = sum(ca.bilin(self.Q, X[:, k] - Xr[:, k], X[:, k] - Xr[:, k]) + ca.bilin(self.R, U[:, k] - Ur[:, k],
                    U[:, k] - Ur[:, k]) for k in range(N)) + ca.bilin(Pm, eN, eN) + self.terminal_penalty * sl
-        Xn_only = step_function(s, self.model, self.dt, kernel=True).map(N)(X[:, :N], U)
+        Xn_only = step_function(s, self.model, self.dt).map(N)(X[:, :N], U)
         violation = ca.sum1(ca.fabs(ca.vec(X[:, 1:] - Xn_only))) + ca.fmax(0, ca.bilin(Pm, eN, eN) - self.gamma - sl)
         self.merit_parts = compiled(ca.Function("merit", [w, p], [cost, violation]), self.model.name)
         self.na = A.shape[0]
@@ -415,7 +414,7 @@ class CompiledNmpc(Nmpc):
                 "hpipm": {"mode": "balance", "iter_max": HPIPM_MAX_ITER, "warm_start": 0}})
         self._prox = PROXIMAL * ca.DM.eye(self.nw)
         self.qp_prox = ca.conic("nmpc_qp_prox", "qrqp", {"h": (H + self._prox).sparsity(), "a": A.sparsity()}, qrqp_opts)
-        self.sim = compiled(step_function(s, self.model, self.dt, kernel=True), self.model.name)
+        self.sim = compiled(step_function(s, self.model, self.dt), self.model.name)
         self.scale = np.ones(self.nw)
         self.scale[self.iu.ravel()] = np.tile(s.u_max - s.u_min, N)
         self._pd, self._converged, self._reference = None, False, None

@@ -139,8 +139,8 @@ def test_mlp_kernels_give_the_derivatives_of_the_rk4_step(system_name):
     model = PredictionModel("random MLP", "nominal", weights)
     FJH = stage_derivatives(system, model, system.mpc_dt, exact=True)
     x, u, lam = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("lam", nx)
-    xn = step_function(system, model, system.mpc_dt)(x, u)
-    xn_kernel = step_function(system, model, system.mpc_dt, kernel=True)
+    xn = model.step_function(system, system.mpc_dt)(x, u)   # CasADi's expression of the MLP
+    xn_kernel = step_function(system, model, system.mpc_dt)
     z = ca.vertcat(x, u)
     ad = ca.Function("ad", [x, u, lam], [xn, ca.jacobian(xn, z), ca.hessian(ca.dot(lam, xn), z)[0]])
     for _ in range(3):
