@@ -88,24 +88,14 @@ class KnodeEnsemble(torch.nn.Module):
         return W1, b1, self.W2[j, :w].detach().numpy().T.copy(), self.b2[j, 0].detach().numpy().copy()
 
 
-def one_step(system, ensemble, x, u, dt, alpha=None):
-    """One-step KNODE predictions by torchdiffeq RK4 (u held constant).
-
-    x ``(B, nx)`` (or per model ``(L, B, nx)``, with u ``(L, B, nu)``), u ``(B, nu)`` -> ``(L, B, nx)`` per model,
-    or ``(B, nx)`` if ``alpha`` ``(L,)`` is given,
-    in which case the weighted residual ``sum_j alpha_j d_j`` is integrated (the MPC's model).
-    """
+def one_step(system, ensemble, x, u, dt):
+    """One-step predictions of every KNODE model by torchdiffeq RK4 (u held constant): x ``(B, nx)``
+    (or per model ``(L, B, nx)``, with u ``(L, B, nu)``), u ``(B, nu)`` -> ``(L, B, nx)``."""
     t = torch.tensor([0.0, dt], dtype=DTYPE)
-    if alpha is None:
-        def rhs(_, X):
-            return system.f(X, u) + ensemble.residual(X, u)
-        X0 = x if x.dim() == 3 else x.expand(ensemble.L, *x.shape)
-    else:
-        a = torch.as_tensor(alpha, dtype=DTYPE).reshape(-1, 1, 1)
 
-        def rhs(_, X):
-            return system.f(X, u) + (a * ensemble.residual(X, u)).sum(0)
-        X0 = x
+    def rhs(_, X):
+        return system.f(X, u) + ensemble.residual(X, u)
+    X0 = x if x.dim() == 3 else x.expand(ensemble.L, *x.shape)
     return odeint(rhs, X0, t, method="rk4", options=dict(step_size=dt))[-1]
 
 

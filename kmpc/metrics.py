@@ -1,7 +1,9 @@
-"""Closed-loop metrics of the two studies (F3 `cl_plots`, F4 `cl_quad`), written once.
+"""Metrics of the studies, written once: prediction errors (F1, F2) and the closed-loop metrics (F3
+`cl_plots`, F4 `cl_quad`).
 
-Notebooks 04 and 06 compute them from the runs of :func:`kmpc.pipeline.closed_loop_runs` and
-record them in ``results.json``; :mod:`kmpc.report` reads them from there. A *run* is the dict of
+Notebooks 04 and 06 compute the closed-loop metrics from the runs of
+:func:`kmpc.study.stages.closed_loop_runs` and record them in ``results.json``; :mod:`kmpc.study.report`
+reads them from there. A *run* is the dict of
 :func:`kmpc.simulation.closed_loop`: ``x (K+1, nx)``, ``x_ref (K+1, nx)``, ``u (K, nu)``, ...
 ``runs`` is ``{controller name: [run, ...]}`` with the same number of runs per controller, run i
 of every controller started from the same state with the same reference.
@@ -66,7 +68,7 @@ def spread(values):
 
 def steady_state_table(ss, solver, names):
     """One row per controller of ``names``: :func:`spread` of its steady-state errors ``ss[name]``
-    and its solver statistics ``solver[name]`` (from :func:`kmpc.pipeline.solver_summary`)."""
+    and its solver statistics ``solver[name]`` (from :func:`solver_summary`)."""
     return {n: spread(ss[n]) | dict(solver[n]) for n in names}
 
 
@@ -132,3 +134,38 @@ def ensembles_below_singles(case_mse, equal=EQUAL, different=DIFFERENT):
 def disturbance_ratio(mse, nominal="nominal", true="true"):
     """What the unknown disturbance costs: median MSE of nominal MPC over true-model MPC's."""
     return float(np.median(mse[nominal]) / np.median(mse[true]))
+
+
+def prediction_mse(system, model, traj, N):
+    """One-step MSE and open-loop MSE over the MPC horizon (N MPC steps = ``N * control_every``
+    samples; mean over start times and samples) on one trajectory, the model stepped at the data's dt.
+
+    MSE is ``mean ||x_hat - x||^2`` over samples, summed over state components, as in the loss.
+    """
+    F = model.discrete_numpy(system, system.dt)
+    X, U = traj["x"], traj["u"]
+    one = np.mean(np.sum((F(X[:-1], U) - X[1:]) ** 2, axis=1))
+    H = N * system.control_every
+    starts = np.arange(0, len(U) - H + 1, system.control_every)
+    Z = X[starts]
+    err = 0.0
+    for i in range(H):
+        Z = F(Z, U[starts + i])
+        err += np.sum((Z - X[starts + i + 1]) ** 2, axis=1)
+    return float(one), float(np.mean(err / H))
+
+
+def solver_summary(runs, period=None):
+    """Per controller: share of MPC steps with the terminal slack active, failed steps (fallback used),
+    median, p99 and worst solve time, and (given the MPC ``period`` in s) the share of solves slower
+    than the period, i.e. that would have missed their deadline on this machine."""
+    out = {}
+    for n, rs in runs.items():
+        t = np.concatenate([r["solve_time"] for r in rs])
+        out[n] = dict(slack_active_pct=100 * float(np.mean(np.concatenate([r["slack"] for r in rs]) > 1e-6)),
+                      fallbacks=int(sum(r["fallback"].sum() for r in rs)), mpc_steps=int(t.size),
+                      median_solve_ms=1e3 * float(np.median(t)), p99_solve_ms=1e3 * float(np.percentile(t, 99)),
+                      worst_solve_ms=1e3 * float(t.max()))
+        if period is not None:
+            out[n]["over_period_pct"] = 100 * float(np.mean(t > period))
+    return out

@@ -8,7 +8,7 @@ in one line.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,7 +34,7 @@ class TrainConfig:
     input_std_floor: object = 1e-3  # CHOICE: smallest spread that standardises the inputs [x, u]
     standardise_inputs: bool = True   # CHOICE: the MLP sees (z - mean) / spread (the paper does not say)
     keep_best_epoch: bool = False  # the paper's text: "trained for 500 epochs", so each model keeps its last epoch;
-                                   # True: each model keeps its best epoch (a variant, kmpc.sensitivity)
+                                   # True: each model keeps its best epoch (a variant, kmpc.study.variants)
     full_batch: bool = False      # True: one Adam step per epoch on all samples
     bootstrap: bool = False       # True: each model trains on its own resample of the data (deep ensembles)
 
@@ -58,7 +58,7 @@ class MpcConfig:
     rho: float                    # Proposition 1: rho > 1
     gamma: float                  # terminal set X_f = {e : e'Pe <= gamma}
     terminal_penalty: float       # CHOICE: exact-penalty weight on the terminal-set slack
-    # how the compiled NMPC solves it (kmpc.mpc.CompiledNmpc); the reference solves with IPOPT to 1e-12
+    # how the compiled NMPC solves it (kmpc.nmpc.CompiledNmpc); the reference solves with IPOPT to 1e-12
     solver: str = "qrqp"          # CHOICE (measured): the QP solver of the SQP, 'qrqp' or 'hpipm' (qrqp its retry)
     hessian: str = "exact"        # CHOICE (measured): 'exact' (1-2 iterations a step) or 'gauss-newton' (4-6)
     tol: float = 1e-10            # the SQP step, scaled by the input range, at convergence
@@ -78,7 +78,6 @@ class CaseStudy:
     training: TrainConfig
     weights: WeightConfig
     mpc: MpcConfig
-    notes: dict = field(default_factory=dict)
 
 
 PENDULUM = CaseStudy(
@@ -103,7 +102,7 @@ PENDULUM = CaseStudy(
 
 QUADROTOR = CaseStudy(
     name="quadrotor",
-    # Sec. 5.2 (Mellinger and Kumar 2011) and SPEC.md 3: a Crazyflie-like vehicle
+    # Sec. 5.2 (Mellinger and Kumar 2011): a Crazyflie-like vehicle
     plant=dict(
         m=0.03, inertia=(1.43e-5, 1.43e-5, 2.89e-5), arm=0.046, g=9.81,
         thrust_max=0.575,             # Appendix: 0 <= eta <= 0.575 N (= 4 k_t w_max^2)
@@ -134,5 +133,3 @@ QUADROTOR = CaseStudy(
         solver="hpipm",               # CHOICE (measured): its Riccati interior point, 0.6-0.8 ms a QP against qrqp's 1.2
     ),
 )
-
-CASE_STUDIES = {c.name: c for c in (PENDULUM, QUADROTOR)}

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 
 from .profiles import get_profile
@@ -26,6 +27,14 @@ def clean(v):
     return v
 
 
+def write_atomic(path, text):
+    """Write ``text`` to ``path`` through a temporary file and a rename: an interrupted write leaves the
+    old file whole."""
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def load(profile=None) -> dict:
     """The profile's ``results.json`` (empty when there is none yet)."""
     prof = get_profile() if profile is None else profile
@@ -42,4 +51,4 @@ def record(section: str, values: dict, profile=None) -> None:
     data = load(prof)
     data["profile"], data["seed"], data["versions"] = prof.name, prof.seed, versions()
     data[section] = clean(values)
-    path.write_text(json.dumps(data, indent=1, sort_keys=True))
+    write_atomic(path, json.dumps(data, indent=1, sort_keys=True))

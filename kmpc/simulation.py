@@ -1,10 +1,12 @@
-"""True plant (scipy RK45 under zero-order hold) and the MPC closed loop."""
+"""True plant (scipy RK45 under zero-order hold), the MPC closed loop, and the study's controller and task."""
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .mpc import make_nmpc
+from .nmpc import make_nmpc
 from .stability import linearise, model_equilibrium, terminal_ingredients
 
 
@@ -39,9 +41,13 @@ class TrackingController:
         """``config``: the :class:`kmpc.params.MpcConfig` (default ``system.config.mpc``)."""
         self.system, self.model = system, model
         self.config = system.config.mpc if config is None else config
-        self.N = self.config.N
         self.nmpc = make_nmpc(system, model, self.config, method, **nmpc_kwargs)
         self._cache = {}
+
+    @property
+    def N(self):
+        """The horizon [MPC steps], the NMPC's."""
+        return self.nmpc.N
 
     def ingredients(self, x_ref):
         key = tuple(np.round(self.system.linearisation_state(x_ref), 12))
@@ -103,3 +109,22 @@ def closed_loop(system, controller, x0, x_ref, steps=None):
         U[k:k + n] = u
         X[k + 1:k + 1 + n] = plant_hold(system, X[k], u, n)
     return dict(x=X, u=U, x_ref=x_ref[: steps + 1], slack=slack, fallback=fail, solve_time=times)
+
+
+def controller(system, model, method="fast", **overrides):
+    """The system's NMPC (paper parameters, ``system.config.mpc``) around ``model``; ``overrides``
+    replace settings of the MPC config (e.g. ``solver``, ``hessian``, ``tol``)."""
+    return TrackingController(system, model, replace(system.config.mpc, **overrides), method=method)
+
+
+def run_task(system, model, r, duration, study=False):
+    """One closed-loop run under ``model``'s MPC from a random initial state and reference drawn from the
+    generator ``r``, ``duration`` s long (``study=True``: the closed-loop study's command schedule)."""
+    ctl = controller(system, model)
+    if system.reference_is_equilibrium:
+        x0, x_ref = system.sample_task(r, duration, study)
+        return closed_loop(system, ctl, x0, x_ref)
+    # a moving reference is drawn one horizon longer than the run, so that the MPC's last windows
+    # see the reference go on instead of a frozen position with a non-zero velocity command
+    x0, x_ref = system.sample_task(r, duration + ctl.N * system.mpc_dt, study)
+    return closed_loop(system, ctl, x0, x_ref, steps=int(round(duration / system.dt)))

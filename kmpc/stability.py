@@ -1,6 +1,6 @@
 """Terminal ingredients (Proposition 1) and a numerical check of Theorem 1's conditions (a)-(e).
 
-Conventions (SPEC 1.5): the paper writes the local law as ``u = K x``; python-control's ``dlqr``
+Conventions (paper Sec. 4.1, Proposition 1): the paper writes the local law as ``u = K x``; python-control's ``dlqr``
 returns ``K_pc`` for ``u = -K_pc x``, so ``K = -K_pc``. ``P`` solves
 ``A_cl' P A_cl + rho (Q + K'RK) - P = 0``, i.e. ``control.dlyap(A_cl.T, rho (Q + K'RK))``.
 Everything is in error coordinates ``e = x - x_eq``, ``v = u - u_eq`` about an equilibrium of the

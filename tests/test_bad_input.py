@@ -7,8 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kmpc import mpc
-from kmpc.mpc import CompiledNmpc, PredictionModel, make_nmpc
+from kmpc.nmpc import CompiledNmpc, PredictionModel, codegen
 from kmpc.simulation import TrackingController
 from kmpc.systems import make_system
 
@@ -26,7 +25,7 @@ def test_wrong_shapes_and_nan_states(system_name):
     with pytest.raises(ValueError, match=f"last dimension {s.nx}"):
         s.f(np.zeros(s.nx + 1), np.zeros(s.nu))
     ctl = TrackingController(s, PredictionModel("nominal", "nominal"))
-    N = s.config.mpc.N
+    N = ctl.nmpc.N
     x = s.hover_state() if system_name == "quadrotor" else np.zeros(2)
     x[0] = np.nan
     with pytest.raises(ValueError, match="not finite"):
@@ -49,14 +48,14 @@ def test_a_state_the_terminal_set_cannot_be_reached_from_is_solved_and_reported(
     """With the soft terminal set every state has a plan: far from the command, the slack says how far
     outside X_f the plan ends (the state is outside the hard problem's feasible set X_0)."""
     ctl = TrackingController(pendulum, PredictionModel("nominal", "nominal"))
-    u, info = ctl(np.array([0.6, 4.0]), np.tile([-0.6, 0.0], (pendulum.config.mpc.N + 1, 1)))
+    u, info = ctl(np.array([0.6, 4.0]), np.tile([-0.6, 0.0], (ctl.nmpc.N + 1, 1)))
     assert info.success and info.slack > 1e-3 and abs(u[0]) == pytest.approx(8.0)
 
 
 def test_gcc_missing_is_a_clear_error(pendulum, monkeypatch):
     rng = np.random.default_rng(123)  # weights no other test uses, so nothing is compiled yet
     W = (rng.normal(size=(3, 3)), rng.normal(size=3), 1e-3 * rng.normal(size=(2, 3)), np.zeros(2))
-    monkeypatch.setattr(mpc.shutil, "which", lambda name: None)
+    monkeypatch.setattr(codegen.shutil, "which", lambda name: None)
     with pytest.raises(RuntimeError, match="gcc not found.*method='opti'"):
         CompiledNmpc(pendulum, PredictionModel("fresh", "nominal", W))
 

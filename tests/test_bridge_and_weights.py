@@ -3,7 +3,7 @@ import pytest
 import scipy.optimize
 import torch
 
-from kmpc.casadi_bridge import residual_function, wide_mlp
+from kmpc.casadi_bridge import mlp, residual_function, wide_mlp
 from kmpc.ensemble import adam_weights, exact_weights, gram, objective
 from kmpc.knode import make_ensemble
 from kmpc.params import WeightConfig
@@ -30,6 +30,23 @@ def test_casadi_matches_torch_for_every_model_and_the_ensemble(ensemble):
         got = residual_function(2, 1, wide_mlp(ensemble, a, members)).map(300)(x.T, u.T).full().T
         want = np.tensordot(a_eff, d[list(members)], axes=1)
         assert np.max(np.abs(got - want)) < 1e-9
+
+
+def test_the_c_kernel_computes_the_bridge_mlp_of_the_ensemble(ensemble):
+    """kernels/mlp.c with the generated weights header gives the bridge's MLP of the wide ensemble, and
+    its hidden layer; weights that do not fit together are refused before any C is written."""
+    from kmpc.nmpc import mlp_kernels
+    from kmpc.nmpc.codegen import mlp_weights_header
+    W = wide_mlp(ensemble)
+    val, fwd, _ = mlp_kernels(W)
+    rng = np.random.default_rng(6)
+    for z in rng.normal(size=(5, 3)) * [1, 5, 8]:
+        want = mlp(z[None], *W)[0]
+        assert np.max(np.abs(np.asarray(val(z)).ravel() - want)) < 1e-12 * max(1.0, np.abs(want).max())
+        h = np.asarray(fwd(z)[2]).ravel()
+        assert np.max(np.abs(h - np.tanh(W[0] @ z + W[1]))) < 1e-14
+    with pytest.raises(ValueError, match="MLP weights do not fit"):
+        mlp_weights_header(W[0], W[1][:-1], W[2], W[3], "kmpc_mlp_bad")
 
 
 def test_wide_mlp_rejects_wrong_alpha(ensemble):

@@ -1,5 +1,5 @@
 """Caches follow the code: in a temporary copy of the package, an edit recomputes exactly the stages
-that depend on it, and a corrupt cache file is reported and recomputed."""
+that depend on it, a corrupt cache file is reported and recomputed, and clean removes only stale entries."""
 import json
 import os
 import re
@@ -14,20 +14,31 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # runs every pendulum stage on a tiny profile (the profile's sizes are part of the keys) and prints
 # which stages were computed in this process
-SCRIPT = """
+PROFILE = """
 import dataclasses, json
-from kmpc import pipeline as pl, profiles
+from kmpc import profiles
+from kmpc.study import stages
+from kmpc.systems import make_system
 profiles.PROFILES["tiny"] = dataclasses.replace(
     profiles.PROFILES["quick"], name="tiny", epoch_scale=0.004, n_test=1, test_duration=0.2, n_closed_loop=1,
     closed_loop_duration={"pendulum": 0.05, "quadrotor": 0.05}, data_duration_scale=0.02)
 prof = profiles.get_profile("tiny")
-pl.training_data("pendulum", prof)
-pl.trained_ensemble("pendulum", prof)
-pl.ensemble_weights("pendulum", prof)
-pl.test_trajectories("pendulum", prof)
-pl.closed_loop_runs("pendulum", ["nominal"], prof, processes=1)
-stale = pl.clean_stale(prof, dry_run=True)
-print(json.dumps(dict(computed=[s for _, s in pl.COMPUTED], stale=[p.name for p in stale])))
+"""
+SCRIPT = PROFILE + """
+pendulum = make_system("pendulum")
+stages.training_data(pendulum, prof)
+stages.trained_ensemble(pendulum, prof)
+stages.ensemble_weights(pendulum, prof)
+stages.test_trajectories(pendulum, prof)
+stages.closed_loop_runs(pendulum, ["nominal"], prof, processes=1)
+stale = stages.clean_stale(prof, dry_run=True)
+print(json.dumps(dict(computed=[s for _, s in stages.COMPUTED], stale=[p.name for p in stale])))
+"""
+# removes the stale entries of the copy's cache and lists what is left
+CLEAN = PROFILE + """
+removed = stages.clean_stale(prof)
+print(json.dumps(dict(removed=[p.name for p in removed], kept=sorted(p.name for p in prof.cache_dir.iterdir()),
+                      keys=stages.current_cache_keys(prof))))
 """
 ALL = ["data", "ensemble", "weights", "test", "closed_loop"]
 
@@ -47,9 +58,9 @@ def edit(path, old, new):
     path.write_text(text.replace(old, new, 1))
 
 
-def run(root):
+def run(root, script=SCRIPT):
     env = dict(os.environ, PYTHONPATH=str(root), KMPC_PROGRESS="0")
-    out = subprocess.run([sys.executable, "-c", SCRIPT], cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    out = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 
@@ -91,15 +102,12 @@ def test_a_corrupt_cache_file_is_reported_and_recomputed(copy):
 
 
 def test_clean_removes_stale_entries_only(copy):
-    from kmpc import pipeline as pl
-    from kmpc.profiles import get_profile
-    prof = get_profile("quick")
-    folder = prof.cache_dir
-    folder.mkdir(parents=True, exist_ok=True)
-    stale = folder / "pendulum_data.0000000000deadbeef00.pkl"
+    run(copy)
+    stale = copy / "build" / "tiny" / "cache" / "pendulum_data.0000000000deadbeef00.pkl"
     stale.write_bytes(b"old")
-    assert stale in pl.clean_stale(prof, dry_run=True) and stale.exists()
-    removed = pl.clean_stale(prof)
-    assert stale in removed and not stale.exists()
-    keys = pl.current_cache_keys(prof)
-    assert all(keys.get(p.name.split('.')[0]) != p.name.split('.')[1] for p in removed)
+    r, _ = run(copy, CLEAN)
+    assert stale.name in r["removed"] and not stale.exists()
+    current = lambda name: r["keys"].get(name.split(".")[0]) == name.split(".")[1]
+    assert not any(map(current, r["removed"])), "an entry the current code points to was removed"
+    assert all(map(current, r["kept"])), "a stale entry was kept"
+    assert {f"pendulum_{stage}" for stage in ALL} <= {n.split(".")[0] for n in r["kept"]}

@@ -2,25 +2,25 @@
 import numpy as np
 import pytest
 
-from kmpc import pipeline as pl
-from kmpc.cluster import run_tasks, scheduler_address
-from kmpc.mpc import PredictionModel
+from kmpc.nmpc import PredictionModel
+from kmpc.study import stages
+from kmpc.study.cluster import run_tasks, scheduler_address
 from kmpc.systems import make_system
 
 
 def tasks():
     system = make_system("pendulum")
     models = {n: PredictionModel(n, n) for n in ("nominal", "true")}
-    return [("pendulum", system.config, n, m, [0, pl.STAGE["closed_loop"], i], 0.3)
+    return [("pendulum", system.config, n, m, [0, stages.STAGE["closed_loop"], i], 0.3)
             for n, m in models.items() for i in range(2)]
 
 
 def test_a_local_dask_cluster_and_the_local_pool_agree():
     distributed = pytest.importorskip("distributed")
-    local = run_tasks(pl._worker, tasks(), processes=2)
+    local = run_tasks(stages._worker, tasks(), processes=2)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl, \
             distributed.Client(cl) as client:
-        remote = run_tasks(pl._worker, tasks(), scheduler=client)
+        remote = run_tasks(stages._worker, tasks(), scheduler=client)
     assert [(n, i) for n, i, _ in local] == [(n, i) for n, i, _ in remote]
     for (_, _, a), (_, _, b) in zip(local, remote):
         assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["u"], b["u"])

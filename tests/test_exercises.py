@@ -2,7 +2,7 @@
 every typical mistake gets its own message, and the committed student copies are what `assign` writes.
 
 The student copies are not collected by nbval (they live outside notebooks/), so they are executed
-here through kmpc.course.grade, two notebooks side by side.
+here through kmpc.course.grade, two notebooks side by side. The checks are exercises/checks/E<k>.py.
 """
 import ast
 import itertools
@@ -16,11 +16,14 @@ import numpy as np
 import pytest
 import torch
 
-from kmpc import course, grading
+from kmpc.course.assign import BEGIN, DEFAULT, END, assign, strip_solutions
+from kmpc.course.grade import grade
+from kmpc.course.grader import load_checks, run_tests
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SOURCE, STUDENT = ROOT / "exercises" / "source", ROOT / "exercises" / "student"
 EXERCISES = [f"E{k}" for k in range(1, 7)]
+common, e2_checks = load_checks("_common"), load_checks("E2")  # the checks' references
 
 
 def source_path(ex):
@@ -44,7 +47,7 @@ def solution_functions(ex, edits=()):
 
 
 def outcome(ex, ns, test):
-    (row,) = grading.run_tests(ex, ns, only=[test])
+    (row,) = run_tests(ex, ns, only=[test])
     return row
 
 
@@ -70,7 +73,7 @@ def graded(tmp_path_factory):
     cell.source = 'raise RuntimeError("stopped on purpose")\n' + cell.source
     (folder / "broken").mkdir()
     nbformat.write(nb, folder / "broken" / "E1_broken.ipynb")
-    rows = course.grade(folder, timeout=300, jobs=2)
+    rows = grade(folder, timeout=300, jobs=2)
     return folder, {str(pathlib.Path(r["file"]).relative_to(folder)): r for r in rows}
 
 
@@ -112,7 +115,7 @@ def test_a_hanging_submission_times_out_and_is_still_graded(tmp_path):
     nb.cells = [nbformat.v4.new_code_cell("import numpy as np\nu_eq = np.zeros(1)"),
                 nbformat.v4.new_code_cell("import time\ntime.sleep(600)")]
     nbformat.write(nb, tmp_path / "hangs.ipynb")
-    (r,) = course.grade(tmp_path, timeout=12)
+    (r,) = grade(tmp_path, timeout=12)
     assert r["status"] == "time-out" and r["points"] == 0
     assert any("time-out of 12 s" in e for e in r["errors"])
     assert "theta_ddot" in r["tests"][0]["message"]  # the grader saw the variable defined before the hang
@@ -120,19 +123,24 @@ def test_a_hanging_submission_times_out_and_is_still_graded(tmp_path):
 
 # ----- the student copies -----
 
+def test_a_missing_check_file_is_named():
+    with pytest.raises(ValueError, match=r"exercises/checks/E9\.py"):
+        run_tests("E9", {})
+
+
 def test_committed_student_copies_are_what_assign_writes(tmp_path):
-    written = course.assign(SOURCE, tmp_path)
+    written = assign(SOURCE, tmp_path)
     assert sorted(p.name for p in written) == sorted(p.name for p in STUDENT.glob("*.ipynb"))
     for p in written:
         assert p.read_bytes() == (STUDENT / p.name).read_bytes(), \
-            f"exercises/student/{p.name} is stale: run `python -m kmpc.course assign`"
+            f"exercises/student/{p.name} is stale: run `python -m kmpc assign`"
 
 
 def test_student_copies_hold_no_solution_and_no_outputs():
     for path in sorted(STUDENT.glob("*.ipynb")):
         nb = nbformat.read(path, as_version=4)
         text = path.read_text()
-        assert course.BEGIN not in text and course.END not in text and course.DEFAULT not in text
+        assert BEGIN not in text and END not in text and DEFAULT not in text
         assert not any("solution" in c.metadata.get("tags", []) for c in nb.cells)
         assert all(not c.outputs and c.execution_count is None for c in nb.cells if c.cell_type == "code")
         assert nb.metadata["kmpc"]["exercise"] == path.name[:2]
@@ -148,7 +156,7 @@ def test_assign_replaces_a_region_by_its_defaults_keeping_their_indentation():
             return x + y
             # END SOLUTION
             return y""")
-    assert course._strip_solutions(src) == textwrap.dedent("""\
+    assert strip_solutions(src) == textwrap.dedent("""\
         def f(x):
             y = 1
             # YOUR CODE HERE
@@ -156,14 +164,14 @@ def test_assign_replaces_a_region_by_its_defaults_keeping_their_indentation():
                 return 0
             return y""")
     with pytest.raises(ValueError):
-        course._strip_solutions("# BEGIN SOLUTION\nx = 1")
+        strip_solutions("# BEGIN SOLUTION\nx = 1")
 
 
 # ----- E1: every typical mistake has its message -----
 
 @pytest.fixture(scope="module")
 def e1_ok():
-    r = grading.nominal_reference()
+    r = common.nominal_reference()
     ing = r["ing"]
     ns = dict(u_eq=r["u_eq"], Ac=r["Ac"], Bc=r["Bc"], A=r["A"], B=r["B"], K=ing.K, P=ing.P)
     A_cl = r["A"] + r["B"] @ ing.K
@@ -172,18 +180,18 @@ def e1_ok():
 
 
 def test_e1_reference_namespace_scores_full_marks(e1_ok):
-    rows = grading.run_tests("E1", e1_ok)
+    rows = run_tests("E1", e1_ok)
     assert all(r["points"] == r["max_points"] for r in rows), [r["message"] for r in rows]
 
 
 def test_e1_sign_of_K(e1_ok):
-    K_pc = control.dlqr(e1_ok["A"], e1_ok["B"], grading.pendulum().config.mpc.Q, grading.pendulum().config.mpc.R)[0]
+    K_pc = control.dlqr(e1_ok["A"], e1_ok["B"], common.pendulum().config.mpc.Q, common.pendulum().config.mpc.R)[0]
     assert "wrong sign" in message("E1", dict(e1_ok, K=np.asarray(K_pc)), "test_4_lqr_gain")
 
 
 def test_e1_rho_left_out(e1_ok):
     A_cl = e1_ok["A"] + e1_ok["B"] @ e1_ok["K"]
-    c = grading.pendulum().config.mpc
+    c = common.pendulum().config.mpc
     P = control.dlyap(A_cl.T, c.Q + e1_ok["K"].T @ c.R @ e1_ok["K"])
     assert "rho is left out" in message("E1", dict(e1_ok, P=P), "test_5_terminal_cost")
 
@@ -228,11 +236,11 @@ def test_e2_classical_rk4_instead_of_torchdiffeqs_three_eighths_rule():
 
 
 def test_e2_gradients_of_the_mean_over_models_and_a_repeated_step():
-    ref = grading.e2_reference()
-    L = len(grading.E2_WIDTHS)
+    ref = e2_checks.e2_reference()
+    L = len(e2_checks.E2_WIDTHS)
     msg = message("E2", dict(grads={n: g / L for n, g in ref["grads"].items()}), "test_4_gradients")
     assert "mean over the models" in msg
-    ens = grading.e2_fresh_ensemble()
+    ens = e2_checks.e2_fresh_ensemble()
     with torch.no_grad():
         for n, q in ens.named_parameters():
             q.copy_(ref["ref_2"][n])

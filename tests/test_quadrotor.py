@@ -4,9 +4,8 @@ import pytest
 import torch
 
 from kmpc import params
-from kmpc import pipeline as pl
-from kmpc.mpc import PredictionModel
-from kmpc.simulation import plant_hold, reference_window
+from kmpc.nmpc import PredictionModel
+from kmpc.simulation import controller, plant_hold, reference_window
 from kmpc.stability import linearise, model_equilibrium, terminal_ingredients
 from kmpc.systems import make_system
 
@@ -77,11 +76,11 @@ def test_fast_nmpc_matches_the_opti_reference(quad, hessian):
     """Same problem, same optimum: the compiled formulation (exact or Gauss-Newton Hessian) against
     the paper-style Opti/MX one, both solved to 1e-12."""
     model = PredictionModel("nominal", "nominal")
-    ref = pl.controller(quad, model, method="opti")
-    fast = pl.controller(quad, model, hessian=hessian, max_iter=100)
+    ref = controller(quad, model, method="opti")
+    fast = controller(quad, model, hessian=hessian, max_iter=100)
     x, x_ref = quad.sample_task(np.random.default_rng(3), 2.0)
     for k in range(3):
-        win = reference_window(x_ref, 10 * k, M.N, 10)
+        win = reference_window(x_ref, 10 * k, ref.N, 10)
         u_ref, i_ref = ref(x, win)
         u_fast, i_fast = fast(x, win)
         assert i_ref.success and i_fast.success
@@ -114,10 +113,10 @@ def test_learned_equilibrium_lies_on_the_unit_sphere_and_the_compiled_mpc_solves
     x_eq, u_eq = model_equilibrium(quad, model, quad.hover_state())
     assert abs(np.linalg.norm(quad.part(x_eq, "quaternion")) - 1) < 1e-9
     assert np.max(np.abs(np.asarray(model.continuous(quad, x_eq, u_eq)))) < 1e-8
-    ctl = pl.controller(quad, model)
-    assert ctl.nmpc.hessian == "exact"
+    ctl = controller(quad, model)
+    assert ctl.nmpc.config.hessian == "exact"
     x0, x_ref = quad.sample_task(np.random.default_rng(5), 2.0)
     for k in range(3):
-        u_k, info = ctl(x0, reference_window(x_ref, 10 * k, M.N, 10))
+        u_k, info = ctl(x0, reference_window(x_ref, 10 * k, ctl.N, 10))
         assert info.success, info.status
         x0 = plant_hold(quad, x0, u_k, 10)[-1]

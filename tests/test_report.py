@@ -1,8 +1,10 @@
-"""The report is generated, never typed; its verdict rules do what the report says; seeds are checked."""
+"""The report is generated, never typed; its verdict rules do what the report says; every claim is defined
+once; seeds are checked."""
 import pytest
 
 from kmpc.profiles import get_profile
-from kmpc.report import README, figures_dir, load_results, readme_with_table, render, verdict
+from kmpc.study.claims import BASELINES, CLAIMS, CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, REGISTRY
+from kmpc.study.report import README, figures_dir, load_results, readme_with_table, render, verdict
 
 
 def test_committed_report_is_what_the_report_command_makes():
@@ -21,6 +23,16 @@ def test_verdict_rules():
     assert verdict("yes/no", True, [True, False, True]) == "agrees in 2 of 3 seeds"
     assert verdict("yes/no", True, [True, True]) == "agrees"
     assert verdict("reduction", 3.8, [None]) == "not run"
+
+
+def test_every_claim_and_baseline_is_defined_once_and_read_from_the_results():
+    assert len({q.id for q in REGISTRY}) == len(REGISTRY) == len(CLAIMS) + len(BASELINES)
+    assert all(c.kind in ("reduction", "share", "yes/no") and c.paper is not None for c in CLAIMS.values())
+    assert all(b.paper is None for b in BASELINES)
+    labels = [q.sensitivity.label for q in REGISTRY if q.sensitivity]
+    assert len(set(labels)) == len(labels) == len(PREDICTION_COLUMNS) + len(CLOSED_LOOP_COLUMNS)
+    text = render(load_results())
+    assert all(c.text in text for c in CLAIMS.values()) and all(b.text in text for b in BASELINES if b.report)
 
 
 def test_seed_switch_moves_cache_and_results_and_rejects_bad_values(monkeypatch):

@@ -1,5 +1,8 @@
 """``python -m kmpc reproduce`` never loses results: it runs in staging and replaces the committed outputs only when
-every notebook succeeded; bad profiles are one-line errors. Each test runs tiny notebooks in a copy of the package."""
+every notebook succeeded, and ends within seconds of an interrupt at any moment; bad profiles are one-line errors.
+Each test runs tiny notebooks in a copy of the package."""
+import asyncio
+import contextlib
 import json
 import os
 import pathlib
@@ -24,7 +27,15 @@ ax.plot([0, 1], [float(sum(progress(range(3)))), 1.0])
 save_figure(fig, "fig_a")"""
 RECORD_A = 'record("A", dict(x=1))'
 RECORD_B = 'from kmpc.results import record\nrecord("B", dict(y=2))'
-REPORT = "from kmpc.report import load_results\nassert list(load_results()) == [0, 1]"  # as notebook 07 does
+REPORT = "from kmpc.study.report import load_results\nassert list(load_results()) == [0, 1]"  # as notebook 07 does
+# a cell that says it runs (its kernel's pid in the file $CELL_RUNNING), then runs on
+RUNNING = 'import os, pathlib, time\npathlib.Path(os.environ["CELL_RUNNING"]).write_text(str(os.getpid()))\ntime.sleep(120)'
+# on the copy's path: a kernel whose process has started says so ($KERNEL_STARTING) and is slow to become ready
+SLOW_KERNEL_START = """import os, pathlib, sys, time
+if "ipykernel_launcher" in sys.orig_argv and os.environ.get("KERNEL_STARTING"):
+    pathlib.Path(os.environ["KERNEL_STARTING"]).write_text(str(os.getpid()))
+    time.sleep(120)
+"""
 
 
 def write_notebook(repo, name, *cells):
@@ -116,42 +127,123 @@ def test_a_failing_notebook_changes_nothing_committed(repo):
     assert "B" in results(staging / "build" / "quick"), "the partial outputs are kept in staging"
 
 
+def start(repo, **extra):
+    """``reproduce --profile quick`` in a session of its own (so that the test can kill all of it)."""
+    return subprocess.Popen([sys.executable, "-m", "kmpc", "reproduce", "--profile", "quick"], cwd=repo,
+                            env=environment(repo, **extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def wait_for(path, proc, seconds=120):
+    """Whether ``path`` appears within ``seconds`` while ``proc`` runs (a bounded poll)."""
+    deadline = time.monotonic() + seconds
+    while not path.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return path.exists()
+
+
+def pid_in(path):
+    with contextlib.suppress(OSError, ValueError):
+        return int(path.read_text())
+    return None
+
+
+def alive(pid):
+    """Whether process ``pid`` runs (a zombie does not)."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def gone_within(pid, seconds):
+    deadline = time.monotonic() + seconds
+    while alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return not alive(pid)
+
+
+@contextlib.contextmanager
+def killed_afterwards(proc, *pid_files):
+    """Whatever happens in the test, kill the run (its session) and the kernels named in ``pid_files`` (theirs)."""
+    try:
+        yield
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        for pid in filter(None, map(pid_in, pid_files)):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
-def test_an_interrupted_or_killed_run_changes_nothing_committed(repo, sig):
-    write_notebook(repo, "02_record", RECORD_B, "import time\ntime.sleep(120)")
+def test_an_interrupted_or_killed_run_changes_nothing_committed(repo, sig, tmp_path):
+    write_notebook(repo, "02_record", RECORD_B, RUNNING)
     before = committed(repo)
-    proc = subprocess.Popen([sys.executable, "-m", "kmpc", "reproduce", "--profile", "quick"], cwd=repo,
-                            env=environment(repo), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    first = repo / "build" / "staging" / "quick-seed0" / "build" / "quick" / "seed0" / "notebooks" / "01_figure.ipynb"
-    deadline = time.time() + 120
-    while not first.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.2)
-    assert first.exists(), "the first notebook never finished"
-    time.sleep(2)  # the second notebook's kernel is running its cells
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode != 0
-    assert committed(repo) == before
-    if sig == signal.SIGINT:
-        assert "reproduce interrupted in 02_record.ipynb" in err and "nothing committed was changed" in err, err
+    running = tmp_path / "cell_running"
+    proc = start(repo, CELL_RUNNING=str(running))
+    with killed_afterwards(proc, running):
+        assert wait_for(running, proc), "the second notebook's cell never ran"
+        proc.send_signal(sig)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode != 0
+        assert committed(repo) == before
+        if sig == signal.SIGINT:
+            assert time.monotonic() - t0 < 20, "the run must end within seconds of the signal"
+            assert "reproduce interrupted in 02_record.ipynb" in err and "nothing committed was changed" in err, err
+            assert gone_within(pid_in(running), 10), "the kernel outlived the run"
 
 
-@pytest.mark.parametrize("command", [["reproduce"], ["reproduce", "--profile", "quick"], ["report"],
+def test_an_interrupt_while_the_kernel_starts_ends_the_run_and_the_kernel(repo, tmp_path):
+    (repo / "sitecustomize.py").write_text(SLOW_KERNEL_START)
+    before = committed(repo)
+    starting = tmp_path / "kernel_starting"
+    proc = start(repo, KERNEL_STARTING=str(starting))
+    with killed_afterwards(proc, starting):
+        assert wait_for(starting, proc), "the first notebook's kernel never started"
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        assert time.monotonic() - t0 < 20, "the run must end within seconds of Ctrl-C"
+        assert proc.returncode != 0 and "reproduce interrupted in 01_figure.ipynb" in err, err
+        assert committed(repo) == before
+        assert gone_within(pid_in(starting), 10), "the starting kernel outlived the run"
+
+
+def test_a_kernel_killed_before_its_launch_is_never_launched():
+    """The other side of the race: Ctrl-C before the kernel process exists."""
+    from kmpc.study.reproduce import KillableKernel, current_interpreter_specs
+    km = KillableKernel(kernel_name="python3", kernel_spec_manager=current_interpreter_specs())
+    km.kill()
+    try:
+        with pytest.raises(RuntimeError, match="interrupted before"):
+            asyncio.run(km.start_kernel())
+        assert not km.has_kernel
+    finally:
+        km.cleanup_connection_file()
+
+
+@pytest.mark.parametrize("command", [["reproduce"], ["reproduce", "--profile", "quick"], ["report"], ["sensitivity"],
                                      ["bench", "--profile", "quick"], ["clean", "--profile", "quick"]])
-def test_an_unknown_profile_or_seed_is_a_one_line_error_for_every_command(repo, command):
-    run = kmpc(repo, *command, KMPC_PROFILE="bogus")
-    assert run.returncode != 0 and "'bogus'" in run.stderr and "['paper', 'quick']" in run.stderr
-    assert "Traceback" not in run.stderr, run.stderr
-    run = kmpc(repo, *command, KMPC_SEED="-1")
-    assert run.returncode != 0 and "KMPC_SEED must be a non-negative integer, got -1" in run.stderr
+def test_an_unknown_profile_or_seed_is_a_one_line_error_for_every_command(monkeypatch, command):
+    """Before any work: the exit carries the one line Python prints instead of a traceback."""
+    from kmpc.__main__ import COMMANDS, main
+    for module in COMMANDS:
+        monkeypatch.setattr(module, "main", lambda args: pytest.fail("the command ran with a bad environment"))
+    monkeypatch.setenv("KMPC_PROFILE", "bogus")
+    with pytest.raises(SystemExit) as exit_:
+        main(command)
+    assert "'bogus'" in str(exit_.value.code) and "['paper', 'quick']" in str(exit_.value.code)
+    monkeypatch.setenv("KMPC_PROFILE", "quick")
+    monkeypatch.setenv("KMPC_SEED", "-1")
+    with pytest.raises(SystemExit) as exit_:
+        main(command)
+    assert "KMPC_SEED must be a non-negative integer, got -1" in str(exit_.value.code)
 
 
 def test_clean_lists_then_removes_stale_cache_entries(repo):
-    from kmpc.__main__ import parser
-    args = parser().parse_args(["clean", "--profile", "quick", "--all-seeds", "--dry-run"])
-    assert (args.profile, args.all_seeds, args.dry_run) == ("quick", True, True)
-    if "def clean_stale" not in (REPO / "kmpc" / "pipeline.py").read_text():
-        pytest.skip("kmpc.pipeline.clean_stale is not written yet")
     stale = repo / "build" / "quick" / "seed3" / "cache" / "stale.pkl"
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"")
@@ -160,3 +252,5 @@ def test_clean_lists_then_removes_stale_cache_entries(repo):
     assert f"would remove {stale}" in run.stdout and "seeds 0, 3" in run.stdout and stale.exists()
     run = kmpc(repo, "clean", "--profile", "quick", "--all-seeds")
     assert run.returncode == 0 and f"removed {stale}" in run.stdout and not stale.exists(), run.stderr
+    run = kmpc(repo, "clean", "--profile", "quick", "--all-seeds")
+    assert run.returncode == 0 and "removed 0 stale cache entries" in run.stdout, run.stderr

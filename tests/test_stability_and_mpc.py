@@ -6,7 +6,8 @@ import pytest
 from kmpc import params
 from kmpc.casadi_bridge import wide_mlp
 from kmpc.knode import make_ensemble
-from kmpc.mpc import CompiledNmpc, PredictionModel, make_nmpc
+from kmpc.nmpc import CompiledNmpc, PredictionModel, ReferenceNmpc, make_nmpc
+from kmpc.nmpc import qp
 from kmpc.simulation import TrackingController, closed_loop, plant_step
 from kmpc.stability import check_conditions, linearise, model_equilibrium, terminal_ingredients
 from kmpc.systems import make_system
@@ -73,7 +74,10 @@ def assert_same_first_inputs(pendulum, ref, other, steps, rel):
 @pytest.mark.parametrize("which", ["nominal", "ensemble"])
 def test_fast_nmpc_matches_the_opti_reference(pendulum, which):
     model = PredictionModel("nominal", "nominal") if which == "nominal" else small_ensemble_model(pendulum)
-    ref = TrackingController(pendulum, model, replace(C, solver="ipopt"), method="opti")
+    ref = TrackingController(pendulum, model, method="opti")
+    assert isinstance(ref.nmpc, ReferenceNmpc)
+    _, info = ref(np.array([0.1, 0.0]), np.tile([0.2, 0.0], (C.N + 1, 1)))
+    assert info.status == "Solve_Succeeded"   # IPOPT's own status: the reference is solved by IPOPT
     assert_same_first_inputs(pendulum, ref, TrackingController(pendulum, model), 15, 1e-5)
 
 
@@ -101,7 +105,7 @@ def test_bad_solver_inputs_raise(pendulum):
         make_nmpc(pendulum, nominal, method="magic")
     with pytest.raises(ValueError, match="unknown Hessian"):
         CompiledNmpc(pendulum, nominal, replace(C, hessian="bfgs"))
-    with pytest.raises(ValueError, match="unknown QP solver"):
+    with pytest.raises(ValueError, match=r"unknown QP solver 'snopt': use one of \['hpipm', 'qrqp'\]"):
         CompiledNmpc(pendulum, nominal, replace(C, solver="snopt"))
     with pytest.raises(ValueError, match="Q must be"):
         CompiledNmpc(pendulum, nominal, replace(C, Q=np.eye(3)))
@@ -114,7 +118,7 @@ def test_failed_solve_is_counted_and_falls_back(pendulum):
     win, ur, P = np.tile([0.2, 0.0], (C.N + 1, 1)), np.zeros((C.N, 1)), np.diag([36.0, 0.12])
     u_ok, info = m.solve(np.array([0.1, 0.0]), win, ur, P)
     assert info.success and m.stats["retries"] == 0
-    m.max_iter = 0  # no SQP iteration allowed: the second opinion must solve it
+    m.config = replace(m.config, max_iter=0)  # no SQP iteration allowed: the second opinion must solve it
     u_2, info = m.solve(np.array([0.1, 0.0]), win, ur, P)
     assert info.success and "second opinion" in info.status and m.stats["retries"] == 1
     m._second_opinion = lambda *args: None  # and now neither solves
@@ -130,7 +134,7 @@ def test_mlp_kernels_give_the_derivatives_of_the_rk4_step(system_name):
     step and its derivatives agree with CasADi's expression of the same step and its automatic
     differentiation."""
     import casadi as ca
-    from kmpc.mpc import stage_derivatives, step_function
+    from kmpc.nmpc import stage_derivatives, step_function
     system = make_system(system_name)
     nx, nu = system.nx, system.nu
     rng = np.random.default_rng(4)
@@ -180,3 +184,27 @@ def test_hpipm_first_gives_the_same_answer(pendulum):
     model = small_ensemble_model(pendulum)
     a, b = TrackingController(pendulum, model), TrackingController(pendulum, model, replace(C, solver="hpipm"))
     assert_same_first_inputs(pendulum, a, b, 15, 1e-5)
+
+
+class CountingQrqp(qp.Qrqp):
+    """A QP solver plugged in through the registry: qrqp, counting its calls."""
+    calls = 0
+
+    def solve(self, d, start):
+        CountingQrqp.calls += 1
+        return super().solve(d, start)
+
+
+def test_a_qp_solver_registered_in_the_seam_is_the_one_used(pendulum, monkeypatch):
+    """A new QP solver is a class and a registry entry: chosen by MpcConfig.solver, it solves every QP
+    of the SQP (the same first inputs, bit for bit, as the qrqp it wraps), and the error for an
+    unknown name lists it."""
+    monkeypatch.setitem(qp.QP_SOLVERS, "counting", CountingQrqp)
+    monkeypatch.setattr(CountingQrqp, "calls", 0)
+    model = PredictionModel("nominal", "nominal")
+    a, b = TrackingController(pendulum, model), TrackingController(pendulum, model, replace(C, solver="counting"))
+    assert isinstance(b.nmpc.qp, CountingQrqp) and type(a.nmpc.qp) is qp.Qrqp
+    assert_same_first_inputs(pendulum, a, b, 5, 0.0)
+    assert CountingQrqp.calls == sum(b.nmpc.stats["iterations"]) > 0
+    with pytest.raises(ValueError, match=r"unknown QP solver 'osqp': use one of \['counting', 'hpipm', 'qrqp'\]"):
+        CompiledNmpc(pendulum, model, replace(C, solver="osqp"))

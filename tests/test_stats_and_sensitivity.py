@@ -5,8 +5,11 @@ import numpy as np
 import pytest
 
 from kmpc import params
-from kmpc.sensitivity import CLAIMS, VARIANTS, Variant, table, variant_config
+from kmpc.profiles import get_profile
 from kmpc.stats import binomial_two_sided_p, bootstrap_reduction, reduction_pct, wilson_interval
+from kmpc.study.claims import PREDICTION_COLUMNS
+from kmpc.study.variants import PREDICTION_VARIANTS, VARIANTS, Variant, effect, table, variant_config
+from kmpc.systems import make_system
 
 
 def test_binomial_test_and_wilson_interval():
@@ -41,14 +44,14 @@ def test_a_variant_changes_only_its_settings():
 
 
 def test_the_table_reads_every_claim_per_seed():
-    summary = {"summary_one_step": {k: float(i) for i, (_, _, k) in enumerate(CLAIMS.values())}}
+    summary = {"summary_one_step": {q.sensitivity.key[-1]: float(i) for i, q in enumerate(PREDICTION_COLUMNS.values())}}
     data = {"headline": {"pendulum": {"0": summary, "1": summary}, "quadrotor": {"0": summary}}}
     rows = table(data)["headline"]
     assert len(rows["F1 Equal below singles, one-step [%]"]) == 2 and len(rows["F2 Equal beats the average model [% of runs]"]) == 1
 
 
 def test_a_controller_variant_scales_the_terminal_set_and_stays_out_of_the_prediction_study():
-    from kmpc.sensitivity import PREDICTION_VARIANTS, run
+    from kmpc.study.sensitivity import run
     case = variant_config(params.QUADROTOR, VARIANTS["terminal-set-x10"])
     assert case.mpc.gamma == pytest.approx(10 * params.QUADROTOR.mpc.gamma)
     assert replace(case, mpc=params.QUADROTOR.mpc) == params.QUADROTOR
@@ -58,7 +61,6 @@ def test_a_controller_variant_scales_the_terminal_set_and_stays_out_of_the_predi
 
 
 def test_the_effect_of_a_variant_is_judged_against_the_seed_noise():
-    from kmpc.sensitivity import effect
     head = [28.0, 27.0, 35.0]                       # a gap to the paper's 56.2, seed range 8
     assert effect(head, [50.0, 52.0, 55.0], 56.2)["verdict"] == "closes the gap"
     assert effect(head, [29.0, 26.0, 36.0], 56.2)["verdict"] == "no effect"
@@ -79,8 +81,7 @@ def test_the_effect_of_a_variant_is_judged_against_the_seed_noise():
 
 def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
     """F4's reductions from synthetic runs whose position errors are known."""
-    from kmpc.sensitivity import closed_loop_summary
-    from kmpc.systems import make_system
+    from kmpc.study.sensitivity import closed_loop_summary
     quad = make_system("quadrotor")
     K = 20
 
@@ -94,7 +95,7 @@ def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
                     slack=np.zeros(K), fallback=np.zeros(K, bool))
     runs = {f"KNODE {j}": [run(1.0), run(1.0)] for j in range(1, 4)}
     runs |= {"EnKNODE Equal": [run(0.5), run(0.5)], "EnKNODE Different": [run(1.0), run(1.0)]}
-    out = closed_loop_summary("quadrotor", runs)
+    out = closed_loop_summary(quad, runs)
     assert out["position_reduction_equal_pct"] == pytest.approx(75.0)
     assert out["position_reduction_different_pct"] == pytest.approx(0.0)
     assert out["velocity_reduction_equal_pct"] == pytest.approx(75.0)
@@ -103,8 +104,7 @@ def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
 
 def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():
     """F3 from synthetic runs: constant angle errors, so the steady-state error is that constant."""
-    from kmpc.sensitivity import closed_loop_summary
-    from kmpc.systems import make_system
+    from kmpc.study.sensitivity import closed_loop_summary
     pen = make_system("pendulum")
     K = int(round(2 * pen.config.task["cl_step_period"] / pen.dt))
 
@@ -117,26 +117,49 @@ def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():
     runs = {"KNODE 1": [run(1e-3), run(3e-3)], "KNODE 2": [run(2e-3), run(4e-3)],
             "EnKNODE Equal": [run(1e-3), run(1.5e-3)], "EnKNODE Different": [run(2e-3), run(2e-3)],
             "nominal": [run(1e-2), run(1e-2)]}
-    out = closed_loop_summary("pendulum", runs)
+    out = closed_loop_summary(pen, runs)
     assert out["equal_ss_reduction_pct"] == pytest.approx(100 * (1 - 1.25 / 2.5))
     assert out["different_ss_reduction_pct"] == pytest.approx(100 * (1 - 2 / 2.5))
     assert out["ensembles_lower_median"] == 1.0 and out["ensembles_lower_spread"] == 1.0
     assert out["ensembles_lower_both"] == 1.0 and out["learned_beats_nominal"] == 1.0
 
 
-def test_a_failed_closed_loop_variant_restores_the_settings(monkeypatch, tmp_path):
-    from kmpc import pipeline as pl
-    from kmpc import sensitivity as S
-    before_params = params.PENDULUM
-    headline = {"KNODE 1": object()}
-    monkeypatch.setattr(pl, "prediction_models", lambda *a, **k: headline)
+def changed_stages(variant, system_name="pendulum"):
+    """The stages whose cache key the variant changes."""
+    from kmpc.study import stages
+    from kmpc.study.sensitivity import variant_system
+    prof, headline = get_profile("quick"), make_system(system_name)
+    system = variant_system(system_name, variant)
+    return [st for st in stages.STAGES if stages.stage_key(system, st, prof) != stages.stage_key(headline, st, prof)]
 
-    def boom(*args, models=None, **kwargs):
-        assert params.PENDULUM.mpc.gamma == 1e9      # the variant is in place while its runs are made
-        assert models is headline                    # with the headline's models (a controller-only variant)
+
+def test_a_variant_changes_exactly_the_stages_that_read_its_settings():
+    assert changed_stages("headline") == []
+    assert changed_stages("adam-no-decay") == ["weights", "closed_loop"]            # the trained ensemble is reused
+    assert changed_stages("best-epoch") == ["ensemble", "weights", "closed_loop"]   # the data are reused
+    assert changed_stages("noisy-states") == ["data", "ensemble", "weights", "closed_loop"]  # the test set is reused
+    # the MPC settings are read by every stage that simulates (the data too): a controller-only variant
+    # therefore controls with the headline's models (below)
+    assert changed_stages("no-terminal-set") == ["data", "ensemble", "weights", "test", "closed_loop"]
+
+
+def test_a_controller_variant_runs_its_config_with_the_headline_models(monkeypatch, tmp_path):
+    from kmpc.study import sensitivity as S
+    from kmpc.study import stages
+    before = params.PENDULUM
+    headline_models, asked = {"KNODE 1": object()}, []
+
+    def prediction_models(system, profile=None):
+        asked.append(system.config)
+        return headline_models
+
+    def closed_loop_runs(system, *args, models=None, **kwargs):
+        assert system.config.mpc.gamma == 1e9 and system.config.training == params.PENDULUM.training
+        assert models is headline_models
         raise RuntimeError("closed loop failed")
-    monkeypatch.setattr(pl, "closed_loop_runs", boom)
+    monkeypatch.setattr(stages, "prediction_models", prediction_models)
+    monkeypatch.setattr(stages, "closed_loop_runs", closed_loop_runs)
     with pytest.raises(RuntimeError, match="closed loop failed"):
         S.run_closed_loop(["no-terminal-set"], [0], ("pendulum",), "quick", path=tmp_path / "s.json")
-    assert params.PENDULUM is before_params
-    assert not (tmp_path / "s.json").exists()
+    assert len(asked) == 1 and asked[0] is params.PENDULUM, "the models are the headline's"
+    assert params.PENDULUM is before and not (tmp_path / "s.json").exists()

@@ -1,4 +1,4 @@
-"""Benchmark: per-step NMPC solve time of the paper-style formulation against ours, in one run.
+"""``python -m kmpc bench``: per-step NMPC solve time of the paper-style formulation against ours, in one run.
 
 Both solve the same problem at the same sequence of states (taken from a closed loop driven by
 the reference formulation); each warm-starts from its own previous solution. Each formulation goes
@@ -9,45 +9,47 @@ never asserted in tests.
 """
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
 
-from . import pipeline as pl
-from .simulation import plant_hold, reference_window
-from .systems import make_system
+from ..profiles import ENV_VAR, PROFILES, get_profile
+from ..results import clean, versions, write_atomic
+from ..simulation import controller, plant_hold, reference_window
+from ..systems import SYSTEMS, make_system
+from . import stages
+
+REFERENCE = "Opti/MX/IPOPT (reference)"
 
 
 def run(system_name="pendulum", steps=200, profile=None):
+    """``{formulation: solve-time statistics [ms], largest input difference to the reference, failures}``."""
     system = make_system(system_name)
-    c = system.config.mpc
-    models = pl.prediction_models(system_name, profile)
-    model = models["EnKNODE Different"]
-    r = np.random.default_rng([0, 99])
-    x0, x_ref = system.sample_task(r, (steps + c.N) * system.mpc_dt)
+    model = stages.prediction_models(system, profile)["EnKNODE Different"]
     # the reference: the paper-style formulation, exact Hessian, solved tightly; then ours and the real-time iteration beside it
-    variants = {"Opti/MX/IPOPT (reference)": dict(method="opti"),
-                f"compiled SQP, exact Hessian, {c.solver} (ours)": dict(),
+    variants = {REFERENCE: dict(method="opti"),
+                f"compiled SQP, exact Hessian, {system.config.mpc.solver} (ours)": dict(),
                 "ours, the MPC period as wall-time budget": dict(time_budget=system.mpc_dt),
                 "real-time iteration (another controller)": dict(rti=True)}
     ctrls, build = {}, {}
     for name, kw in variants.items():
         t0 = time.perf_counter()
         kw = dict(kw)
-        ctrls[name] = pl.controller(system, model, kw.pop("method", "fast"), **kw)
+        ctrls[name] = controller(system, model, kw.pop("method", "fast"), **kw)
         build[name] = time.perf_counter() - t0
-    ref_name = next(iter(variants))
+    reference, N, every = ctrls[REFERENCE], ctrls[REFERENCE].N, system.control_every
+    x0, x_ref = system.sample_task(np.random.default_rng([0, 99]), (steps + N) * system.mpc_dt)
     X = [x0]
     U = {n: [] for n in variants}
-    every = system.control_every
-    windows = [reference_window(x_ref, k * every, c.N, every) for k in range(steps)]
+    windows = [reference_window(x_ref, k * every, N, every) for k in range(steps)]
     for k in range(steps):  # the reference's closed loop gives the states
-        U[ref_name].append(ctrls[ref_name](X[-1], windows[k])[0])
-        X.append(plant_hold(system, X[-1], U[ref_name][-1], every)[-1])
+        U[REFERENCE].append(reference(X[-1], windows[k])[0])
+        X.append(plant_hold(system, X[-1], U[REFERENCE][-1], every)[-1])
     for n, ctl in ctrls.items():  # then each of the others, in a pass of its own through the same states
-        if n != ref_name:
+        if n != REFERENCE:
             U[n] = [ctl(X[k], windows[k])[0] for k in range(steps)]
-    u_ref = np.array(U[ref_name])
+    u_ref = np.array(U[REFERENCE])
     scale = np.maximum(np.abs(u_ref), 1e-3 * system.u_max)
     out = {}
     for n, ctl in ctrls.items():
@@ -62,9 +64,18 @@ def run(system_name="pendulum", steps=200, profile=None):
     return out
 
 
+def add_parser(subparsers):
+    b = subparsers.add_parser("bench", help="NMPC solve times: paper-style formulation against ours")
+    b.add_argument("--system", default="pendulum", choices=sorted(SYSTEMS))
+    b.add_argument("--steps", type=int, default=200)
+    b.add_argument("--profile", choices=sorted(PROFILES), help=f"default ${ENV_VAR}, else quick")
+    b.set_defaults(main=main)
+
+
 def main(args):
-    out = run(args.system, args.steps)
-    ref = out["Opti/MX/IPOPT (reference)"]["median_ms"]
+    prof = get_profile(args.profile)
+    out = run(args.system, args.steps, prof)
+    ref = out[REFERENCE]["median_ms"]
     print(f"{args.system}: ensemble NMPC (EnKNODE Different), {args.steps} MPC steps, same state sequence, one run")
     print(f"{'formulation':44s} {'median ms':>10s} {'p90 ms':>8s} {'p99 ms':>8s} {'worst ms':>9s} {'speed-up':>9s} "
           f"{'max rel du':>11s} {'>1e-5':>6s} {'fails':>6s} {'>period':>8s}")
@@ -72,12 +83,7 @@ def main(args):
         print(f"{n:44s} {r['median_ms']:10.2f} {r['p90_ms']:8.2f} {r['p99_ms']:8.2f} {r['worst_ms']:9.2f} "
               f"{ref / r['median_ms']:8.1f}x {r['max_rel_diff']:11.2e} {r['steps_over_1e5']:6d} {r['failures']:6d} "
               f"{r['over_period']:8d}")
-    import json
-
-    from .profiles import get_profile
-    from .results import clean, versions
-    path = get_profile().out_dir / f"bench_{args.system}.json"
+    path = prof.out_dir / f"bench_{args.system}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(clean(dict(steps=args.steps, versions=versions(), results=out)), indent=1))
+    write_atomic(path, json.dumps(clean(dict(steps=args.steps, versions=versions(), results=out)), indent=1))
     print(f"written to {path}")
-    return out

@@ -10,7 +10,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 
-from .progress import progress
+from ..progress import progress
 
 SCHEDULER_VAR = "KMPC_SCHEDULER"
 

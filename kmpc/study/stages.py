@@ -1,13 +1,15 @@
 """The reproduction's stages, each cached on disk under a key made of everything it depends on.
 
 data -> ensemble (training) -> weights -> test set -> prediction MSE -> closed loop.
-Seeds: every stage draws from ``numpy.random.default_rng([profile.seed, STAGE])``.
+Every stage takes the :class:`kmpc.systems.System` it runs on (``make_system(name, config)``: a
+variant is another config). Seeds: every stage draws from ``numpy.random.default_rng([profile.seed, STAGE])``.
 
 A stage's cache key is a digest of: the profile's name, seed and the sizes the stage reads; the
 case study's settings the stage reads (``system.config``: plant, task, data, training, weights,
-mpc); the source of the kmpc modules and pipeline functions it runs; and the keys of the stages it
-reads. Edit a parameter or a function and exactly the stages that depend on it recompute; an old
-entry is never served for new code. ``python -m kmpc clean`` removes entries no key points to.
+mpc); the source of the kmpc modules and sub-packages and of the stage functions it runs; and the keys
+of the stages it reads. Edit a parameter or a function and exactly the stages that depend on it
+recompute; an old entry is never served for new code. ``python -m kmpc clean`` removes entries no key
+points to.
 """
 from __future__ import annotations
 
@@ -22,48 +24,48 @@ from dataclasses import dataclass, fields, is_dataclass, replace
 import numpy as np
 import torch
 
-from .casadi_bridge import wide_mlp
+from ..casadi_bridge import wide_mlp
+from ..ensemble import adam_weights, exact_weights, gram
+from ..knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
+from ..metrics import prediction_mse, single_names
+from ..nmpc import PredictionModel
+from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, get_profile
+from ..progress import progress
+from ..simulation import controller, run_task
+from ..systems import SYSTEMS, make_system
 from .cluster import run_tasks
-from .ensemble import adam_weights, exact_weights, gram
-from .knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
-from .metrics import single_names
-from .mpc import PredictionModel
-from .profiles import get_profile
-from .progress import progress
-from .simulation import TrackingController, closed_loop
-from .systems import make_system
 
 STAGE = dict(data=1, test=2, closed_loop=3, train=4)
-PACKAGE = pathlib.Path(__file__).resolve().parent
-SIMULATION_CODE = ("systems", "simulation", "mpc", "stability", "casadi_bridge")  # what a closed loop runs
+PACKAGE = pathlib.Path(__file__).resolve().parent.parent
+SIMULATION_CODE = ("systems", "simulation", "nmpc", "stability", "casadi_bridge")  # what a closed loop runs
 
 
 @dataclass(frozen=True)
 class StageSpec:
     """What a cached stage depends on (besides the profile's name and seed)."""
-    modules: tuple        # kmpc modules whose source it runs
-    functions: tuple      # pipeline functions it runs
+    modules: tuple        # kmpc modules or sub-packages whose source it runs
+    functions: tuple      # functions of this module it runs
     config: tuple         # fields of system.config it reads
     sizes: tuple          # Profile fields it reads
     upstream: tuple = ()  # stages whose results it reads
 
 
 STAGES = {
-    "data": StageSpec(SIMULATION_CODE, ("training_data", "run_task", "controller", "rng"),
-                      ("plant", "task", "data", "mpc"), ("data_duration_scale",)),
+    "data": StageSpec(SIMULATION_CODE, ("training_data", "rng"), ("plant", "task", "data", "mpc"),
+                      ("data_duration_scale",)),
     "ensemble": StageSpec(("systems", "knode"), ("trained_ensemble", "scaled"), ("training",), ("epoch_scale",),
                           ("data",)),
     "weights": StageSpec(("ensemble", "knode"), ("ensemble_weights", "holdout_predictions", "scaled"), ("weights",),
                          ("epoch_scale",), ("ensemble", "data")),
-    "test": StageSpec(SIMULATION_CODE, ("test_trajectories", "run_task", "controller", "rng"),
-                      ("plant", "task", "mpc"), ("n_test", "test_duration")),
+    "test": StageSpec(SIMULATION_CODE, ("test_trajectories", "rng"), ("plant", "task", "mpc"),
+                      ("n_test", "test_duration")),
     "closed_loop": StageSpec(SIMULATION_CODE + ("knode",),
-                             ("closed_loop_runs", "prediction_models", "_worker", "_compile", "run_task", "controller"),
+                             ("closed_loop_runs", "prediction_models", "_worker", "_compile"),
                              ("plant", "task", "mpc"), ("n_closed_loop", "closed_loop_duration"),
                              ("ensemble", "weights")),
 }
 
-# stages computed in this process, in order: (system, stage) (the cache tests read it)
+# stages computed in this process, in order: (system name, stage) (the cache tests read it)
 COMPUTED = []
 
 
@@ -82,26 +84,36 @@ def _canon(v):
     return v
 
 
+def _source_files(name):
+    """The files of the kmpc module ``name`` (``kmpc/<name>.py``) or of the sub-package ``name``
+    (every file under ``kmpc/<name>/``, sources and kernels alike), in sorted order."""
+    folder = PACKAGE / name
+    if not folder.is_dir():
+        return [PACKAGE / f"{name}.py"]
+    return sorted(p for p in folder.rglob("*") if p.is_file() and "__pycache__" not in p.parts)
+
+
 def _source_digest(spec):
     h = hashlib.sha256()
     for m in spec.modules:
-        h.update((PACKAGE / f"{m}.py").read_bytes())
+        for path in _source_files(m):
+            h.update(path.relative_to(PACKAGE).as_posix().encode())
+            h.update(path.read_bytes())
     for f in spec.functions:
         h.update(inspect.getsource(globals()[f]).encode())
     return h.hexdigest()
 
 
-def stage_key(system_name, stage, profile):
-    """The cache key of ``stage`` for ``system_name`` under ``profile``."""
+def stage_key(system, stage, profile):
+    """The cache key of ``stage`` for ``system`` (its name and its config) under ``profile``."""
     spec = STAGES[stage]
-    system = make_system(system_name)
     sizes = []
     for name in spec.sizes:
         v = getattr(profile, name)
-        sizes.append((name, v.get(system_name) if isinstance(v, dict) else v))
-    text = repr((stage, system_name, profile.name, profile.seed, tuple(sizes),
+        sizes.append((name, v.get(system.name) if isinstance(v, dict) else v))
+    text = repr((stage, system.name, profile.name, profile.seed, tuple(sizes),
                  tuple((c, _canon(getattr(system.config, c))) for c in spec.config),
-                 _source_digest(spec), tuple(stage_key(system_name, u, profile) for u in spec.upstream)))
+                 _source_digest(spec), tuple(stage_key(system, u, profile) for u in spec.upstream)))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -114,26 +126,20 @@ def scaled(n, scale):
     return max(1, int(round(n * scale)))
 
 
-def controller(system, model, method="fast", **overrides):
-    """The system's NMPC (paper parameters, ``system.config.mpc``) around ``model``; ``overrides``
-    replace settings of the MPC config (e.g. ``solver``, ``hessian``, ``tol``)."""
-    return TrackingController(system, model, replace(system.config.mpc, **overrides), method=method)
-
-
-def _cached(profile, system_name, stage, make, extra=()):
+def _cached(profile, system, stage, make, extra=()):
     """``make()``'s value, from ``<cache_dir>/<system>_<stage>.<key>[.<extra>].pkl`` when that exists
     (``extra``: arguments that change the result, e.g. a subset of controllers)."""
-    key = stage_key(system_name, stage, profile)
+    key = stage_key(system, stage, profile)
     if extra:
         key += "." + hashlib.sha256(repr(_canon(extra)).encode()).hexdigest()[:8]
-    path = profile.cache_dir / f"{system_name}_{stage}.{key}.pkl"
+    path = profile.cache_dir / f"{system.name}_{stage}.{key}.pkl"
     if path.exists():
         try:
             return pickle.loads(path.read_bytes())
         except Exception as err:  # a truncated or foreign file: say so and recompute
             print(f"kmpc: cache file {path} is unreadable ({type(err).__name__}: {err}); recomputing it",
                   file=sys.stderr)
-    COMPUTED.append((system_name, stage))
+    COMPUTED.append((system.name, stage))
     value = make()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
@@ -144,8 +150,7 @@ def _cached(profile, system_name, stage, make, extra=()):
 
 def current_cache_keys(profile):
     """``{'<system>_<stage>': key}`` that the current code, parameters and profile point to."""
-    from .systems import SYSTEMS
-    return {f"{s}_{st}": stage_key(s, st, profile) for s in SYSTEMS for st in STAGES}
+    return {f"{s}_{st}": stage_key(make_system(s), st, profile) for s in SYSTEMS for st in STAGES}
 
 
 def clean_stale(profile, dry_run=False):
@@ -162,22 +167,9 @@ def clean_stale(profile, dry_run=False):
     return stale
 
 
-def run_task(system, model, r, duration, study=False):
-    """One closed-loop run under ``model``'s MPC from a random initial state and reference
-    (``study=True``: the closed-loop study's command schedule)."""
-    if system.reference_is_equilibrium:
-        x0, x_ref = system.sample_task(r, duration, study)
-        return closed_loop(system, controller(system, model), x0, x_ref)
-    # a moving reference is drawn one horizon longer than the run, so that the MPC's last windows
-    # see the reference go on instead of a frozen position with a non-zero velocity command
-    x0, x_ref = system.sample_task(r, duration + system.config.mpc.N * system.mpc_dt, study)
-    return closed_loop(system, controller(system, model), x0, x_ref, steps=int(round(duration / system.dt)))
-
-
-def training_data(system_name, profile=None):
+def training_data(system, profile=None):
     """Samples ``(x_k, u_k, x_{k+1})`` from nominal MPC tracking random commands; 75/25 split in time."""
     prof = profile or get_profile()
-    system = make_system(system_name)
     c = system.config.data
 
     def make():
@@ -195,59 +187,58 @@ def training_data(system_name, profile=None):
             return dict(train=(x[:m], u[:m], xn[:m]), holdout=(x[m:], u[m:], xn[m:]), run=runs[0])
         m = int(round(c.train_fraction * c.runs))  # several runs: whole runs go to training or to the hold-out set
         if not 0 < m < c.runs:
-            raise ValueError(f"{system_name}: {c.runs} runs leave no run for training or hold-out at fraction "
+            raise ValueError(f"{system.name}: {c.runs} runs leave no run for training or hold-out at fraction "
                              f"{c.train_fraction}; use at least {int(np.ceil(1 / (1 - c.train_fraction)))} runs")
         stack = lambda ps: tuple(np.concatenate([p[k] for p in ps]) for k in range(3))
         return dict(train=stack(pairs[:m]), holdout=stack(pairs[m:]), run=runs[0])
-    return _cached(prof, system_name, "data", make)
+    return _cached(prof, system, "data", make)
 
 
-def trained_ensemble(system_name, profile=None):
+def trained_ensemble(system, profile=None):
     """The KNODE ensemble trained (one vectorised batch) on the training split; with its loss history."""
     prof = profile or get_profile()
-    system = make_system(system_name)
     c = system.config.training
 
     def make():
-        x, u, xn = training_data(system_name, prof)["train"]
+        x, u, xn = training_data(system, prof)["train"]
         torch.manual_seed(prof.seed)
         ens = make_ensemble(system, c.widths, prof.seed, x, u)
         cfg = replace(c, epochs=scaled(c.epochs, prof.epoch_scale))
-        hist = train(system, ens, x, u, xn, cfg, seed=prof.seed, desc=f"{system_name} ensemble")
+        hist = train(system, ens, x, u, xn, cfg, seed=prof.seed, desc=f"{system.name} ensemble")
         return dict(state=ens.state_dict(), widths=ens.widths, seeds=ens.seeds, history=hist, epochs=cfg.epochs)
-    d = _cached(prof, system_name, "ensemble", make)
+    d = _cached(prof, system, "ensemble", make)
     ens = KnodeEnsemble(system.nx, system.nu, d["widths"], d["seeds"])
     ens.load_state_dict(d["state"])
     return ens, d["history"]
 
 
 def holdout_predictions(system, ens, holdout):
+    """Every model's one-step predictions on ``holdout = (x, u, x_next)`` and the targets:
+    ``(L, M, nx)`` and ``(M, nx)``."""
     x, u, xn = (torch.as_tensor(a) for a in holdout)
     with torch.no_grad():
         return one_step(system, ens, x, u, system.dt).numpy(), xn.numpy()
 
 
-def holdout_mse(system_name, profile=None):
+def holdout_mse(system, profile=None):
     """One-step MSE on the hold-out split: ``(nominal model, (L,) per KNODE model)``."""
     prof = profile or get_profile()
-    system = make_system(system_name)
-    ens, _ = trained_ensemble(system_name, prof)
-    x, u, xn = (torch.as_tensor(a) for a in training_data(system_name, prof)["holdout"])
+    ens, _ = trained_ensemble(system, prof)
+    x, u, xn = (torch.as_tensor(a) for a in training_data(system, prof)["holdout"])
     with torch.no_grad():
         nominal = float(((nominal_one_step(system, x, u, system.dt) - xn) ** 2).sum(-1).mean())
         knode = ((one_step(system, ens, x, u, system.dt) - xn) ** 2).sum(-1).mean(-1).numpy()
     return nominal, knode
 
 
-def ensemble_weights(system_name, profile=None):
+def ensemble_weights(system, profile=None):
     """``{'equal', 'different', 'different_affine', 'exact_simplex', 'exact_affine'}`` -> alpha, plus G."""
     prof = profile or get_profile()
-    system = make_system(system_name)
     c = system.config.weights
 
     def make():
-        ens, _ = trained_ensemble(system_name, prof)
-        pred, target = holdout_predictions(system, ens, training_data(system_name, prof)["holdout"])
+        ens, _ = trained_ensemble(system, prof)
+        pred, target = holdout_predictions(system, ens, training_data(system, prof)["holdout"])
         if c.normalise:  # every state component counts alike, whatever its unit
             scale = np.maximum(target.std(0), 1e-12)
             pred, target = pred / scale, target / scale
@@ -262,14 +253,14 @@ def ensemble_weights(system_name, profile=None):
         return dict(equal=np.full(L, 1 / L), different=a_s if c.method == "adam" else exact_s, different_affine=a_a,
                     adam_simplex=a_s, exact_simplex=exact_s, exact_affine=exact_a,
                     G=G, history_simplex=h_s, history_affine=h_a)
-    return _cached(prof, system_name, "weights", make)
+    return _cached(prof, system, "weights", make)
 
 
-def prediction_models(system_name, profile=None):
-    """Every prediction model of the study as a :class:`PredictionModel`, by the paper's names."""
+def prediction_models(system, profile=None):
+    """Every prediction model of the study as a :class:`kmpc.nmpc.PredictionModel`, by the paper's names."""
     prof = profile or get_profile()
-    ens, _ = trained_ensemble(system_name, prof)
-    w = ensemble_weights(system_name, prof)
+    ens, _ = trained_ensemble(system, prof)
+    w = ensemble_weights(system, prof)
     models = {f"KNODE {j + 1} (w={ens.widths[j]})": PredictionModel(f"knode{j + 1}", "nominal", wide_mlp(ens, [1.0], [j]))
               for j in range(ens.L)}
     models["EnKNODE Equal"] = PredictionModel("equal", "nominal", wide_mlp(ens, w["equal"]))
@@ -279,34 +270,14 @@ def prediction_models(system_name, profile=None):
     return models
 
 
-def test_trajectories(system_name, profile=None):
+def test_trajectories(system, profile=None):
     """``profile.n_test`` trajectories under nominal MPC, random initial state and commands (unseen data)."""
     prof = profile or get_profile()
-    system = make_system(system_name)
 
     def make():
         return [run_task(system, PredictionModel("nominal", "nominal"), rng(prof, "test", i), prof.test_duration)
-                for i in progress(range(prof.n_test), desc=f"{system_name} test set")]
-    return _cached(prof, system_name, "test", make)
-
-
-def prediction_mse(system, model, traj, N):
-    """One-step MSE and open-loop MSE over the MPC horizon (N MPC steps = ``N * control_every``
-    samples; mean over start times and samples) on one trajectory, the model stepped at the data's dt.
-
-    MSE is ``mean ||x_hat - x||^2`` over samples, summed over state components, as in the loss.
-    """
-    F = model.discrete_numpy(system, system.dt)
-    X, U = traj["x"], traj["u"]
-    one = np.mean(np.sum((F(X[:-1], U) - X[1:]) ** 2, axis=1))
-    H = N * system.control_every
-    starts = np.arange(0, len(U) - H + 1, system.control_every)
-    Z = X[starts]
-    err = 0.0
-    for i in range(H):
-        Z = F(Z, U[starts + i])
-        err += np.sum((Z - X[starts + i + 1]) ** 2, axis=1)
-    return float(one), float(np.mean(err / H))
+                for i in progress(range(prof.n_test), desc=f"{system.name} test set")]
+    return _cached(prof, system, "test", make)
 
 
 def _worker(args):
@@ -323,48 +294,47 @@ def _compile(args):
     controller(make_system(system_name, config), model)
 
 
-def closed_loop_runs(system_name, names=None, profile=None, processes=2, scheduler=None, models=None):
+def closed_loop_runs(system, names=None, profile=None, processes=2, scheduler=None, models=None):
     """``profile.n_closed_loop`` runs per controller, the same initial states and references for all.
 
-    The runs are independent tasks (:func:`kmpc.cluster.run_tasks`): ``processes`` local worker
+    The runs are independent tasks (:func:`kmpc.study.cluster.run_tasks`): ``processes`` local worker
     processes (one core each), or the Dask cluster at ``scheduler`` / ``$KMPC_SCHEDULER``; the
     numbers are the same either way. ``models``: the prediction models to control with (default
-    :func:`prediction_models` of the current settings; a controller-only variant passes the
-    headline's). Returns ``{name: [run, ...]}``.
+    :func:`prediction_models` of ``system``; a controller-only variant passes the headline's).
+    Returns ``{name: [run, ...]}``.
     """
     prof = profile or get_profile()
-    models = prediction_models(system_name, prof) if models is None else models
+    models = prediction_models(system, prof) if models is None else models
     everything = names is None
     names = list(models) if everything else list(names)
     unknown = [n for n in names if n not in models]
     if unknown:
         raise ValueError(f"unknown controllers {unknown}: choose from {list(models)}")
-    config = make_system(system_name).config
 
     def make():
-        duration = prof.closed_loop_duration[system_name]
+        duration = prof.closed_loop_duration[system.name]
         # compile each model's MPC once, models side by side, before the runs need them
-        run_tasks(_compile, [(system_name, config, models[n]) for n in names], processes,
-                  f"{system_name} MPC models (gcc)", scheduler)
-        tasks = [(system_name, config, n, models[n], [prof.seed, STAGE["closed_loop"], i], duration)
+        run_tasks(_compile, [(system.name, system.config, models[n]) for n in names], processes,
+                  f"{system.name} MPC models (gcc)", scheduler)
+        tasks = [(system.name, system.config, n, models[n], [prof.seed, STAGE["closed_loop"], i], duration)
                  for n in names for i in range(prof.n_closed_loop)]
         res = {n: [None] * prof.n_closed_loop for n in names}
-        for name, i, out in run_tasks(_worker, tasks, processes, f"{system_name} closed loop", scheduler):
+        for name, i, out in run_tasks(_worker, tasks, processes, f"{system.name} closed loop", scheduler):
             res[name][i] = out
         return res
-    return _cached(prof, system_name, "closed_loop", make, extra=() if everything else tuple(names))
+    return _cached(prof, system, "closed_loop", make, extra=() if everything else tuple(names))
 
 
-def prediction_study(system_name, profile=None):
+def prediction_study(system, profile=None):
     """F1/F2: one-step and horizon MSE of every model on every test trajectory, and the paper's statistics.
 
     Returns ``{'one_step': {model: (n_test,)}, 'n_step': {...}, 'summary_one_step': {...}, 'summary_n_step': {...}}``.
     The "average model" is the mean of the individual models' MSEs on each trajectory (as in the paper).
+    The horizon is the config's (no controller is built here).
     """
     prof = profile or get_profile()
-    system = make_system(system_name)
-    tests = test_trajectories(system_name, prof)
-    models = prediction_models(system_name, prof)
+    tests = test_trajectories(system, prof)
+    models = prediction_models(system, prof)
     names = single_names(models) + ["EnKNODE Equal", "EnKNODE Different", "nominal"]
     mse = {n: np.array([prediction_mse(system, models[n], tr, system.config.mpc.N) for tr in tests]) for n in names}
     out = dict(one_step={n: v[:, 0] for n, v in mse.items()}, n_step={n: v[:, 1] for n, v in mse.items()})
@@ -382,17 +352,29 @@ def prediction_study(system_name, profile=None):
     return out
 
 
-def solver_summary(runs, period=None):
-    """Per controller: share of MPC steps with the terminal slack active, failed steps (fallback used),
-    median, p99 and worst solve time, and (given the MPC ``period`` in s) the share of solves slower
-    than the period, i.e. that would have missed their deadline on this machine."""
-    out = {}
-    for n, rs in runs.items():
-        t = np.concatenate([r["solve_time"] for r in rs])
-        out[n] = dict(slack_active_pct=100 * float(np.mean(np.concatenate([r["slack"] for r in rs]) > 1e-6)),
-                      fallbacks=int(sum(r["fallback"].sum() for r in rs)), mpc_steps=int(t.size),
-                      median_solve_ms=1e3 * float(np.median(t)), p99_solve_ms=1e3 * float(np.percentile(t, 99)),
-                      worst_solve_ms=1e3 * float(t.max()))
-        if period is not None:
-            out[n]["over_period_pct"] = 100 * float(np.mean(t > period))
-    return out
+# ---------------- the command: python -m kmpc clean ----------------
+
+def cached_seeds(name):
+    """The seeds of profile ``name`` that have a stage cache."""
+    base = ROOT / "build" / name
+    return [0] + sorted(int(p.parent.name[4:]) for p in base.glob("seed*/cache") if p.parent.name[4:].isdigit())
+
+
+def add_parser(subparsers):
+    c = subparsers.add_parser("clean", help="remove stage-cache entries whose inputs (code, parameters, profile, "
+                                            "seed) changed")
+    c.add_argument("--profile", choices=sorted(PROFILES), help=f"default ${ENV_VAR}, else paper")
+    c.add_argument("--all-seeds", action="store_true", help=f"every seed with a cache (default: ${SEED_VAR}, else 0)")
+    c.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+    c.set_defaults(main=main)
+
+
+def main(args):
+    """Remove (or with ``--dry-run`` list) the stage-cache entries whose key no longer matches their inputs."""
+    name = args.profile or os.environ.get(ENV_VAR) or "paper"
+    seeds = cached_seeds(name) if args.all_seeds else [get_profile(name).seed]
+    removed = [p for seed in seeds for p in clean_stale(get_profile(name, seed), dry_run=args.dry_run)]
+    verb = "would remove" if args.dry_run else "removed"
+    for p in removed:
+        print(f"{verb} {p}")
+    print(f"{verb} {len(removed)} stale cache entries ({name}, seeds {', '.join(map(str, seeds))})")

@@ -1,0 +1,234 @@
+"""E2's checks: the KNODE one-step prediction, the paper's loss and one Adam step (paper Sec. 3),
+the reference recomputed with kmpc.knode and torch."""
+import functools
+
+import numpy as np
+
+from kmpc.course.grader import ExerciseTest, weight
+
+from ._common import pendulum
+
+E2_WIDTHS = (8, 16)     # the two KNODE models of E2
+E2_SAMPLES, E2_SEED = 64, 2
+
+
+@functools.lru_cache(maxsize=None)
+def e2_problem():
+    """The data of E2: ``(x, u, x_next)`` numpy, ``E2_SAMPLES`` true-plant transitions."""
+    from kmpc.course.problems import transitions
+    return transitions(pendulum(), E2_SAMPLES, E2_SEED)
+
+
+def e2_fresh_ensemble():
+    from kmpc.knode import make_ensemble
+    x, u, _ = e2_problem()
+    return make_ensemble(pendulum(), E2_WIDTHS, 0, x, u)
+
+
+@functools.lru_cache(maxsize=None)
+def e2_reference():
+    """Gradients of the summed per-model loss at the initial ensemble; the parameters after one and two
+    Adam steps (and after one step at Adam's default learning rate)."""
+    import torch
+
+    from kmpc.knode import one_step
+
+    p = pendulum()
+    X, U, Y = (torch.as_tensor(a) for a in e2_problem())
+    cfg = p.config.training
+    out = {}
+    for key, lr, steps in (("ref", cfg.lr, 2), ("default_lr", 1e-3, 1)):
+        ens = e2_fresh_ensemble()
+        if key == "ref":
+            out["initial"] = {n: q.detach().clone() for n, q in ens.named_parameters()}
+        opt = torch.optim.Adam(ens.parameters(), lr=lr, weight_decay=cfg.weight_decay)
+        for s in range(steps):
+            loss = ((one_step(p, ens, X, U, p.dt) - Y) ** 2).sum(-1).mean(-1)
+            opt.zero_grad()
+            loss.sum().backward()
+            if s == 0 and key == "ref":
+                out["grads"] = {n: q.grad.detach().clone() for n, q in ens.named_parameters()}
+            opt.step()
+            out[f"{key}_{s + 1}"] = {n: q.detach().clone() for n, q in ens.named_parameters()}
+    return out
+
+
+def _as_tensor_dict(d, names):
+    import torch
+
+    if isinstance(d, dict):
+        return {n: torch.as_tensor(d[n]).double() for n in names if n in d}
+    if isinstance(d, (list, tuple)) and len(d) == len(names):
+        return {n: torch.as_tensor(g).double() for n, g in zip(names, d)}
+    return {}
+
+
+def _same(d1, d2, atol=1e-10):
+    return set(d1) == set(d2) and all(d1[n].shape == d2[n].shape and bool((d1[n] - d2[n]).abs().max() <= atol)
+                                      for n in d1)
+
+
+class KnodeFunctionTests(ExerciseTest):
+    """E2's tests of the three functions: the vector field, one RK4 step, the loss."""
+
+    def _inputs(self, batch=16, seed=11):
+        import torch
+        rng = np.random.default_rng(seed)
+        x = torch.as_tensor(rng.uniform(-1, 1, (batch, 2)) * [1.0, 3.0])
+        u = torch.as_tensor(rng.uniform(-8, 8, (batch, 1)))
+        return x, u
+
+    def _tensor(self, name, value, shape):
+        import torch
+        if not isinstance(value, torch.Tensor):
+            self.fail(f"`{name}` must return a torch tensor (to back-propagate through it), got {type(value).__name__}.")
+        if tuple(value.shape) != tuple(shape):
+            self.fail(f"`{name}` returned shape {tuple(value.shape)}, expected {tuple(shape)}.")
+        return value.detach()
+
+    @weight(1)
+    def test_1_right_hand_side(self):
+        """knode_rhs: nominal dynamics plus the residual of every model"""
+        import torch
+        p, ens, f = pendulum(), e2_fresh_ensemble(), self.function("knode_rhs")
+        x, u = self._inputs(5)
+        X = x.expand(ens.L, *x.shape) + 0.1 * torch.arange(ens.L, dtype=x.dtype)[:, None, None]
+        got = self._tensor("knode_rhs", f(p, ens, X, u), (ens.L, 5, 2))
+        with torch.no_grad():
+            nominal, resid = p.f(X, u), ens.residual(X, u)
+        if torch.allclose(got, nominal + resid, atol=1e-12, rtol=0):
+            return
+        if torch.allclose(got, resid, atol=1e-12, rtol=0):
+            self.fail("knode_rhs returns the residual alone. A KNODE is the nominal physics plus the learned "
+                      "residual: system.f(x, u) + ens.residual(x, u).")
+        if torch.allclose(got, nominal, atol=1e-12, rtol=0):
+            self.fail("knode_rhs returns the nominal model alone: add ens.residual(x, u), the learned part.")
+        self.fail("knode_rhs differs from system.f(x, u) + ens.residual(x, u) on states of shape (L, B, nx); "
+                  "evaluate the residual at the x it is given (each model at its own state).")
+
+    @weight(2)
+    def test_2_one_step(self):
+        """knode_one_step: one RK4 step of f_hat + d_theta, as kmpc.knode.one_step (1e-10)"""
+        import torch
+
+        from kmpc.knode import nominal_one_step, one_step
+        p, ens, f = pendulum(), e2_fresh_ensemble(), self.function("knode_one_step")
+        x, u = self._inputs()
+        dt = p.dt
+        out = f(p, ens, x, u, dt)
+        import torch as _t
+        if isinstance(out, _t.Tensor) and tuple(out.shape) == tuple(x.shape):
+            self.fail("knode_one_step returned one prediction (B, nx); return one per model, (L, B, nx): start "
+                      "RK4 from x.expand(ens.L, *x.shape).")
+        got = self._tensor("knode_one_step", out, (ens.L, *x.shape))
+        with torch.no_grad():
+            ref = one_step(p, ens, x, u, dt)
+            resid = ens.residual(x, u)
+            nominal = nominal_one_step(p, x, u, dt)
+            X = x.expand(ens.L, *x.shape)
+            rhs = lambda Z: p.f(Z, u) + ens.residual(Z, u)
+            euler = X + dt * rhs(X)
+            k1 = rhs(X)
+            k2 = rhs(X + dt / 2 * k1)
+            k3 = rhs(X + dt / 2 * k2)
+            classical = X + dt / 6 * (k1 + 2 * k2 + 2 * k3 + rhs(X + dt * k3))
+        if torch.allclose(got, ref, atol=1e-10, rtol=0):
+            return
+        if torch.allclose(got, nominal + dt * resid, atol=1e-9, rtol=0) or \
+                torch.allclose(got, nominal + resid, atol=1e-9, rtol=0):
+            self.fail("the residual is added after the step (nominal RK4 step + dt * d(x, u)). In a KNODE the "
+                      "residual is part of the vector field: every RK4 stage evaluates f = f_hat + d_theta, "
+                      "k1 = f(x), k2 = f(x + h k1 / 3), ...")
+        if torch.allclose(got, classical, atol=1e-12, rtol=0):
+            self.fail("this is the classical RK4 (stages at h/2, weights 1, 2, 2, 1 over 6). torchdiffeq's 'rk4', "
+                      "which kmpc.knode.one_step and the paper's training use, is Kutta's 3/8 rule: stages at h/3 "
+                      "and 2h/3, weights 1, 3, 3, 1 over 8. Both are fourth order; here they differ by ~1e-9.")
+        if torch.allclose(got, euler, atol=1e-9, rtol=0):
+            self.fail("this is a forward Euler step, x + h (f_hat + d). The paper integrates with torchdiffeq's RK4: "
+                      "four stages k1..k4 and x + h/8 (k1 + 3 k2 + 3 k3 + k4).")
+        self.fail(f"knode_one_step differs from kmpc.knode.one_step by {float((got - ref).abs().max()):.2g}. "
+                  "Check the 3/8 rule's stage points (x + h k1/3, x + h (k2 - k1/3), x + h (k1 - k2 + k3)), "
+                  "the weights 1, 3, 3, 1 over 8, and that u is held over the step.")
+
+    @weight(1)
+    def test_3_loss(self):
+        """one_step_loss: per model, mean over samples of the squared error norm"""
+        import torch
+        f = self.function("one_step_loss")
+        rng = np.random.default_rng(3)
+        pred, target = torch.as_tensor(rng.normal(size=(2, 10, 2))), torch.as_tensor(rng.normal(size=(10, 2)))
+        out = f(pred, target)
+        ref = ((pred - target) ** 2).sum(-1).mean(-1)
+        if isinstance(out, torch.Tensor) and out.dim() == 0:
+            self.fail("one_step_loss returned one number; return one loss per model, shape (L,) (the models "
+                      "are trained side by side; the batch loss is their sum).")
+        got = self._tensor("one_step_loss", out, (2,))
+        if torch.allclose(got, ref, atol=1e-12, rtol=0):
+            return
+        if torch.allclose(got, ref / 2, atol=1e-12, rtol=0):
+            self.fail("your loss is the mean over the state components too (half the reference for nx = 2). The "
+                      "paper's loss is the squared norm ||x_hat - x||^2, summed over the states, averaged over "
+                      "the samples: ((pred - target) ** 2).sum(-1).mean(-1).")
+        if torch.allclose(got, ref * 10, atol=1e-10, rtol=0):
+            self.fail("your loss is summed over the samples; the paper averages it (1/(M-1) over the M-1 pairs).")
+        if torch.allclose(got, ref * 10 / 9, atol=1e-12, rtol=0):
+            self.fail("you divided by M - 1 with M the number of rows. The paper's 1/(M-1) counts the M-1 pairs of "
+                      "a trajectory of M samples; here each row already is a pair, so take the mean over rows.")
+        if torch.allclose(got, ref.sqrt(), atol=1e-12, rtol=0):
+            self.fail("this is a root mean square; the loss is the mean of the squared norms (no square root).")
+        self.fail("one_step_loss differs from ((pred - target) ** 2).sum(-1).mean(-1).")
+
+
+class E2Tests(KnodeFunctionTests):
+    """E2's tests: the functions' (inherited) and those of the training step, its gradients and Adam step."""
+    title = "KNODE: the RK4 one-step prediction, the paper's loss and one Adam step (Sec. 3)"
+
+    @weight(2)
+    def test_4_gradients(self):
+        """grads: the loss gradients of every parameter at the initial ensemble (1e-10)"""
+        ref = e2_reference()["grads"]
+        got = _as_tensor_dict(self.get("grads"), list(ref))
+        if not got:
+            self.fail("`grads` is empty. After loss.sum().backward() (and before opt.step()), store "
+                      "{name: p.grad.clone() for name, p in ens.named_parameters()}.")
+        if set(got) != set(ref):
+            self.fail(f"`grads` has the keys {sorted(got)}; expected {sorted(ref)} (ens.named_parameters()).")
+        if _same(got, ref):
+            return
+        L = len(E2_WIDTHS)
+        if _same(got, {n: g / L for n, g in ref.items()}):
+            self.fail(f"the gradients are 1/{L} of the reference: you back-propagated the mean over the models. "
+                      "The batch loss is the sum of the L models' losses, so each model gets exactly its own gradient.")
+        if _same(got, {n: g / 2 for n, g in ref.items()}):
+            self.fail("the gradients are half the reference: the loss averages over the state components too "
+                      "(see the loss test).")
+        if all(bool((g == 0).all()) for g in got.values()):
+            self.fail("every gradient is zero: store them after backward() and before opt.zero_grad() is called "
+                      "again, or your prediction does not depend on the parameters.")
+        self.fail("the gradients differ from those of kmpc.knode.one_step with the paper's loss at the initial "
+                  "ensemble: take them from the first backward(), before any optimiser step.")
+
+    @weight(2)
+    def test_5_adam_step(self):
+        """ens after exactly one Adam step with the paper's lr and weight decay"""
+        from kmpc.knode import KnodeEnsemble
+        r = e2_reference()
+        ens = self.get("ens")
+        if not isinstance(ens, KnodeEnsemble) or ens.widths != E2_WIDTHS:
+            self.fail(f"`ens` must be the ensemble of widths {E2_WIDTHS} built in the set-up cell.")
+        got = {n: q.detach() for n, q in ens.named_parameters()}
+        if _same(got, r["ref_1"]):
+            return
+        if _same(got, r["initial"]):
+            self.fail("`ens` still has its initial weights: call opt.step() after loss.sum().backward().")
+        if _same(got, r["ref_2"]):
+            self.fail("`ens` has taken two Adam steps: the cell ran twice. Restart the kernel and run all cells "
+                      "from the top.")
+        if _same(got, r["default_lr_1"]):
+            self.fail("this is Adam's default learning rate 1e-3; the paper's is pendulum.config.training.lr "
+                      "(2e-2), with weight decay pendulum.config.training.weight_decay.")
+        self.fail("the weights after the step differ from one step of torch.optim.Adam(ens.parameters(), "
+                  "lr=cfg.lr, weight_decay=cfg.weight_decay) on the summed per-model loss.")
+
+
+TESTS = E2Tests

@@ -1,0 +1,122 @@
+"""E3's checks: the ensemble weights, the hold-out Gram matrix, the KKT solution, the simplex (paper
+Sec. 3, eq. nnls), the reference recomputed with kmpc.ensemble."""
+import numpy as np
+
+from kmpc.course.grader import ExerciseTest, weight
+
+from ._common import close
+
+
+def e3_grams():
+    """Two Gram matrices: ``G1`` with a positive affine solution, ``G2`` whose affine solution has a
+    negative weight (so the simplex constraint is active)."""
+    G1 = np.array([[2.0, 0.3, 0.1], [0.3, 1.0, 0.2], [0.1, 0.2, 1.5]]) * 1e-4
+    G2 = np.array([[1.0, 0.9, 0.3], [0.9, 1.2, 0.5], [0.3, 0.5, 0.6]]) * 1e-4
+    return G1, G2
+
+
+def _synthetic_predictions():
+    rng = np.random.default_rng(5)
+    target = rng.normal(size=(40, 2))
+    common = rng.normal(size=(40, 2)) * 0.05
+    pred = target[None] + common[None] + rng.normal(size=(3, 40, 2)) * np.array([0.02, 0.05, 0.1])[:, None, None]
+    return pred, target
+
+
+class E3Tests(ExerciseTest):
+    title = "Ensemble weights: the hold-out Gram matrix, the KKT solution, the simplex (Sec. 3, eq. nnls)"
+
+    @weight(2)
+    def test_1_gram(self):
+        """gram_matrix: G from the hold-out errors, as kmpc.ensemble.gram"""
+        from kmpc.ensemble import gram
+        f = self.function("gram_matrix")
+        pred, target = _synthetic_predictions()
+        L, M, nx = pred.shape
+        got = np.asarray(f(pred, target), float)
+        ref = gram(pred, target)
+        if got.shape == (M, M):
+            self.fail(f"G has shape {got.shape}: it is indexed by models, (L, L) = ({L}, {L}); "
+                      "G_jl = mean over samples of e_j . e_l.")
+        self.array("gram_matrix(pred, target)", (L, L), got)
+        if close(got, ref, rtol=1e-10, atol=0):
+            return
+        for factor, msg in ((M / (M - 1), "you divided by M - 1 with M the number of hold-out pairs. The paper's "
+                             "1/(M_v - 1) counts the M_v - 1 predictions of M_v samples; here every row is a "
+                             "prediction, so G is the mean over rows (divide by M)."),
+                            (1 / nx, "you divided by the number of state components too: G_jl = (1/M) sum_i "
+                             "e_ij . e_il, the dot product summed over the states, averaged over the samples."),
+                            (M, "G is not normalised: divide the sum over samples by M (the objective is a mean).")):
+            if close(got, ref * factor, rtol=1e-10, atol=0):
+                self.fail(msg)
+        raw = np.einsum("jmk,lmk->jl", pred, pred) / M
+        if close(got, raw, rtol=1e-8, atol=0):
+            self.fail("G is built from the predictions; it must be built from the errors e_ij = x_hat_ij - x_i "
+                      "(subtract the target). With sum alpha = 1, the objective is alpha' G alpha only for errors.")
+        self.fail("G differs from kmpc.ensemble.gram: G_jl = (1/M) sum_i (x_hat_ij - x_i) . (x_hat_il - x_i).")
+
+    def _weights(self, name, G):
+        f = self.function(name)
+        a = np.asarray(f(G), float).ravel()
+        return self.array(f"{name}(G)", (G.shape[0],), a)
+
+    @weight(2)
+    def test_2_kkt(self):
+        """kkt_weights: min alpha' G alpha subject to sum alpha = 1, exactly"""
+        from kmpc.ensemble import exact_weights
+        for G in e3_grams():
+            a, ref = self._weights("kkt_weights", G), exact_weights(G, simplex=False)
+            if close(a, ref, atol=1e-9):
+                continue
+            if abs(a.sum() - 1) > 1e-9:
+                self.fail(f"your weights sum to {a.sum():.6g}, not 1: the constraint is dropped (without it the "
+                          "minimiser of alpha' G alpha is alpha = 0). Solve the KKT system [[2G, 1], [1', 0]] "
+                          "[alpha; lambda] = [0; 1].")
+            if close(a, np.full(len(a), 1 / len(a))):
+                self.fail("these are the Equal weights; the KKT system gives the best sum-to-one weights for G.")
+            inv = (1 / np.diag(G)) / (1 / np.diag(G)).sum()
+            if close(a, inv, atol=1e-9):
+                self.fail("these are inverse-MSE weights, 1/G_jj normalised: they ignore the cross terms G_jl, "
+                          "i.e. that the models' errors are correlated. Use the whole G in the KKT system.")
+            self.fail("the weights sum to one but do not minimise alpha' G alpha: check the KKT system "
+                      "(stationarity 2 G alpha + lambda 1 = 0).")
+
+    @weight(2)
+    def test_3_simplex(self):
+        """simplex_weights: the same problem with alpha >= 0 (kmpc.ensemble.exact_weights)"""
+        from kmpc.ensemble import exact_weights, objective
+        G1, G2 = e3_grams()
+        for G in (G1, G2):
+            a, ref = self._weights("simplex_weights", G), exact_weights(G, simplex=True)
+            if close(a, ref, atol=1e-9):
+                continue
+            if np.any(a < -1e-12):
+                self.fail("a weight is negative: that is the affine (sum-to-one) solution. The simplex case adds "
+                          "alpha >= 0.")
+            if abs(a.sum() - 1) > 1e-9:
+                self.fail(f"your weights sum to {a.sum():.6g}, not 1.")
+            aff = exact_weights(G, simplex=False)
+            clipped = np.clip(aff, 0, None) / np.clip(aff, 0, None).sum()
+            if close(a, clipped, atol=1e-9):
+                self.fail("clipping the negative weights of the affine solution and renormalising is feasible but "
+                          "not optimal. Solve the KKT system on each support set (the models allowed non-zero "
+                          "weights) and keep the best one whose weights are all >= 0.")
+            self.fail(f"a feasible point, but objective {objective(G, a):.4g} > the optimum {objective(G, ref):.4g}: "
+                      "try every support set (2^L - 1 of them for L models).")
+
+    @weight(1)
+    def test_4_notebook(self):
+        """G, alpha_affine, alpha_simplex of the notebook's small ensemble"""
+        from kmpc.ensemble import exact_weights, gram
+        pred, target = np.asarray(self.get("pred"), float), np.asarray(self.get("target"), float)
+        L = pred.shape[0]
+        G = self.array("G", (L, L))
+        if not close(G, gram(pred, target), rtol=1e-10, atol=0):
+            self.fail("`G` is not the Gram matrix of the notebook's hold-out predictions: G = gram_matrix(pred, target).")
+        for name, simplex in (("alpha_affine", False), ("alpha_simplex", True)):
+            a = self.array(name, (L,))
+            if not close(a, exact_weights(G, simplex), atol=1e-9):
+                self.fail(f"`{name}` is not the {'simplex' if simplex else 'affine'} optimum for the notebook's G.")
+
+
+TESTS = E3Tests

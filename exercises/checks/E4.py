@@ -1,0 +1,158 @@
+"""E4's checks: Theorem 1 on samples, the terminal set, conditions (d) and (e), the largest gamma (paper
+Sec. 4.1), the reference recomputed with kmpc.stability."""
+import numpy as np
+
+from kmpc.course.grader import ExerciseTest, timeout, weight
+
+from ._common import close, nominal_reference, pendulum
+
+
+def reference_margins(F, x_eq, u_eq, ing, gamma, E, rho_in_p=1.0, rho_in_q=1.0, k_sign=1.0, offsets=True,
+                      d_at_start=False):
+    """Margins of (d) ``p(e+) - gamma`` and (e) ``p(e+) - p(e) + q(e, Ke)`` (both <= 0 when they hold) on
+    error samples ``E (n, nx)``, as in :func:`kmpc.stability.check_conditions`; the keyword arguments
+    build the typical mistakes."""
+    P, Q, R = ing.P * rho_in_p, ing.Q, ing.R
+    V = k_sign * E @ ing.K.T
+    if offsets:
+        En = F(x_eq + E, u_eq + V) - x_eq
+    else:
+        En = F(E, V)
+    p = lambda e: np.einsum("bi,ij,bj->b", e, P, e)
+    q = np.einsum("bi,ij,bj->b", E, Q, E) + np.einsum("bi,ij,bj->b", V, R, V)
+    d = (p(E) if d_at_start else p(En)) - gamma
+    return d, p(En) - p(E) + rho_in_q * q
+
+
+def bisection(holds, lo, hi, iters, log=True):
+    """The bisection of :func:`kmpc.stability.largest_gamma` on a predicate (``log=False``: linear midpoints)."""
+    if not holds(lo):
+        return 0.0
+    if holds(hi):
+        return hi
+    for _ in range(iters):
+        mid = np.sqrt(lo * hi) if log else 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if holds(mid) else (lo, mid)
+    return lo
+
+
+class E4Tests(ExerciseTest):
+    title = "Theorem 1 on samples: the terminal set, conditions (d) and (e), the largest gamma (Sec. 4.1)"
+
+    @weight(2)
+    def test_1_sampler(self):
+        """sample_terminal_set: n points filling the ellipsoid e'Pe <= gamma"""
+        r = nominal_reference()
+        P, gamma, n = r["ing"].P, 0.01, 2000
+        f = self.function("sample_terminal_set")
+        E = self.array("sample_terminal_set(P, gamma, n, rng)", (n, 2), f(P, gamma, n, np.random.default_rng(0)))
+        ratio = np.einsum("bi,ij,bj->b", E, P, E) / gamma
+        rho = r["rho"]
+        if ratio.max() > 1 + 1e-9:
+            Lc = np.linalg.cholesky(P)
+            Z = E / np.sqrt(gamma)
+            if np.all(np.einsum("bi,bi->b", *(2 * [np.linalg.solve(Lc, Z.T).T])) <= 1 + 1e-9):
+                self.fail(f"{np.mean(ratio > 1 + 1e-9):.0%} of your samples lie outside the ellipsoid: you mapped the "
+                          "unit ball with the Cholesky factor L of P = L L'. Points e = sqrt(gamma) L^{-T} z with "
+                          "|z| <= 1 satisfy e'Pe = gamma |z|^2 <= gamma.")
+            self.fail(f"{np.mean(ratio > 1 + 1e-9):.0%} of your samples lie outside {{e : e'Pe <= gamma}} (largest "
+                      f"e'Pe / gamma = {ratio.max():.3g}). Draw z in the unit ball and map it through P's "
+                      "Cholesky factor: e = sqrt(gamma) L^{-T} z.")
+        if abs(ratio.max() - 1 / rho) < 0.02:
+            self.fail("your samples fill {e : rho e'Pe <= gamma}: the P of Proposition 1 already contains rho (it "
+                      "solves the Lyapunov equation with rho (Q + K'RK)); the terminal set is {e'Pe <= gamma}.")
+        if ratio.max() < 0.98:
+            self.fail(f"no sample reaches the boundary (largest e'Pe / gamma = {ratio.max():.3g}). The worst case of "
+                      "(d) sits on the boundary: put some samples on it (radius 1).")
+        if np.mean(ratio < 0.9) < 0.2:
+            self.fail("almost every sample sits on the boundary; X_f is the whole ellipsoid: draw the radius as "
+                      "U^(1/nx) for a uniform fill.")
+        lam, vecs = np.linalg.eigh(P)
+        reach = np.abs(E @ vecs).max(0) / np.sqrt(gamma / lam)
+        if reach.min() < 0.9:
+            self.fail(f"the samples do not reach the ends of the ellipsoid's axes (they reach {reach.min():.0%} of the "
+                      "long one): draw directions uniformly on the sphere, then map them through P.")
+
+    @weight(2)
+    def test_2_margins(self):
+        """condition_margins: the margins of (d) and (e) on given samples"""
+        from kmpc.stability import sample_sublevel_set
+        r = nominal_reference()
+        ing, gamma = r["ing"], 0.05
+        F = r["model"].discrete_numpy(pendulum(), pendulum().mpc_dt)
+        E = sample_sublevel_set(ing.P, gamma, 200, np.random.default_rng(4))
+        f = self.function("condition_margins")
+        out = f(F, r["x_eq"], r["u_eq"], ing, gamma, E)
+        if not (isinstance(out, (tuple, list)) and len(out) == 2):
+            self.fail("condition_margins must return two arrays, (d_margin, e_margin).")
+        d = self.array("d_margin", (200,), np.asarray(out[0], float).ravel())
+        e = self.array("e_margin", (200,), np.asarray(out[1], float).ravel())
+        ref = reference_margins(F, r["x_eq"], r["u_eq"], ing, gamma, E)
+        scale = max(1e-12, np.abs(ref[1]).max())
+        d_ok, e_ok = close(d, ref[0], atol=1e-12), close(e, ref[1], atol=1e-9 * scale)
+        if d_ok and e_ok:
+            return
+        rho = r["rho"]
+        mistakes = [
+            (dict(rho_in_p=rho), "you used rho P for the terminal cost p(e). P from Proposition 1 already contains "
+             "rho: p(e) = e'Pe and X_f = {e'Pe <= gamma}."),
+            (dict(rho_in_q=rho), "(e) has rho times the stage cost. rho is inside P already; (e) is "
+             "p(e+) - p(e) + q(e, Ke) <= 0 with the plain stage cost q."),
+            (dict(k_sign=-1.0), "the local law has the wrong sign: in the paper's convention it is v = K e "
+             "(ing.K), u = u_eq + K e."),
+            (dict(offsets=False), "the model is stepped from the error e instead of the state: the next state is "
+             "F(x_eq + e, u_eq + K e), and the next error that minus x_eq."),
+            (dict(d_at_start=True), "(d) is checked at the sample itself. Invariance means the next error stays "
+             "inside: p(e+) <= gamma with e+ = F(x_eq + e, u_eq + K e) - x_eq."),
+        ]
+        for kw, msg in mistakes:
+            cand = reference_margins(F, r["x_eq"], r["u_eq"], ing, gamma, E, **kw)
+            if (close(d, cand[0], atol=1e-12) and not d_ok) or (close(e, cand[1], atol=1e-9 * scale) and not e_ok):
+                self.fail(msg)
+        which = "(d)" if not d_ok else "(e)"
+        self.fail(f"the margins of {which} differ from kmpc.stability.check_conditions': d = p(e+) - gamma, "
+                  "e = p(e+) - p(e) + e'Qe + v'Rv with v = K e and e+ = F(x_eq + e, u_eq + v) - x_eq.")
+
+    @weight(2)
+    def test_3_bisection(self):
+        """largest_gamma_bisection: bisection in log scale on a predicate"""
+        f = self.function("largest_gamma_bisection")
+        lo, hi = 1e-8, 1e4
+        # few iterations leave a wide bracket, so returning its failing end shows
+        for threshold, iters in ((0.37, 30), (3e-6, 30), (250.0, 30), (0.37, 8)):
+            holds = lambda g, t=threshold: g <= t
+            got = float(f(holds, lo, hi, iters))
+            ref = bisection(holds, lo, hi, iters)
+            if abs(got - ref) <= 1e-3 * ref:
+                continue
+            if not holds(got):
+                self.fail(f"for conditions that hold up to gamma = {threshold:g} you return {got:.4g}, where they fail. "
+                          "Keep lo as the last gamma that passed and return it, not the midpoint or hi.")
+            if abs(got - bisection(holds, lo, hi, iters, log=False)) <= 1e-3 * max(got, 1e-12):
+                self.fail(f"linear midpoints: for a threshold of {threshold:g} in [1e-8, 1e4] the bracket shrinks "
+                          "by halves of 1e4 and never resolves small gammas. Bisect in log scale, "
+                          "mid = sqrt(lo * hi).")
+            self.fail(f"for conditions that hold up to gamma = {threshold:g} you return {got:.4g}; expected about "
+                      f"{ref:.4g} after {iters} log-scale bisection steps in [{lo:g}, {hi:g}].")
+        iters = 30
+        if float(f(lambda g: True, lo, hi, iters)) != hi:
+            self.fail("when the conditions hold at hi already, return hi (the search range is exhausted).")
+        if float(f(lambda g: False, lo, hi, iters)) != 0.0:
+            self.fail("when the conditions fail at lo already, return 0 (no admissible gamma in the range).")
+
+    @weight(1)
+    @timeout(120)
+    def test_4_gamma_max(self):
+        """gamma_max of the notebook's learned model, near kmpc.stability.largest_gamma"""
+        from kmpc.stability import largest_gamma
+        g = float(self.get("gamma_max"))
+        ref = largest_gamma(pendulum(), self.get("model"), np.asarray(self.get("x_eq")),
+                            np.asarray(self.get("u_eq")), self.get("ing"), ("d", "e"), n=4000, seed=0)
+        if abs(g - ref) <= 0.1 * ref:
+            return
+        self.fail(f"gamma_max = {g:.4g} is more than 10 % away from what kmpc.stability.largest_gamma finds for (d) "
+                  "and (e) on 4000 samples of the same model. Check the sampler and the margins (tests 1 and 2), and that "
+                  "holds(gamma) draws fresh samples of X_f for each gamma.")
+
+
+TESTS = E4Tests

@@ -1,0 +1,173 @@
+"""E5's checks: the paper's NMPC in CasADi Opti and one closed loop (paper Sec. 4, eq.
+ftocp_knode_ensemble), the reference being kmpc.nmpc.ReferenceNmpc."""
+import functools
+from dataclasses import replace
+
+import numpy as np
+
+from kmpc.course.grader import ExerciseTest, timeout, weight
+
+from ._common import close, nominal_reference, pendulum
+
+E5_IPOPT_TOL = 1e-12    # IPOPT's tolerance in the reference formulation (kmpc.nmpc.ReferenceNmpc)
+
+
+def opti_nmpc(F, config, u_min, u_max, mistake=None):
+    """The NMPC of :class:`kmpc.nmpc.ReferenceNmpc` as a function ``solve(x0, x_ref, u_ref, P) -> (u0, X, U)``;
+    ``mistake`` builds a typical wrong variant: ``'no_u_ref'``, ``'terminal_index'``, ``'no_bounds'``,
+    ``'no_terminal_set'``."""
+    import casadi as ca
+
+    nx, nu, N = F.size1_in(0), F.size1_in(1), config.N
+    opti = ca.Opti()
+    X, U, s = opti.variable(nx, N + 1), opti.variable(nu, N), opti.variable()
+    x0, Xr, Ur, Pm = opti.parameter(nx), opti.parameter(nx, N + 1), opti.parameter(nu, N), opti.parameter(nx, nx)
+    J = 0
+    for k in range(N):
+        e = X[:, k] - Xr[:, k]
+        v = U[:, k] - (0 if mistake == "no_u_ref" else Ur[:, k])
+        J += ca.bilin(config.Q, e, e) + ca.bilin(config.R, v, v)
+        opti.subject_to(X[:, k + 1] == F(X[:, k], U[:, k]))
+        if mistake != "no_bounds":
+            opti.subject_to(opti.bounded(u_min, U[:, k], u_max))
+    kN = N - 1 if mistake == "terminal_index" else N
+    eN = X[:, kN] - Xr[:, kN]
+    pN = ca.bilin(Pm, eN, eN)
+    opti.subject_to(X[:, 0] == x0)
+    if mistake == "no_terminal_set":
+        opti.minimize(J + pN)
+    else:
+        opti.minimize(J + pN + config.terminal_penalty * s)
+        opti.subject_to(pN <= config.gamma + s)
+        opti.subject_to(s >= 0)
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": E5_IPOPT_TOL})
+
+    def solve(x0_, x_ref, u_ref, P):
+        opti.set_value(x0, x0_)
+        opti.set_value(Xr, np.asarray(x_ref).T)
+        opti.set_value(Ur, np.asarray(u_ref).T)
+        opti.set_value(Pm, P)
+        opti.set_initial(X, np.vstack([x0_, np.asarray(x_ref)[1:]]).T)
+        opti.set_initial(U, np.asarray(u_ref).T)
+        opti.set_initial(s, 0.0)
+        sol = opti.solve()
+        Xs = np.asarray(sol.value(X)).reshape(nx, -1).T
+        Us = np.asarray(sol.value(U)).reshape(nu, -1).T
+        return Us[0], Xs, Us
+    return solve
+
+
+E5_STATES = ((0.0, 0.0), (0.3, -1.0), (-0.6, 2.0), (0.52, 0.1))
+# (config, state) pairs compared: the paper's config only where the torque bound decides u0 (with
+# R = 1e-5 the cost is so flat in u0 elsewhere that IPOPT fixes it to ~1e-5 only), R = 1e-2 everywhere
+E5_CASES = ((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (1, 3))
+
+
+@functools.lru_cache(maxsize=None)
+def e5_cases():
+    """The configs (the paper's and one with R = 1e-2, where a forgotten u_ref shows), the step function
+    of the nominal model, the references and ReferenceNmpc's first input for every case of E5_CASES."""
+    from kmpc.nmpc import ReferenceNmpc
+    p, r = pendulum(), nominal_reference()
+    cfg = p.config.mpc
+    configs = (cfg, replace(cfg, R=np.diag([1e-2])))
+    F = r["model"].step_function(p, p.mpc_dt)
+    x_ref, u_ref = np.tile(r["x_eq"], (cfg.N + 1, 1)), np.tile(r["u_eq"], (cfg.N, 1))
+    nmpcs = [ReferenceNmpc(p, r["model"], c) for c in configs]
+    ref = []
+    for ci, si in E5_CASES:
+        nmpcs[ci].reset()
+        ref.append(nmpcs[ci].solve(np.array(E5_STATES[si]), x_ref, u_ref, r["ing"].P)[0][0])
+    return dict(configs=configs, F=F, x_ref=x_ref, u_ref=u_ref, P=r["ing"].P, ref=np.array(ref))
+
+
+def e5_first_inputs(builder, case):
+    """First inputs of ``builder``'s NMPC on E5_CASES (not clipped: a missing bound must show)."""
+    p = pendulum()
+    solvers = [builder(case["F"], c, p.u_min, p.u_max) for c in case["configs"]]
+    out = []
+    for ci, si in E5_CASES:
+        u0 = solvers[ci](np.array(E5_STATES[si]), case["x_ref"], case["u_ref"], case["P"])[0]
+        out.append(float(np.ravel(np.asarray(u0, float))[0]))
+    return np.array(out)
+
+
+class E5Tests(ExerciseTest):
+    title = "The paper's NMPC in CasADi Opti, and one closed loop (Sec. 4, eq. ftocp_knode_ensemble)"
+
+    @weight(3)
+    @timeout(180)
+    def test_1_first_input(self):
+        """the first input equals kmpc.nmpc.ReferenceNmpc's within 1e-6 on given states"""
+        case = e5_cases()
+        got = e5_first_inputs(self.function("build_nmpc"), case)
+        err = np.abs(got - case["ref"])
+        if err.max() <= 1e-6:
+            return
+        messages = {
+            "no_u_ref": "the input cost penalises u, not v = u - u_ref: the MPC works in error coordinates about "
+                        "the equilibrium, so the stage cost is e'Qe + (u - u_ref)'R(u - u_ref); otherwise it "
+                        "pulls the torque towards 0, away from what holds the pendulum.",
+            "terminal_index": "the terminal cost sits on the wrong index: X has N + 1 columns, x_0 ... x_N, and the "
+                              "terminal cost and set act on x_N = X[:, N], not X[:, N - 1].",
+            "no_bounds": "the input bounds are missing: add opti.subject_to(opti.bounded(u_min, U[:, k], u_max)) for "
+                         "every k (at these states the unconstrained optimum exceeds the 8 N m bound).",
+            "no_terminal_set": "the terminal set is missing: add e_N'P e_N <= gamma + s with s >= 0 and the penalty "
+                               "terminal_penalty * s in the cost (the package's exact-penalty soft constraint).",
+        }
+        for mistake, msg in messages.items():
+            wrong = e5_first_inputs(lambda F, c, lo, hi, m=mistake: opti_nmpc(F, c, lo, hi, m), case)
+            if np.abs(got - wrong).max() <= 1e-6:
+                self.fail(msg)
+        ci, si = E5_CASES[int(np.argmax(err))]
+        self.fail(f"the first input differs from ReferenceNmpc's by up to {err.max():.2g} N m (e.g. at x0 = "
+                  f"{list(E5_STATES[si])}, R = {case['configs'][ci].R.item():g}). Compare term by term with the "
+                  "problem in the markdown: the stage cost for k < N, x_{k+1} = F(x_k, u_k), the bounds, the soft "
+                  "terminal set, IPOPT's tol = 1e-12, and the initial guess (X at x0 then x_ref, U at u_ref).")
+
+    @weight(1)
+    @timeout(60)
+    def test_2_plan(self):
+        """the returned plan X (N+1, nx), U (N, nu) satisfies the model and the bounds"""
+        case = e5_cases()
+        p, c = pendulum(), case["configs"][0]
+        solve = self.function("build_nmpc")(case["F"], c, p.u_min, p.u_max)
+        x0 = np.array(E5_STATES[1])
+        u0, X, U = solve(x0, case["x_ref"], case["u_ref"], case["P"])
+        X = self.array("X (plan)", (c.N + 1, 2), np.asarray(X, float))
+        U = self.array("U (plan)", (c.N, 1), np.asarray(U, float))
+        if not close(X[0], x0, atol=1e-9):
+            self.fail("the plan's first state X[0] is not x0: add the constraint X[:, 0] == x0 (or return X "
+                      "with time along the rows, shape (N + 1, nx)).")
+        Fn = np.array([np.asarray(case["F"](X[k], U[k])).ravel() for k in range(c.N)])
+        if np.abs(Fn - X[1:]).max() > 1e-8:
+            self.fail("the plan does not follow the model: x_{k+1} = F(x_k, u_k) must hold for k = 0 ... N-1.")
+        if np.any(U < p.u_min - 1e-6) or np.any(U > p.u_max + 1e-6):  # IPOPT relaxes bounds by ~1e-8
+            self.fail("the planned inputs leave the torque bounds |tau| <= 8 N m.")
+        if not close(np.ravel(u0)[:1], U[0], atol=1e-9):
+            self.fail("u0 is not the plan's first input U[0].")
+
+    @weight(2)
+    def test_3_closed_loop(self):
+        """the closed loop x_cl, u_cl: the true plant, settling at theta_ref"""
+        from kmpc.simulation import plant_step
+        p = pendulum()
+        x_cl = np.asarray(self.get("x_cl"), float)
+        u_cl = np.asarray(self.get("u_cl"), float)
+        if x_cl.ndim != 2 or x_cl.shape[1] != 2 or len(x_cl) < 101:
+            self.fail(f"`x_cl` must hold at least 101 states (1 s), shape (steps + 1, 2); got {x_cl.shape}.")
+        if u_cl.shape != (len(x_cl) - 1, 1):
+            self.fail(f"`u_cl` must have shape ({len(x_cl) - 1}, 1), one input per step; got {u_cl.shape}.")
+        if np.any(np.abs(u_cl) > p.u_max + 1e-6):
+            self.fail("the applied torque leaves |tau| <= 8 N m.")
+        for k in (0, len(u_cl) // 2, len(u_cl) - 1):
+            if not close(plant_step(p, x_cl[k], u_cl[k]), x_cl[k + 1], atol=1e-7):
+                self.fail(f"x_cl[{k + 1}] is not the true plant's next state from x_cl[{k}] under u_cl[{k}]: apply "
+                          "u0 to kmpc.simulation.plant_step (the true pendulum), not to the model.")
+        err = abs(x_cl[-1, 0] - self.get("theta_ref"))
+        if err > 0.02:
+            self.fail(f"the pendulum ends {err:.3g} rad from theta_ref: it should settle within 0.02 rad. Check the "
+                      "reference window you pass to solve at each step.")
+
+
+TESTS = E5Tests

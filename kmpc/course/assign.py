@@ -1,0 +1,132 @@
+"""The student copies of the exercises: ``python -m kmpc assign [--source DIR] [--out DIR]``.
+
+Exercise sources live in ``exercises/source/E<k>_<topic>.ipynb`` with the solutions in them:
+
+* in a code cell, the lines between ``# BEGIN SOLUTION`` and ``# END SOLUTION`` are the solution;
+  the student copy has ``# YOUR CODE HERE`` there instead, followed by the region's
+  ``# STUDENT DEFAULT: <line>`` lines uncommented (defaults that let the notebook run unfinished);
+* a cell tagged ``solution`` is left out of the student copy;
+* the cell tagged ``check`` calls the grader, ``check("E<k>", globals())``.
+
+:func:`assign` writes the student copies (outputs cleared, deterministic).
+"""
+from __future__ import annotations
+
+import copy
+import pathlib
+import re
+
+from ..profiles import ROOT
+
+SOURCE_DIR = ROOT / "exercises" / "source"
+STUDENT_DIR = ROOT / "exercises" / "student"
+BEGIN, END, DEFAULT = "# BEGIN SOLUTION", "# END SOLUTION", "# STUDENT DEFAULT:"
+STUDENT_MARK = "# YOUR CODE HERE"
+EXERCISE_NAME = re.compile(r"(E\d+)_")
+
+
+def strip_solutions(source):
+    """A code cell's text with every solution region replaced by ``# YOUR CODE HERE`` and its defaults."""
+    out, region = [], None
+    for line in source.splitlines():
+        stripped = line.strip()
+        if stripped.startswith(BEGIN):
+            if region is not None:
+                raise ValueError(f"nested {BEGIN!r}")
+            region = (line[: len(line) - len(line.lstrip())], [])
+            continue
+        if stripped.startswith(END):
+            if region is None:
+                raise ValueError(f"{END!r} without {BEGIN!r}")
+            indent, defaults = region
+            out.append(indent + STUDENT_MARK)
+            out.extend(indent + d for d in defaults)
+            region = None
+            continue
+        if region is not None:
+            if stripped.startswith(DEFAULT):
+                code = stripped[len(DEFAULT):]
+                region[1].append(code[1:] if code.startswith(" ") else code)  # keeps further indentation
+            continue
+        out.append(line)
+    if region is not None:
+        raise ValueError(f"{BEGIN!r} without {END!r}")
+    return "\n".join(out)
+
+
+def _clean_cell(cell, index, stem):
+    cell = copy.deepcopy(cell)
+    cell["id"] = f"{stem.lower().replace('_', '-')}-{index:02d}"
+    keep = {k: cell["metadata"][k] for k in ("tags",) if cell.get("metadata", {}).get(k)}
+    cell["metadata"] = keep
+    if cell["cell_type"] == "code":
+        cell["outputs"], cell["execution_count"] = [], None
+    cell.pop("attachments", None)
+    return cell
+
+
+def student_notebook(nb, stem):
+    """The student copy of source notebook ``nb`` (an nbformat node)."""
+    import nbformat
+
+    cells = []
+    for cell in nb.cells:
+        if "solution" in cell.get("metadata", {}).get("tags", []):
+            continue
+        cell = copy.deepcopy(cell)
+        if cell["cell_type"] == "code":
+            cell["source"] = strip_solutions(cell["source"])
+        elif BEGIN in cell["source"]:
+            raise ValueError(f"{stem}: a markdown cell holds {BEGIN!r}; tag the cell 'solution' instead")
+        cells.append(_clean_cell(cell, len(cells), stem))
+    out = nbformat.v4.new_notebook()
+    out.cells = cells
+    out.metadata = {"kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
+                    "language_info": {"name": "python"},
+                    "kmpc": {"exercise": EXERCISE_NAME.match(stem).group(1)}}
+    return out
+
+
+def _write(nb, path):
+    import nbformat
+
+    text = nbformat.writes(nb, version=4)
+    path.write_text(text if text.endswith("\n") else text + "\n", encoding="utf-8")
+
+
+def source_notebooks(source_dir=SOURCE_DIR):
+    return sorted(pathlib.Path(source_dir).glob("E[0-9]*_*.ipynb"))
+
+
+def assign(source_dir=SOURCE_DIR, out_dir=STUDENT_DIR):
+    """Write the student copy of every ``E<k>_*.ipynb`` in ``source_dir`` to ``out_dir``; returns the paths."""
+    import nbformat
+
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for src in source_notebooks(source_dir):
+        nb = nbformat.read(src, as_version=4)
+        path = out_dir / src.name
+        _write(student_notebook(nb, src.stem), path)
+        written.append(path)
+    if not written:
+        raise SystemExit(f"no exercise notebooks (E<k>_<topic>.ipynb) in {source_dir}")
+    return written
+
+
+def add_parser(subparsers):
+    """The command ``assign [--source DIR] [--out DIR]``."""
+    p = subparsers.add_parser("assign", help="write the student copies of the exercises (exercises/student/)",
+                              description="Write the student copy of every exercise notebook: solutions "
+                                          "replaced by their defaults, outputs cleared.")
+    p.add_argument("--source", default=str(SOURCE_DIR), help="folder of the source notebooks (with solutions)")
+    p.add_argument("--out", default=str(STUDENT_DIR), help="folder for the student copies")
+    p.set_defaults(main=main)
+    return p
+
+
+def main(args):
+    for p in assign(args.source, args.out):
+        print(f"wrote {p}")
+    return 0

@@ -1,0 +1,273 @@
+"""``python -m kmpc reproduce``: execute every notebook in order with a profile, once per seed, each seed into a
+staging folder that replaces the committed outputs only when all its notebooks have succeeded.
+
+An interrupt (Ctrl-C, SIGTERM) at any moment ends the run within seconds: while a notebook runs, the signal
+only raises a flag; the notebook's kernel (its own process group, with the worker processes it started) is
+killed whether it is running, starting, or about to be launched, and the run exits with the committed
+outputs unchanged. Publishing copies each file atomically, with the interrupt held off.
+"""
+from __future__ import annotations
+
+import atexit
+import contextlib
+import hashlib
+import os
+import shutil
+import signal
+import tempfile
+import threading
+import time
+
+from jupyter_client.manager import AsyncKernelManager
+from tqdm import tqdm
+
+from ..profiles import ENV_VAR, OUTPUT_ROOT_VAR, PROFILES, ROOT, SEED_VAR, get_profile
+from ..results import load, record
+from .cluster import SCHEDULER_VAR, scheduler_address
+from .report import figures_dir, write_report
+
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+STAGING = ROOT / "build" / "staging"
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+WORKER_GRACE = 10.0  # seconds the notebook's worker thread gets to clean up once its kernel is killed
+
+
+def main(args):
+    """Run the notebooks (``args.only``: those numbers) for ``args.seeds`` seeds from ``args.first_seed``,
+    publishing each seed's outputs (:func:`run_seed`) and, for the paper profile, the report after each."""
+    if args.seeds < 1 or args.first_seed < 0:
+        raise SystemExit(f"--seeds must be >= 1 and --first-seed >= 0, got {args.seeds} and {args.first_seed}")
+    notebooks = NOTEBOOKS
+    if args.only:
+        notebooks = [p for p in NOTEBOOKS if p.name[:2] in args.only]
+        if not notebooks:
+            raise SystemExit(f"--only {' '.join(args.only)}: no notebook starts with these numbers "
+                             f"(have {', '.join(p.name[:2] for p in NOTEBOOKS)})")
+    name = args.profile or os.environ.get(ENV_VAR) or "paper"  # the main job is the paper's
+    if args.scheduler:  # the kernels inherit it: their closed-loop runs go to that cluster
+        os.environ[SCHEDULER_VAR] = args.scheduler
+        try:
+            scheduler_address()
+        except ValueError as err:
+            raise SystemExit(f"python -m kmpc: {err}") from None
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        prof = get_profile(name, seed)
+        if args.fresh:
+            shutil.rmtree(prof.cache_dir, ignore_errors=True)
+        run_seed(prof, notebooks, partial=bool(args.only))
+        if prof.name == "paper":  # after each seed, so that the committed report always matches the committed results
+            print(f"report: {write_report(figures_dir(ROOT))} (and the README's headline table)")
+
+
+def run_seed(prof, notebooks, partial=False):
+    """Run ``notebooks`` for one profile and seed in a staging folder and publish what they wrote; on a failure or an
+    interrupt exit with a message, leaving every committed file as it was and the partial outputs in staging."""
+    staging, before = stage(prof, partial)
+    t0 = time.time()
+    with kernel_environment(prof, staging):
+        times = execute_all(prof, notebooks, staging)
+        wall = time.time() - t0
+        if partial:  # partial runs add up: their notebooks' times are merged with the earlier ones
+            times = load(prof).get("run_partial", {}).get("notebook_seconds", {}) | times
+            wall = float(sum(times.values()))
+        record("run" if not partial else "run_partial", dict(notebook_seconds=times, total_seconds=wall), prof)
+    published = publish(staging, before)
+    shutil.rmtree(staging)
+    with contextlib.suppress(OSError):  # the staging folder goes when no other run uses it
+        STAGING.rmdir()
+    print(f"seed {prof.seed} done in {wall:.0f} s; {len(published)} files updated, figures and results.json in "
+          f"{prof.output_dir(ROOT)}")
+
+
+def stage(prof, partial):
+    """A fresh staging folder for ``prof`` with a copy of the committed outputs of every seed of its profile and of
+    the paper's (notebook 07 reports on them), and the digests of what it holds before the run."""
+    staging = STAGING / f"{prof.name}-seed{prof.seed}"
+    shutil.rmtree(staging, ignore_errors=True)
+    for name in sorted({"paper", prof.name}):  # seed 0's folder holds the other seeds' folders
+        if PROFILES[name].output_dir(ROOT).exists():
+            shutil.copytree(PROFILES[name].output_dir(ROOT), PROFILES[name].output_dir(staging),
+                            ignore=shutil.ignore_patterns("cache", "notebooks"))
+    if not partial:  # a full run starts its results afresh; a partial one (--only) adds to the committed ones
+        (prof.output_dir(staging) / "results.json").unlink(missing_ok=True)
+    return staging, digests(staging)
+
+
+def digests(folder):
+    """``{path relative to folder: sha256}`` of every file under ``folder``."""
+    return {p.relative_to(folder): hashlib.sha256(p.read_bytes()).hexdigest() for p in folder.rglob("*") if p.is_file()}
+
+
+def publish(staging, before):
+    """Copy every file the run wrote or changed in ``staging`` over its committed counterpart; returns them. Only
+    those: a copied-in file of another seed, unchanged here, must not overwrite that seed's newer committed one."""
+    after = digests(staging)
+    changed = sorted(rel for rel, digest in after.items() if before.get(rel) != digest)
+    handlers = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}  # now it would leave the outputs half-new
+    try:
+        for rel in changed:
+            dest = ROOT / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            part = dest.with_name(dest.name + ".part")
+            shutil.copy2(staging / rel, part)
+            os.replace(part, dest)  # atomic: a killed run leaves each file whole, old or new
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    return changed
+
+
+@contextlib.contextmanager
+def kernel_environment(prof, staging):
+    """The environment the kernels inherit: profile, seed, outputs into ``staging``, no progress bars, no display."""
+    values = {ENV_VAR: prof.name, SEED_VAR: str(prof.seed), OUTPUT_ROOT_VAR: str(staging), "KMPC_PROGRESS": "0",
+              "MPLBACKEND": "Agg"}
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k)
+            else:
+                os.environ[k] = v
+
+
+def execute_all(prof, notebooks, staging):
+    """Execute ``notebooks`` in order, saving each into ``staging``; ``{notebook: seconds}``."""
+    from nbclient.exceptions import CellExecutionError, DeadKernelError  # nbclient and nbformat take a second to load
+
+    times = {}
+    with tempfile.TemporaryDirectory(prefix="kmpc-kernel-") as sockets:
+        for path in tqdm(notebooks, desc=f"reproduce ({prof.name}, seed {prof.seed})"):
+            dest = prof.notebooks_dir(staging) / path.name
+            t0 = time.time()
+            try:
+                execute(path, dest, os.path.join(sockets, path.stem[:2]))
+            except (CellExecutionError, DeadKernelError, KeyboardInterrupt) as err:
+                raise SystemExit(failure_message(err, path, dest, staging)) from None
+            times[path.name] = time.time() - t0
+            tqdm.write(f"{path.name}: {times[path.name]:.0f} s")
+    return times
+
+
+def failure_message(err, notebook, dest, staging):
+    """What stopped the run, in which notebook and cell, that nothing committed changed, and where the outputs are."""
+    from nbclient.exceptions import CellExecutionError
+
+    if isinstance(err, CellExecutionError):  # nbclient's text: the cell's source and traceback
+        what = f"{err}\nreproduce failed in {notebook.name}, {failed_cell(dest)}: {err.ename}: {err.evalue}"
+    elif isinstance(err, KeyboardInterrupt):
+        what = f"\nreproduce interrupted in {notebook.name}"
+    else:
+        what = f"\nreproduce stopped in {notebook.name}: its kernel died"
+    return (f"{what}\nnothing committed was changed; the partial outputs are in {staging}/ "
+            f"(this notebook as far as it ran: {dest})")
+
+
+class KillableKernel(AsyncKernelManager):
+    """A kernel manager whose launch and :meth:`kill` exclude each other: a kernel killed before its launch is
+    never launched, one being launched is killed as soon as its process exists, and a running one at once."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._launch_lock, self._killed = threading.Lock(), False
+
+    async def _async_launch_kernel(self, kernel_cmd, **kw):
+        with self._launch_lock:
+            if self._killed:
+                raise RuntimeError("the run was interrupted before this notebook's kernel started")
+            await super()._async_launch_kernel(kernel_cmd, **kw)
+
+    def kill(self):
+        """SIGKILL the kernel's process group (its own session: the kernel and the worker processes it started)."""
+        with self._launch_lock:
+            self._killed = True
+            pgid = getattr(self.provisioner, "pgid", None) if self.has_kernel else None
+            if pgid:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(pgid, signal.SIGKILL)
+
+
+def execute(src, dest, sockets):
+    """Run the notebook ``src`` in a kernel of this interpreter, in its folder, and save it with its outputs as
+    ``dest`` (also when a cell fails, to show where). IPC, not TCP: no warning about unencrypted TCP per kernel.
+
+    nbclient runs in a worker thread (off the main thread it installs no signal handler of its own); the main
+    thread waits, and a SIGINT or SIGTERM meanwhile kills the kernel and raises KeyboardInterrupt."""
+    import nbformat
+    from nbclient import NotebookClient
+
+    nb = nbformat.read(src, as_version=4)
+    km = KillableKernel(kernel_name="python3", kernel_spec_manager=current_interpreter_specs(), transport="ipc",
+                        ip=sockets)
+    client = NotebookClient(nb, km=km, timeout=None, resources={"metadata": {"path": str(src.parent)}})
+    failure, stop = [], threading.Event()
+
+    def run():
+        try:
+            client.execute(cleanup_kc=True)  # shut the kernel down afterwards, although we made its manager
+        except Exception as err:
+            failure.append(err)
+
+    worker = threading.Thread(target=run, name=src.name, daemon=True)
+    handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in STOP_SIGNALS}
+    try:
+        worker.start()
+        while worker.is_alive() and not stop.is_set():
+            worker.join(0.1)
+        if stop.is_set():
+            km.kill()  # the worker then sees a dead (or no) kernel and cleans up
+            worker.join(WORKER_GRACE)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        atexit.unregister(client._cleanup_kernel)  # nbclient's exit hook would wait on a kernel that is gone
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        nbformat.write(nb, dest)
+    if stop.is_set():
+        raise KeyboardInterrupt
+    if failure:
+        raise failure[0]
+
+
+def failed_cell(notebook):
+    """Which cell of the executed ``notebook`` raised: its number (from 1, markdown cells included) and first line."""
+    import nbformat
+
+    cells = nbformat.read(notebook, as_version=4).cells
+    for i, cell in enumerate(cells, 1):
+        if any(o.get("output_type") == "error" for o in cell.get("outputs", [])):
+            return f"cell {i} of {len(cells)} ({cell.source.splitlines()[0]})"
+    return "a cell"
+
+
+def current_interpreter_specs():
+    """A kernel-spec manager whose every kernel is this interpreter's ipykernel (as nbval's ``--nbval-current-env``),
+    so that the notebooks run with the packages of the environment that runs ``reproduce``."""
+    import ipykernel.kernelspec
+    from jupyter_client.kernelspec import KernelSpecManager
+
+    class Specs(KernelSpecManager):
+        def get_kernel_spec(self, kernel_name):
+            return self.kernel_spec_class(resource_dir=ipykernel.kernelspec.RESOURCES,
+                                          **ipykernel.kernelspec.get_kernel_dict())
+
+    return Specs()
+
+
+def add_parser(subparsers):
+    profiles = sorted(PROFILES)
+    r = subparsers.add_parser("reproduce", help="run every notebook with a profile, write figures/ and results.json")
+    r.add_argument("--profile", choices=profiles, help=f"default ${ENV_VAR}, else paper")
+    r.add_argument("--only", nargs="+", metavar="NN",
+                   help="run only these notebooks (e.g. 05 06), adding to the committed results")
+    r.add_argument("--seeds", type=int, default=1, help="number of independent seeds to run (default 1)")
+    r.add_argument("--first-seed", type=int, default=0,
+                   help="first seed (default 0); seeds k >= 1 write to figures/seeds/")
+    r.add_argument("--fresh", action="store_true", help="clear the profile's stage cache first (recompute every stage)")
+    r.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a Dask scheduler (tcp://HOST:8786): the closed-loop runs go to that cluster (default: 2 local "
+                        "processes)")
+    r.set_defaults(main=main)

@@ -1,0 +1,157 @@
+"""``python -m kmpc sensitivity``: what the paper's numbers depend on, the claims under named variants.
+
+A variant (:data:`kmpc.study.variants.VARIANTS`) is a config passed down: ``make_system(name,
+variant_config(case, variant))`` goes to the stages, whose cache keys digest it, so a variant
+recomputes exactly the stages it changes (a weights variant reuses the trained ensemble, a training
+variant the data) and never overwrites the headline's entries. :func:`run` evaluates the prediction
+claims (F1, F2) of each (variant, system, seed) as an independent task (local processes or a Dask
+cluster, :mod:`kmpc.study.cluster`), :func:`run_closed_loop` the closed-loop claims (F3, F4); both
+merge them into ``figures/sensitivity.json``, which ``python -m kmpc report`` puts in REPORT.md.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from .. import metrics
+from ..profiles import ROOT, get_profile
+from ..results import clean, write_atomic
+from ..systems import make_system
+from . import stages
+from .cluster import run_tasks
+from .report import figures_dir, write_report
+from .variants import PREDICTION_VARIANTS, VARIANTS, check_known, controller_only, variant_config
+
+SYSTEMS = ("pendulum", "quadrotor")
+
+
+def variant_system(system_name, name):
+    """The case study ``system_name`` under the variant ``name``: a System with the variant's config."""
+    return make_system(system_name, variant_config(make_system(system_name).config, VARIANTS[name]))
+
+
+def _task(args):
+    """One (variant, system, seed): the prediction study's summaries under the variant's settings."""
+    name, system_name, profile_name, seed = args
+    torch.set_num_threads(1)
+    study = stages.prediction_study(variant_system(system_name, name), get_profile(profile_name, seed))
+    return name, system_name, seed, {k: study[k] for k in ("summary_one_step", "summary_n_step")}
+
+
+def _merge(path, add):
+    """Read ``path`` now (another study may have written it), ``add(data)``, write it whole."""
+    data = json.loads(path.read_text()) if path.exists() else {}
+    add(data)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps(data, indent=1, sort_keys=True))
+    return data
+
+
+def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path=None):
+    """Run every (variant, system, seed) and merge the summaries into ``path`` (default
+    ``figures/sensitivity.json`` for the paper profile); returns the merged results."""
+    check_known(variants)
+    controller_variants = [v for v in variants if v not in PREDICTION_VARIANTS]
+    if controller_variants:
+        raise ValueError(f"variants {controller_variants} change only the controller, not the predictions: "
+                         "run them with --closed-loop")
+    tasks = [(v, s, profile_name, k) for v in variants for s in VARIANTS[v].systems for k in seeds]
+    path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
+    results = list(run_tasks(_task, tasks, processes, "sensitivity", scheduler))
+
+    def add(data):
+        for name, system_name, seed, summary in results:
+            data.setdefault(name, {}).setdefault(system_name, {})[str(seed)] = clean(summary)
+    return _merge(path, add)
+
+
+def closed_loop_summary(system, runs):
+    """The closed-loop claims' numbers from ``runs`` (:func:`kmpc.study.stages.closed_loop_runs` on
+    ``system``), computed as notebooks 04 (F3) and 06 (F4) compute them, with the solver's failed steps."""
+    singles = metrics.single_names(runs)
+    solver = metrics.solver_summary(runs, system.mpc_dt)
+    out = dict(fallbacks=sum(v["fallbacks"] for v in solver.values()),
+               median_solve_ms=float(np.median([v["median_solve_ms"] for v in solver.values()])))
+    if system.name == "pendulum":
+        err = metrics.tracking_errors(system, runs)
+        # no controller here: the horizon is the config's
+        ss = {n: metrics.steady_state_error(e, system.dt, system.config.task["cl_step_period"], window=1.0,
+                                            skip=system.config.mpc.N) for n, e in err.items()}
+        ss[metrics.POOLED] = metrics.pool(ss, singles)
+        table = metrics.steady_state_table(ss, {n: {} for n in ss}, list(ss))
+        verdict = metrics.steady_state_verdict(table)
+        base = ss[metrics.POOLED]
+        out.update(equal_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.EQUAL], base),
+                   different_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.DIFFERENT], base),
+                   ensembles_lower_both=float(verdict["ensembles_lower_median"] and verdict["ensembles_lower_spread"]),
+                   **{k: float(v) for k, v in verdict.items()})
+    else:
+        pos = metrics.part_mse_runs(system, runs, "position")
+        vel = metrics.part_mse_runs(system, runs, "velocity")
+        out.update(metrics.mse_reductions(pos, vel, singles))
+    return out
+
+
+def run_closed_loop(variants, seeds, systems=SYSTEMS, profile_name="paper", processes=2, scheduler=None, path=None):
+    """The closed-loop claims of each (variant, system, seed), one after another, each study's runs as
+    tasks (:func:`kmpc.study.stages.closed_loop_runs`); merged into ``path`` under ``"closed_loop"``."""
+    check_known(variants)
+    path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
+    for name in variants:
+        for system_name in [s for s in systems if s in VARIANTS[name].systems]:
+            for seed in seeds:
+                prof, system = get_profile(profile_name, seed), variant_system(system_name, name)
+                # only the controller changes: the headline's trained models (the MPC settings are also
+                # read by the data stage, whose nominal MPC must stay the headline's)
+                models = stages.prediction_models(make_system(system_name), prof) \
+                    if controller_only(VARIANTS[name]) else None
+                runs = stages.closed_loop_runs(system, profile=prof, processes=processes, scheduler=scheduler,
+                                               models=models)
+                summary = clean(closed_loop_summary(system, runs))
+
+                def add(data):
+                    per_seed = data.setdefault("closed_loop", {}).setdefault(name, {}).setdefault(system_name, {})
+                    per_seed[str(seed)] = summary
+                _merge(path, add)
+    return json.loads(path.read_text())
+
+
+# ---------------- the command ----------------
+
+def add_parser(subparsers):
+    v = subparsers.add_parser("sensitivity", help="the paper's claims under named variants of our choices "
+                                                  "(prediction; --closed-loop)")
+    v.add_argument("--variants", nargs="+", default=["headline"], metavar="NAME",
+                   help="variants of kmpc.study.variants.VARIANTS (default: headline); 'all': every one that changes "
+                        "the trained models (with --closed-loop: every one)")
+    v.add_argument("--seeds", type=int, default=3, help="number of seeds (default 3)")
+    v.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    v.add_argument("--closed-loop", action="store_true",
+                   help="the closed-loop claims (F3, F4) instead: every controller's closed-loop study under the variant")
+    v.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS),
+                   help="with --closed-loop: the case studies (default both)")
+    v.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://HOST:8786); default 2 local processes")
+    v.set_defaults(main=main)
+
+
+def main(args):
+    """Run the named variants' prediction claims (or, with --closed-loop, the closed-loop claims) over seeds,
+    merge them into figures/sensitivity.json, rewrite the report."""
+    if args.variants == ["all"]:
+        names = list(VARIANTS) if args.closed_loop else PREDICTION_VARIANTS
+    else:
+        names = args.variants
+    if args.systems != list(SYSTEMS) and not args.closed_loop:
+        raise SystemExit("python -m kmpc: --systems applies to --closed-loop only (a prediction variant runs "
+                         "the systems it names)")
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    try:
+        if args.closed_loop:
+            run_closed_loop(names, seeds, args.systems, "paper", scheduler=args.scheduler)
+        else:
+            run(names, seeds, "paper", scheduler=args.scheduler)
+    except ValueError as err:
+        raise SystemExit(f"python -m kmpc: {err}") from None
+    print(f"report: {write_report(figures_dir(ROOT))}")

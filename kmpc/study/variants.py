@@ -1,0 +1,166 @@
+"""The named variants of our choices (one switch each), and what their results in
+``figures/sensitivity.json`` say about the claims.
+
+A variant is a config: :func:`variant_config` applies its changes to a case study
+(:class:`kmpc.params.CaseStudy`), and ``make_system(name, config)`` hands that to the stages, whose
+cache keys digest it (:mod:`kmpc.study.sensitivity` runs them). The tables read the columns of
+:mod:`kmpc.study.claims`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from functools import reduce
+
+import numpy as np
+
+from .claims import CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    hypothesis: str
+    changes: dict                 # {config field: {setting: value}}
+    systems: tuple = ("pendulum", "quadrotor")
+
+
+VARIANTS = {v.name: v for v in [
+    Variant("headline", "the paper's text (last epoch, Adam weights); where it is silent ours (mini-batches of 128, "
+            "standardised inputs)", {}),
+    Variant("best-epoch", "each model keeps its best epoch, not its last (Adam at the paper's learning rate can jump "
+            "out of a low loss late in training)", {"training": {"keep_best_epoch": True}}),
+    Variant("full-batch", "one Adam step per epoch on all samples (the paper does not mention mini-batches)",
+            {"training": {"full_batch": True}}),
+    Variant("raw-inputs", "no input standardisation (the paper does not mention it)",
+            {"training": {"standardise_inputs": False}}),
+    Variant("adam-no-decay", "the weight decay of the weight problem holds Different at Equal",
+            {"weights": {"weight_decay": 0.0}}),
+    Variant("normalised-weights", "the weight problem dominated by the largest state components",
+            {"weights": {"normalise": True}}),
+    Variant("exact-weights", "Adam stops short of the weight problem's optimum", {"weights": {"method": "exact"}}),
+    Variant("bootstrap", "diversity from bootstrap resamples of the data (deep ensembles), not widths alone",
+            {"training": {"bootstrap": True}}),
+    Variant("noisy-states", "noise (sigma 1e-3) on the measured training states",
+            {"data": {"state_noise": 1e-3}}),
+    Variant("four-circles", "the quadrotor's 4000 samples over four random circles, the hold-out a circle of its own",
+            {"data": {"runs": 4}}, ("quadrotor",)),
+    # closed-loop variants: the trained models of the headline, another terminal set
+    Variant("no-terminal-set", "the terminal set carries much of the closed-loop result (the paper's gamma against "
+            "a set that never binds)", {"mpc": {"gamma": 1e9}}),
+    Variant("terminal-set-x10", "the terminal set carries much of the closed-loop result (gamma ten times the paper's)",
+            {"mpc": {"gamma_scale": 10.0}}),
+]}
+
+
+def controller_only(variant):
+    """Whether ``variant`` changes only the controller (the trained models stay the headline's)."""
+    return set(variant.changes) == {"mpc"}
+
+
+# the variants that change the trained models (the others change only the controller: --closed-loop)
+PREDICTION_VARIANTS = [n for n, v in VARIANTS.items() if not controller_only(v)]
+
+
+def check_known(variants):
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variants {unknown}: choose from {list(VARIANTS)}")
+
+
+def variant_config(case, variant):
+    """``case`` (a :class:`kmpc.params.CaseStudy`) with ``variant``'s changes (``gamma_scale``: the
+    terminal set's gamma times this factor)."""
+    unknown = set(variant.changes) - {"training", "weights", "data", "mpc"}
+    if unknown:
+        raise ValueError(f"variant {variant.name}: no such settings {sorted(unknown)}")
+    changes = {k: dict(v) for k, v in variant.changes.items()}
+    if "gamma_scale" in changes.get("mpc", {}):
+        changes["mpc"]["gamma"] = case.mpc.gamma * changes["mpc"].pop("gamma_scale")
+    return replace(case, **{k: replace(getattr(case, k), **v) for k, v in changes.items()})
+
+
+# ---------------- reading the merged results ----------------
+
+def _summaries(data, name, column):
+    """``{seed: summary}`` of variant ``name`` for the study and system of ``column`` (a claims entry)."""
+    s = column.sensitivity
+    study = data.get("closed_loop", {}) if s.closed_loop else data
+    return study.get(name, {}).get(s.system, {})
+
+
+def _row(data, name, columns):
+    row = {}
+    for label, column in columns.items():
+        seeds = _summaries(data, name, column)
+        row[label] = [reduce(dict.__getitem__, column.sensitivity.key, seeds[k]) for k in sorted(seeds, key=int)]
+    return row
+
+
+def table(data):
+    """``{variant: {column label: [value per seed]}}`` of the prediction study from the merged results."""
+    return {name: _row(data, name, PREDICTION_COLUMNS) for name in data if name != "closed_loop"}
+
+
+def closed_loop_table(data):
+    """``{variant: {column label: [value per seed]}}`` of the closed-loop results (``data["closed_loop"]``)."""
+    return {name: _row(data, name, CLOSED_LOOP_COLUMNS) for name in data.get("closed_loop", {})}
+
+
+def effect(headline, variant, paper, headline_all=None):
+    """What a variant does to one claim, from per-seed values of the headline and the variant (the same
+    seeds, in order) and the paper's value. Returns ``dict(shift, noise, verdict)``:
+
+    * ``shift``: the median over seeds of the paired change ``variant - headline``;
+    * ``noise``: the headline's range over ``headline_all`` (every seed the headline ran, default
+      ``headline``): what a change of seed alone does; with fewer than two seeds nothing is judged;
+    * ``verdict``: ``'closes the gap'`` when every seed moves towards the paper and the variant's median
+      lies within half of the headline's distance from it; ``'no effect'`` when ``|shift|`` is within the
+      seed noise; ``'away from the paper'`` when it moves the other way; ``'past the paper'`` when its
+      median overshoots the paper's value by more than half the gap; else ``'partly'``; ``'no gap'``
+      when the headline's seeds already bracket the paper's value (``'no gap; the variant moves away'``
+      when the variant then moves by more than the seed noise).
+    """
+    h, v = np.asarray(headline, float), np.asarray(variant, float)
+    if h.size == 0 or h.size != v.size:
+        raise ValueError(f"need the same seeds for headline and variant, got {h.size} and {v.size} values")
+    d, every = v - h, np.asarray(h if headline_all is None else headline_all, float)
+    shift, noise, gap = float(np.median(d)), float(np.ptp(every)), paper - float(np.median(every))
+    if every.size < 2:
+        verdict = "not judged (one headline seed)"
+    elif every.min() <= paper <= every.max():
+        verdict = "no gap" if abs(shift) <= noise else "no gap; the variant moves away"
+    elif abs(shift) <= noise:
+        verdict = "no effect"
+    elif np.sign(shift) != np.sign(gap):
+        verdict = "away from the paper"
+    elif np.all(np.sign(d) == np.sign(gap)) and abs(paper - float(np.median(v))) <= 0.5 * abs(gap):
+        verdict = "closes the gap"
+    elif np.sign(paper - float(np.median(v))) != np.sign(gap):
+        verdict = "past the paper"
+    else:
+        verdict = "partly"
+    return dict(shift=shift, noise=noise, verdict=verdict)
+
+
+def effects(data):
+    """``{variant: {column label: effect(...)}}`` for every variant and every column with a paper value,
+    over the seeds both the variant and the headline have (prediction and closed-loop columns)."""
+    out = {}
+    for rows, columns in ((table(data), PREDICTION_COLUMNS), (closed_loop_table(data), CLOSED_LOOP_COLUMNS)):
+        head = rows.get("headline", {})
+        for name, row in rows.items():
+            if name == "headline":
+                continue
+            for label, vals in row.items():
+                column = columns[label]
+                if column.paper is None or not vals or not head.get(label):
+                    continue
+                mine, theirs = _summaries(data, name, column), _summaries(data, "headline", column)
+                common = sorted(set(mine) & set(theirs), key=int)
+                if not common:
+                    continue
+                value = lambda summaries, k: reduce(dict.__getitem__, column.sensitivity.key, summaries[k])
+                out.setdefault(name, {})[label] = effect(
+                    [value(theirs, k) for k in common], [value(mine, k) for k in common], column.paper,
+                    [value(theirs, k) for k in theirs]) | dict(seeds=len(common))
+    return out
