@@ -34,7 +34,12 @@ class Profile:
     n_closed_loop: int          # closed-loop runs for F3/F4
     closed_loop_duration: dict = field(default_factory=dict)  # seconds, per system
     data_duration_scale: float = 1.0  # fraction of the paper's 20 s of training data
+    sample_scale: float = 1.0   # fraction of the samples of X_f on which Theorem 1's conditions are checked
     seed: int = 0
+
+    def samples(self, n: int) -> int:
+        """``n`` samples of the paper profile scaled to this profile (at least 100)."""
+        return max(100, int(round(n * self.sample_scale)))
 
     @property
     def out_dir(self) -> pathlib.Path:
@@ -66,7 +71,7 @@ PROFILES = {
     "paper": Profile("paper", epoch_scale=1.0, n_test=30, test_duration=10.0, n_closed_loop=30,
                      closed_loop_duration={"pendulum": 10.0, "quadrotor": 10.0}),
     "quick": Profile("quick", epoch_scale=0.1, n_test=4, test_duration=2.0, n_closed_loop=2,
-                     closed_loop_duration={"pendulum": 2.0, "quadrotor": 2.0}),
+                     closed_loop_duration={"pendulum": 2.0, "quadrotor": 2.0}, sample_scale=0.1),
 }
 
 

@@ -17,8 +17,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 from .grader import max_points, zero_results
+from .kernel import Kernel
 
-GRACE_SECONDS = 180  # the grading cell's own budget, after the student's cells have used theirs
 
 
 def exercise_of(nb, path):
@@ -36,17 +36,22 @@ def _is_check_cell(cell):
                                             or re.search(r"^\s*check\(", cell["source"], re.M) is not None)
 
 
-def _error_text(output, index):
-    name, value = output.get("ename", "Error"), str(output.get("evalue", ""))
-    return f"cell {index} raised {name}: {value[:300]}"
+OVERRUN = 60          # seconds a submission may run past its time-out: the re-run and the grading
+GRADING_RESERVE = 20  # of those, the seconds kept for the grading when the notebook runs again
+
+
+def _kernel_env():
+    return dict(os.environ, KMPC_PROGRESS="0", MPLBACKEND="Agg")
 
 
 def execute_submission(path, timeout=600):
     """Run one submitted notebook in a fresh ``python3`` kernel and grade what it left in its namespace.
 
     The student's check cells are replaced by one grading cell at the end; every cell runs even
-    after an error (``allow_errors``), each within what is left of ``timeout`` seconds, so a
-    notebook that fails part-way still scores the tests that pass. Returns a result dict.
+    after an error, within what is left of ``timeout`` seconds, so a notebook that fails part-way
+    still scores the tests that pass. A cell that does not stop at the time-out is killed with its
+    kernel, and the notebook runs again without it. The whole takes at most ``timeout + OVERRUN``
+    seconds. Returns a result dict.
     """
     import nbformat
 
@@ -67,12 +72,13 @@ def execute_submission(path, timeout=600):
     row.update(exercise=ex, max_points=most[ex])
     with tempfile.TemporaryDirectory(prefix="kmpc-grade-") as work:
         result_file = pathlib.Path(work) / "result.json"
-        grading = nbformat.v4.new_code_cell(
-            f"from kmpc.course import check as _kmpc_check\n"
-            f"_kmpc_check({ex!r}, globals(), results={str(result_file)!r})")
-        nb.cells = [c for c in nb.cells if not _is_check_cell(c)] + [grading]
-        _run_cells(nb, work, timeout, t0 + timeout, row)
-        _collect_errors(nb, timeout, row)
+        grading = (f"from kmpc.course import check as _kmpc_check\n"
+                   f"_kmpc_check({ex!r}, globals(), results={str(result_file)!r})")
+        cells = [(i, c.source) for i, c in enumerate(nb.cells) if c.cell_type == "code" and not _is_check_cell(c)]
+        kernel = _run_cells(cells, work, timeout, t0, row)
+        if kernel is not None:
+            with kernel:
+                kernel.execute(grading, t0 + timeout + OVERRUN - time.time())
         if result_file.exists():
             row["tests"] = json.loads(result_file.read_text())["tests"]
         else:
@@ -84,48 +90,51 @@ def execute_submission(path, timeout=600):
     return row
 
 
-def _run_cells(nb, work, timeout, deadline, row):
-    """Execute the code cells of ``nb`` in a fresh kernel in folder ``work``, each within what is left
-    until ``deadline`` (epoch seconds), the last (grading) cell within ``GRACE_SECONDS``; notes in ``row``
-    the cells not run and a kernel that died."""
-    from nbclient import NotebookClient
-
-    env = dict(os.environ, KMPC_PROGRESS="0", MPLBACKEND="Agg")
-    client = NotebookClient(nb, timeout=timeout, kernel_name="python3", allow_errors=True,
-                            interrupt_on_timeout=True, resources={"metadata": {"path": work}},
-                            error_on_timeout={"ename": "TimeoutError",
-                                              "evalue": f"the notebook's time-out of {timeout} s ran out"})
-    try:
-        with client.setup_kernel(env=env):
-            for i, cell in enumerate(nb.cells):
-                last = i == len(nb.cells) - 1
-                left = deadline - time.time()
-                if cell["cell_type"] != "code":
-                    continue
-                if left <= 1 and not last:
-                    row["errors"].append(f"cell {i} not run: the time-out of {timeout} s ran out")
-                    row["status"] = "time-out"
-                    continue
-                client.timeout = int(GRACE_SECONDS if last else max(1, left))
-                client.execute_cell(cell, i)
-    except Exception as err:  # the kernel died or could not start
-        row["errors"].append(f"the kernel stopped: {type(err).__name__}: {str(err)[:300]}")
-        row["status"] = "kernel died"
-
-
-def _collect_errors(nb, timeout, row):
-    """Note in ``row`` the errors the student's cells (all but the grading cell) raised, and the time-outs."""
-    for i, cell in enumerate(nb.cells[:-1]):
-        errors = [out for out in cell.get("outputs", []) if out.get("output_type") == "error"]
-        if any(out.get("ename") in ("TimeoutError", "KeyboardInterrupt") for out in errors):
-            # the kernel was interrupted at the time-out
-            row["errors"].append(f"cell {i} was stopped: the notebook's time-out of {timeout} s ran out")
-            row["status"] = "time-out"
-            continue
-        for out in errors:
-            row["errors"].append(_error_text(out, i))
-            if row["status"] == "ok":
-                row["status"] = "error"
+def _run_cells(cells, work, timeout, t0, row):
+    """Execute ``cells`` (``(index, source)`` pairs) in a fresh kernel in folder ``work`` until
+    ``t0 + timeout``; a cell that had to be killed (or killed its kernel) is left out and the notebook
+    runs again in a new kernel until ``t0 + timeout + OVERRUN - GRADING_RESERVE``. Notes in ``row``
+    each cell's error, time-out or skip; returns the live kernel (or None if none starts)."""
+    skipped, notes, deadline = [], {}, t0 + timeout
+    while True:
+        try:
+            kernel = Kernel(work, _kernel_env())
+        except Exception as err:  # the kernel could not start
+            row["errors"].append(f"the kernel stopped: {type(err).__name__}: {str(err)[:300]}")
+            row["status"] = "kernel died"
+            return None
+        notes = {i: note for i, note in notes.items() if i in skipped}
+        again = False
+        for i, source in cells:
+            if i in skipped:
+                continue
+            left = deadline - time.time()
+            if left <= 1:
+                notes[i] = ("time-out", f"cell {i} not run: the time-out of {timeout} s ran out")
+                continue
+            r = kernel.execute(source, left)
+            if r["status"] in ("killed", "died"):
+                why = ("did not stop at the time-out of {t} s and was killed" if r["status"] == "killed"
+                       else "stopped the kernel").format(t=timeout)
+                notes[i] = ("time-out" if r["status"] == "killed" else "error",
+                            f"cell {i} {why}; it was skipped and the notebook ran again without it")
+                skipped.append(i)
+                again = True
+                break
+            if r["status"] == "interrupted":
+                notes[i] = ("time-out", f"cell {i} was stopped: the notebook's time-out of {timeout} s ran out")
+            elif r["status"] == "error":
+                notes[i] = ("error", f"cell {i} raised {r['ename']}: {r['evalue'][:300]}")
+        if not again:
+            break
+        kernel.close()
+        deadline = t0 + timeout + OVERRUN - GRADING_RESERVE
+    for i in sorted(notes):
+        status, text = notes[i]
+        row["errors"].append(text)
+        if row["status"] == "ok" or status == "time-out":
+            row["status"] = status
+    return kernel
 
 
 def _messages(row):
