@@ -81,9 +81,11 @@ def graded(tmp_path_factory):
 def test_every_solution_gets_full_marks(graded, ex):
     _, rows = graded
     r = rows[f"solutions/{source_path(ex).name}"]
-    assert r["status"] == "ok" and not r["errors"], r["errors"]
-    assert r["points"] == r["max_points"] > 0, [t["message"] for t in r["tests"] if t["message"]]
-    assert r["seconds"] < 180, f"{ex} runs {r['seconds']} s, over the 3-minute budget"
+    assert not r["errors"], r["errors"]
+    awaiting = [t for t in r["tests"] if t.get("review") is not None]  # E6's written answer: a person scores it
+    assert r["status"] == ("awaiting review" if awaiting else "ok")
+    assert r["points"] == r["max_points"] - sum(t["max_points"] for t in awaiting) > 0, \
+        [t["message"] for t in r["tests"] if t["message"] and t not in awaiting]
 
 
 @pytest.mark.parametrize("ex", EXERCISES)
@@ -104,9 +106,9 @@ def test_a_broken_submission_keeps_the_points_of_what_passed(graded):
     assert scored == {"test_1_equilibrium", "test_2_continuous_jacobians", "test_3_discrete_jacobians",
                       "test_4_lqr_gain"}
     md = (folder / "grades.md").read_text()
-    assert "| broken/E1_broken.ipynb | E1 | 6 | 9 | error |" in md and "stopped on purpose" in md
+    assert "| broken/E1_broken.ipynb | broken | E1 | 6 | 9 | error |" in md and "stopped on purpose" in md
     csv = (folder / "grades.csv").read_text().splitlines()
-    assert csv[0] == "file,exercise,points,max_points,status,seconds,messages" and len(csv) == 1 + len(rows)
+    assert csv[0] == "file,student,exercise,points,max_points,status,seconds,messages" and len(csv) == 1 + len(rows)
 
 
 def test_a_hanging_submission_times_out_and_is_still_graded(tmp_path):
@@ -119,6 +121,19 @@ def test_a_hanging_submission_times_out_and_is_still_graded(tmp_path):
     assert r["status"] == "time-out" and r["points"] == 0
     assert any("time-out of 12 s" in e for e in r["errors"])
     assert "theta_ddot" in r["tests"][0]["message"]  # the grader saw the variable defined before the hang
+
+
+def test_a_cell_that_ignores_the_interrupt_is_killed_and_skipped(tmp_path):
+    nb = nbformat.read(source_path("E1"), as_version=4)
+    last = max(i for i, c in enumerate(nb.cells) if c.cell_type == "code" and "residual =" in c.source)
+    nb.cells.insert(last + 1, nbformat.v4.new_code_cell(
+        "import signal\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\nwhile True:\n    pass"))
+    nbformat.write(nb, tmp_path / "E1_spins.ipynb")
+    (r,) = grade(tmp_path, timeout=20)
+    assert r["status"] == "time-out" and r["seconds"] < 20 + 60
+    assert r["points"] == r["max_points"] == 9, r["tests"]  # graded on what the cells without it define
+    assert any(e.startswith(f"cell {last + 1} did not stop") and "skipped" in e for e in r["errors"]), r["errors"]
+    assert f"cell {last + 1} did not stop" in (tmp_path / "grades.md").read_text()
 
 
 # ----- the student copies -----

@@ -62,8 +62,8 @@ class E1Tests(ExerciseTest):
         at_zero = r["Ac"].copy()
         at_zero[1, 0] = 3 * pendulum().nominal["g"] / (2 * pendulum().nominal["l"])
         if close(Ac, at_zero):
-            self.fail("Ac[1, 0] is its value at theta = 0. Differentiate 3 g sin(theta) / (2 l) at theta_eq: "
-                      "3 g cos(theta_eq) / (2 l).")
+            self.fail("Ac[1, 0] is its value at theta = 0. Differentiate the gravity term 3 g sin(theta) / (2 l) "
+                      "with respect to theta and evaluate the derivative at theta_eq, not at 0.")
         if not close(Ac, r["Ac"]):
             self.fail("Ac is not df/dx at (x_eq, u_eq). Write xdot = [theta_dot, 3 g sin(theta)/(2l) + "
                       "3 tau/(m l^2)] and differentiate each row with respect to theta and theta_dot.")
@@ -74,6 +74,7 @@ class E1Tests(ExerciseTest):
     def test_3_discrete_jacobians(self):
         """discrete A, B: Jacobians of one RK4 step of the MPC (kmpc.stability.linearise)"""
         r, dt = self.ref, pendulum().mpc_dt
+        self.not_delegated("A", ("linearise",), "the linearisation (kmpc.stability.linearise)")
         A, B = self.array("A", (2, 2)), self.array("B", (2, 1))
         if close(A, r["A"], atol=1e-8) and close(B, r["B"], atol=1e-8):
             return
@@ -94,10 +95,12 @@ class E1Tests(ExerciseTest):
     def test_4_lqr_gain(self):
         """LQR gain K in the paper's convention u = K x (control.dlqr)"""
         r = self.ref
+        self.not_delegated("K", ("terminal_ingredients",), "the terminal ingredients (kmpc.stability)")
         K = self.array("K", (1, 2))
         Kr = r["ing"].K
         if not K.any():
-            self.fail("K is still zero: compute it from control.dlqr(A, B, Q, R) in the paper's sign convention.")
+            self.fail("K is still zero: it is the discrete-time LQR gain of the pair (A, B) with the weights Q and R "
+                      "(python-control's dlqr), in the paper's sign convention u = K x (Sec. 4.1).")
         if close(K, Kr, rtol=1e-6, atol=1e-9):
             return
         if close(K, -Kr, rtol=1e-6, atol=1e-9):
@@ -111,17 +114,18 @@ class E1Tests(ExerciseTest):
         import control
         lqr = _try(lambda: -np.asarray(control.lqr(r["Ac"], r["Bc"], r["Q"], r["R"])[0]))
         if lqr is not None and (close(K, lqr, rtol=1e-6) or close(K, -lqr, rtol=1e-6)):
-            self.fail("K is the continuous-time LQR gain (control.lqr). The MPC is discrete: use control.dlqr(A, B, Q, R).")
+            self.fail("K is the continuous-time LQR gain (control.lqr). The MPC is discrete: use the discrete-time LQR on A, B.")
         own = _try(_dlqr_gain, *(np.asarray(self.ns.get(n), float) for n in ("A", "B")), r["Q"], r["R"])
         if own is not None and (close(K, own, rtol=1e-6) or close(K, -own, rtol=1e-6)):
             self.fail("K is the LQR gain of your A, B, and those are wrong (see the test of A, B): fix them first.")
-        self.fail("K differs from -K_pc of control.dlqr(A, B, Q, R) with Q = pendulum.config.mpc.Q and "
-                  "R = pendulum.config.mpc.R. Check the weights and that K has shape (1, 2).")
+        self.fail("K differs from the discrete-time LQR gain of the RK4 pair (A, B) with the weights Q and R of "
+                  "pendulum.config.mpc, in the convention u = K x. Check the weights and that K has shape (1, 2).")
 
     @weight(2)
     def test_5_terminal_cost(self):
         """terminal cost P of Proposition 1 (control.dlyap, with rho)"""
         r = self.ref
+        self.not_delegated("P", ("terminal_ingredients",), "the terminal ingredients (kmpc.stability)")
         P = self.array("P", (2, 2))
         ing, rho, Q, R = r["ing"], r["rho"], r["Q"], r["R"]
         if not P.any():
@@ -130,14 +134,15 @@ class E1Tests(ExerciseTest):
             return
         if close(P, ing.P / rho, rtol=1e-6):
             self.fail("rho is left out: your P solves A_cl' P A_cl + Q + K'RK - P = 0 (which is also dlqr's Riccati "
-                      "solution S). Proposition 1 scales the right-hand side by rho = 1.1 > 1: "
-                      "control.dlyap(A_cl.T, rho * (Q + K.T @ R @ K)).")
+                      "solution S). Proposition 1 scales the stage-cost term by rho = 1.1 > 1 "
+                      "(the terminal-cost cell of the tutorial, and Prop. 1).")
         K = ing.K
         M = rho * (Q + K.T @ R @ K)
         no_t = _try(lambda: np.asarray(__import__("control").dlyap(ing.A_cl, M)))
         if no_t is not None and close(P, no_t, rtol=1e-6):
-            self.fail("P solves A_cl P A_cl' - P + M = 0. control.dlyap(A, Q) solves A X A' - X + Q = 0, so for the "
-                      "paper's A_cl' P A_cl + rho (Q + K'RK) - P = 0 pass A_cl.T: control.dlyap(A_cl.T, ...).")
+            self.fail("P solves A_cl P A_cl' - P + M = 0, the transposed equation. control.dlyap(A, Q) solves "
+                      "A X A' - X + Q = 0; the paper's A_cl' P A_cl + rho (Q + K'RK) - P = 0 has the transpose of "
+                      "A_cl where dlyap puts A.")
         minus = _try(_lyap, r["A"] - r["B"] @ K, M)
         if minus is not None and close(P, minus, rtol=1e-6):
             self.fail("P is computed with A_cl = A - B K. In the paper's convention u = K x the closed loop is "
@@ -152,8 +157,8 @@ class E1Tests(ExerciseTest):
             self.fail("P follows from your A, B, K, and those fail the tests above: fix them first.")
         if not close(P, P.T, atol=1e-9 * max(1.0, np.abs(P).max())):
             self.fail("P is not symmetric: the Lyapunov solution of a symmetric right-hand side is.")
-        self.fail("P differs from control.dlyap(A_cl.T, rho * (Q + K.T @ R @ K)) with A_cl = A + B K. Check rho, "
-                  "Q and R from pendulum.config.mpc.")
+        self.fail("P does not solve Proposition 1's equation A_cl' P A_cl + rho (Q + K'RK) - P = 0 with "
+                  "A_cl = A + B K. Check rho, Q and R from pendulum.config.mpc.")
 
     @weight(1)
     def test_6_lyapunov_residual(self):
@@ -167,9 +172,12 @@ class E1Tests(ExerciseTest):
         if not close(res, formula, atol=1e-9 * scale):
             self.fail("`residual` is not A_cl' P A_cl + rho (Q + K'RK) - P with A_cl = A + B K computed from your "
                       "own A, B, K, P. Write the formula out; it is the check that P is right.")
-        if np.abs(formula).max() > 1e-8 * scale or not close(P, r["ing"].P, rtol=1e-6):
-            self.fail(f"your residual is {np.abs(formula).max():.2g}, not ~0 (or P is not the reference): P does "
-                      "not solve the Lyapunov equation of the RK4 model's LQR loop; see the tests above.")
+        if np.abs(formula).max() > 1e-8 * scale:  # a residual of the student's own A, B, K, P: upstream errors do not count here
+            self.fail(f"your residual is {np.abs(formula).max():.2g}, not ~0: your P does not solve the Lyapunov "
+                      "equation of your own closed loop A + B K; see the test of P.")
 
 
+# what the public local check of a release verifies: each name's kind (and shape)
+FORM = {"u_eq": ("array", (1,)), "Ac": ("array", (2, 2)), "Bc": ("array", (2, 1)), "A": ("array", (2, 2)),
+        "B": ("array", (2, 1)), "K": ("array", (1, 2)), "P": ("array", (2, 2)), "residual": ("array", (2, 2))}
 TESTS = E1Tests

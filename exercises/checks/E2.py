@@ -1,10 +1,12 @@
 """E2's checks: the KNODE one-step prediction, the paper's loss and one Adam step (paper Sec. 3),
 the reference recomputed with kmpc.knode and torch."""
 import functools
+import unittest
 
 import numpy as np
 
 from kmpc.course.grader import ExerciseTest, weight
+from kmpc.course.remote import ModuleData, make
 
 from ._common import pendulum
 
@@ -53,6 +55,16 @@ def e2_reference():
     return out
 
 
+def fresh_ensemble_request():
+    """The fresh ensemble of :func:`e2_fresh_ensemble`, built in the student's kernel."""
+    x, u, _ = e2_problem()
+    return make("knode_ensemble", widths=list(E2_WIDTHS), seed=0, x=x, u=u)
+
+
+def tensor(t):
+    return make("tensor", value=t.detach().numpy())
+
+
 def _as_tensor_dict(d, names):
     import torch
 
@@ -91,20 +103,21 @@ class KnodeFunctionTests(ExerciseTest):
         """knode_rhs: nominal dynamics plus the residual of every model"""
         import torch
         p, ens, f = pendulum(), e2_fresh_ensemble(), self.function("knode_rhs")
-        x, u = self._inputs(5)
+        x, u = self._inputs(5, seed=int(self.hidden_rng(12).integers(2 ** 31)))
         X = x.expand(ens.L, *x.shape) + 0.1 * torch.arange(ens.L, dtype=x.dtype)[:, None, None]
-        got = self._tensor("knode_rhs", f(p, ens, X, u), (ens.L, 5, 2))
+        got = self._tensor("knode_rhs", f(make("pendulum"), fresh_ensemble_request(), tensor(X), tensor(u)),
+                           (ens.L, 5, 2))
         with torch.no_grad():
             nominal, resid = p.f(X, u), ens.residual(X, u)
         if torch.allclose(got, nominal + resid, atol=1e-12, rtol=0):
             return
         if torch.allclose(got, resid, atol=1e-12, rtol=0):
-            self.fail("knode_rhs returns the residual alone. A KNODE is the nominal physics plus the learned "
-                      "residual: system.f(x, u) + ens.residual(x, u).")
+            self.fail("knode_rhs returns the residual alone. A KNODE's vector field is the nominal physics plus "
+                      "the learned residual (Sec. 3).")
         if torch.allclose(got, nominal, atol=1e-12, rtol=0):
-            self.fail("knode_rhs returns the nominal model alone: add ens.residual(x, u), the learned part.")
-        self.fail("knode_rhs differs from system.f(x, u) + ens.residual(x, u) on states of shape (L, B, nx); "
-                  "evaluate the residual at the x it is given (each model at its own state).")
+            self.fail("knode_rhs returns the nominal model alone: add the ensemble's learned residual.")
+        self.fail("knode_rhs differs from the nominal vector field plus the ensemble's residual on states of "
+                  "shape (L, B, nx); evaluate both at the x it is given (each model at its own state).")
 
     @weight(2)
     def test_2_one_step(self):
@@ -112,12 +125,12 @@ class KnodeFunctionTests(ExerciseTest):
         import torch
 
         from kmpc.knode import nominal_one_step, one_step
+        self.not_delegated("knode_one_step", ("one_step",), "the KNODE step (kmpc.knode.one_step)")
         p, ens, f = pendulum(), e2_fresh_ensemble(), self.function("knode_one_step")
-        x, u = self._inputs()
+        x, u = self._inputs(seed=int(self.hidden_rng(11).integers(2 ** 31)))
         dt = p.dt
-        out = f(p, ens, x, u, dt)
-        import torch as _t
-        if isinstance(out, _t.Tensor) and tuple(out.shape) == tuple(x.shape):
+        out = f(make("pendulum"), fresh_ensemble_request(), tensor(x), tensor(u), dt)
+        if isinstance(out, torch.Tensor) and tuple(out.shape) == tuple(x.shape):
             self.fail("knode_one_step returned one prediction (B, nx); return one per model, (L, B, nx): start "
                       "RK4 from x.expand(ens.L, *x.shape).")
         got = self._tensor("knode_one_step", out, (ens.L, *x.shape))
@@ -157,7 +170,7 @@ class KnodeFunctionTests(ExerciseTest):
         f = self.function("one_step_loss")
         rng = np.random.default_rng(3)
         pred, target = torch.as_tensor(rng.normal(size=(2, 10, 2))), torch.as_tensor(rng.normal(size=(10, 2)))
-        out = f(pred, target)
+        out = f(tensor(pred), tensor(target))
         ref = ((pred - target) ** 2).sum(-1).mean(-1)
         if isinstance(out, torch.Tensor) and out.dim() == 0:
             self.fail("one_step_loss returned one number; return one loss per model, shape (L,) (the models "
@@ -168,7 +181,7 @@ class KnodeFunctionTests(ExerciseTest):
         if torch.allclose(got, ref / 2, atol=1e-12, rtol=0):
             self.fail("your loss is the mean over the state components too (half the reference for nx = 2). The "
                       "paper's loss is the squared norm ||x_hat - x||^2, summed over the states, averaged over "
-                      "the samples: ((pred - target) ** 2).sum(-1).mean(-1).")
+                      "the samples (Sec. 3).")
         if torch.allclose(got, ref * 10, atol=1e-10, rtol=0):
             self.fail("your loss is summed over the samples; the paper averages it (1/(M-1) over the M-1 pairs).")
         if torch.allclose(got, ref * 10 / 9, atol=1e-12, rtol=0):
@@ -176,12 +189,23 @@ class KnodeFunctionTests(ExerciseTest):
                       "a trajectory of M samples; here each row already is a pair, so take the mean over rows.")
         if torch.allclose(got, ref.sqrt(), atol=1e-12, rtol=0):
             self.fail("this is a root mean square; the loss is the mean of the squared norms (no square root).")
-        self.fail("one_step_loss differs from ((pred - target) ** 2).sum(-1).mean(-1).")
+        self.fail("one_step_loss differs from the paper's loss per model: the squared error norm of each "
+                  "sample (summed over the states), averaged over the samples (Sec. 3).")
 
 
 class E2Tests(KnodeFunctionTests):
     """E2's tests: the functions' (inherited) and those of the training step, its gradients and Adam step."""
     title = "KNODE: the RK4 one-step prediction, the paper's loss and one Adam step (Sec. 3)"
+
+    def upstream(self, what):
+        """Fail saying which earlier function to fix first when ``what`` follows from a wrong one."""
+        for test, name in (("test_3_loss", "one_step_loss (test 3)"), ("test_2_one_step", "knode_one_step (test 2)")):
+            case = type(self)(test)
+            case.ns = self.ns
+            result = unittest.TestResult()
+            case.run(result)
+            if result.failures or result.errors:
+                self.fail(f"{what} follow from {name}, which fails its test: fix it first.")
 
     @weight(2)
     def test_4_gradients(self):
@@ -189,10 +213,10 @@ class E2Tests(KnodeFunctionTests):
         ref = e2_reference()["grads"]
         got = _as_tensor_dict(self.get("grads"), list(ref))
         if not got:
-            self.fail("`grads` is empty. After loss.sum().backward() (and before opt.step()), store "
-                      "{name: p.grad.clone() for name, p in ens.named_parameters()}.")
+            self.fail("`grads` is empty. After the backward pass of the summed loss (and before the optimiser "
+                      "step), store a copy of each parameter's gradient under the parameter's name.")
         if set(got) != set(ref):
-            self.fail(f"`grads` has the keys {sorted(got)}; expected {sorted(ref)} (ens.named_parameters()).")
+            self.fail(f"`grads` has the keys {sorted(got)}; expected {sorted(ref)} (the ensemble's parameter names).")
         if _same(got, ref):
             return
         L = len(E2_WIDTHS)
@@ -203,32 +227,38 @@ class E2Tests(KnodeFunctionTests):
             self.fail("the gradients are half the reference: the loss averages over the state components too "
                       "(see the loss test).")
         if all(bool((g == 0).all()) for g in got.values()):
-            self.fail("every gradient is zero: store them after backward() and before opt.zero_grad() is called "
-                      "again, or your prediction does not depend on the parameters.")
-        self.fail("the gradients differ from those of kmpc.knode.one_step with the paper's loss at the initial "
-                  "ensemble: take them from the first backward(), before any optimiser step.")
+            self.fail("every gradient is zero: store them after the backward pass and before the gradients are "
+                      "zeroed again, or your prediction does not depend on the parameters.")
+        self.upstream("the gradients")
+        self.fail("the gradients differ from those of the paper's loss at the initial ensemble: take them from "
+                  "the first backward pass, before any optimiser step.")
 
     @weight(2)
     def test_5_adam_step(self):
         """ens after exactly one Adam step with the paper's lr and weight decay"""
-        from kmpc.knode import KnodeEnsemble
+        import torch
         r = e2_reference()
         ens = self.get("ens")
-        if not isinstance(ens, KnodeEnsemble) or ens.widths != E2_WIDTHS:
+        if not isinstance(ens, ModuleData) or ens.type_name != "KnodeEnsemble" or \
+                tuple(ens.widths or ()) != E2_WIDTHS or not isinstance(ens.params, dict):
             self.fail(f"`ens` must be the ensemble of widths {E2_WIDTHS} built in the set-up cell.")
-        got = {n: q.detach() for n, q in ens.named_parameters()}
+        got = {n: torch.as_tensor(q) for n, q in ens.params.items()}
         if _same(got, r["ref_1"]):
             return
         if _same(got, r["initial"]):
-            self.fail("`ens` still has its initial weights: call opt.step() after loss.sum().backward().")
+            self.fail("`ens` still has its initial weights: take the optimiser step after the backward pass.")
         if _same(got, r["ref_2"]):
             self.fail("`ens` has taken two Adam steps: the cell ran twice. Restart the kernel and run all cells "
                       "from the top.")
         if _same(got, r["default_lr_1"]):
             self.fail("this is Adam's default learning rate 1e-3; the paper's is pendulum.config.training.lr "
                       "(2e-2), with weight decay pendulum.config.training.weight_decay.")
-        self.fail("the weights after the step differ from one step of torch.optim.Adam(ens.parameters(), "
-                  "lr=cfg.lr, weight_decay=cfg.weight_decay) on the summed per-model loss.")
+        self.upstream("the weights after the step")
+        self.fail("the weights after the step differ from one Adam step with the paper's learning rate and weight "
+                  "decay (pendulum.config.training) on the sum of the models' losses.")
 
 
+# what the public local check of a release verifies: each name's kind (and shape)
+FORM = {"knode_rhs": ("function",), "knode_one_step": ("function",), "one_step_loss": ("function",),
+        "grads": ("dict", None), "ens": ("object",)}
 TESTS = E2Tests

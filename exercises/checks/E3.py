@@ -1,10 +1,12 @@
 """E3's checks: the ensemble weights, the hold-out Gram matrix, the KKT solution, the simplex (paper
 Sec. 3, eq. nnls), the reference recomputed with kmpc.ensemble."""
+import functools
+
 import numpy as np
 
 from kmpc.course.grader import ExerciseTest, weight
 
-from ._common import close
+from ._common import close, pendulum
 
 
 def e3_grams():
@@ -15,12 +17,34 @@ def e3_grams():
     return G1, G2
 
 
-def _synthetic_predictions():
-    rng = np.random.default_rng(5)
+def _synthetic_predictions(rng):
     target = rng.normal(size=(40, 2))
     common = rng.normal(size=(40, 2)) * 0.05
     pred = target[None] + common[None] + rng.normal(size=(3, 40, 2)) * np.array([0.02, 0.05, 0.1])[:, None, None]
     return pred, target
+
+
+def random_gram(rng, L=4):
+    """A Gram matrix of ``L`` models with correlated errors, of the grader's hidden inputs."""
+    E = rng.normal(size=(L, 30)) * rng.uniform(0.5, 2.0, (L, 1)) + rng.normal(size=30)
+    return E @ E.T / 30 * 1e-4
+
+
+@functools.lru_cache(maxsize=None)
+def notebook_predictions():
+    """The hold-out and training predictions and targets of the notebook's small ensemble, here."""
+    import torch
+
+    from kmpc.course.problems import small_ensemble
+    from kmpc.knode import one_step
+    p = pendulum()
+    small = small_ensemble(p, widths=(8, 16, 32), epochs=100)
+    out = {}
+    for split in ("holdout", "train"):
+        x, u, target = small[split]
+        with torch.no_grad():
+            out[split] = (one_step(p, small["ensemble"], torch.as_tensor(x), torch.as_tensor(u), p.dt).numpy(), target)
+    return out
 
 
 class E3Tests(ExerciseTest):
@@ -31,7 +55,8 @@ class E3Tests(ExerciseTest):
         """gram_matrix: G from the hold-out errors, as kmpc.ensemble.gram"""
         from kmpc.ensemble import gram
         f = self.function("gram_matrix")
-        pred, target = _synthetic_predictions()
+        self.not_delegated("gram_matrix", ("gram",), "the Gram matrix (kmpc.ensemble.gram)")
+        pred, target = _synthetic_predictions(self.hidden_rng(5))
         L, M, nx = pred.shape
         got = np.asarray(f(pred, target), float)
         ref = gram(pred, target)
@@ -64,7 +89,8 @@ class E3Tests(ExerciseTest):
     def test_2_kkt(self):
         """kkt_weights: min alpha' G alpha subject to sum alpha = 1, exactly"""
         from kmpc.ensemble import exact_weights
-        for G in e3_grams():
+        self.not_delegated("kkt_weights", ("exact_weights",), "the ensemble weights (kmpc.ensemble.exact_weights)")
+        for G in (*e3_grams(), random_gram(self.hidden_rng(6))):
             a, ref = self._weights("kkt_weights", G), exact_weights(G, simplex=False)
             if close(a, ref, atol=1e-9):
                 continue
@@ -85,8 +111,8 @@ class E3Tests(ExerciseTest):
     def test_3_simplex(self):
         """simplex_weights: the same problem with alpha >= 0 (kmpc.ensemble.exact_weights)"""
         from kmpc.ensemble import exact_weights, objective
-        G1, G2 = e3_grams()
-        for G in (G1, G2):
+        self.not_delegated("simplex_weights", ("exact_weights",), "the ensemble weights (kmpc.ensemble.exact_weights)")
+        for G in (*e3_grams(), random_gram(self.hidden_rng(7))):
             a, ref = self._weights("simplex_weights", G), exact_weights(G, simplex=True)
             if close(a, ref, atol=1e-9):
                 continue
@@ -106,17 +132,26 @@ class E3Tests(ExerciseTest):
 
     @weight(1)
     def test_4_notebook(self):
-        """G, alpha_affine, alpha_simplex of the notebook's small ensemble"""
+        """G, alpha_affine, alpha_simplex of the notebook's small ensemble (recomputed by the grader)"""
         from kmpc.ensemble import exact_weights, gram
-        pred, target = np.asarray(self.get("pred"), float), np.asarray(self.get("target"), float)
-        L = pred.shape[0]
+        data = notebook_predictions()
+        ref = gram(*data["holdout"])
+        L = ref.shape[0]
         G = self.array("G", (L, L))
-        if not close(G, gram(pred, target), rtol=1e-10, atol=0):
-            self.fail("`G` is not the Gram matrix of the notebook's hold-out predictions: G = gram_matrix(pred, target).")
+        if close(G, gram(*data["train"]), rtol=1e-6, atol=0) and not close(G, ref, rtol=1e-6, atol=0):
+            self.fail("`G` is built from the training errors. The weights are fitted on data the models were not "
+                      "trained on: use the hold-out split (Sec. 3; the set-up cell's hold-out predictions).")
+        if not close(G, ref, rtol=1e-6, atol=0):
+            self.fail("`G` is not the Gram matrix of the small ensemble's hold-out errors that the grader recomputes: "
+                      "build it with your gram_matrix from the set-up cell's hold-out predictions and targets.")
         for name, simplex in (("alpha_affine", False), ("alpha_simplex", True)):
             a = self.array(name, (L,))
-            if not close(a, exact_weights(G, simplex), atol=1e-9):
-                self.fail(f"`{name}` is not the {'simplex' if simplex else 'affine'} optimum for the notebook's G.")
+            if not close(a, exact_weights(ref, simplex), atol=1e-6):
+                self.fail(f"`{name}` is not the {'simplex' if simplex else 'affine'} optimum for the hold-out G: "
+                          f"apply your {'simplex_weights' if simplex else 'kkt_weights'} to G.")
 
 
+# what the public local check of a release verifies: each name's kind (and shape)
+FORM = {"gram_matrix": ("function",), "kkt_weights": ("function",), "simplex_weights": ("function",),
+        "G": ("array", (3, 3)), "alpha_affine": ("array", (3,)), "alpha_simplex": ("array", (3,))}
 TESTS = E3Tests

@@ -1,8 +1,11 @@
 """E4's checks: Theorem 1 on samples, the terminal set, conditions (d) and (e), the largest gamma (paper
 Sec. 4.1), the reference recomputed with kmpc.stability."""
+import functools
+
 import numpy as np
 
 from kmpc.course.grader import ExerciseTest, timeout, weight
+from kmpc.course.remote import make
 
 from ._common import close, nominal_reference, pendulum
 
@@ -36,6 +39,27 @@ def bisection(holds, lo, hi, iters, log=True):
     return lo
 
 
+def ingredients_request(ing):
+    """Terminal ingredients ``ing`` rebuilt in the student's kernel (their fields, as plain data)."""
+    return make("namespace", **{k: getattr(ing, k) for k in ("A", "B", "K", "P", "A_cl", "rho", "Q", "R")})
+
+
+@functools.lru_cache(maxsize=None)
+def notebook_model():
+    """The learned model of the notebook's set-up cell, its equilibrium and terminal ingredients."""
+    from kmpc.casadi_bridge import wide_mlp
+    from kmpc.course.problems import small_ensemble
+    from kmpc.nmpc import PredictionModel
+    from kmpc.stability import linearise, model_equilibrium, terminal_ingredients
+    p = pendulum()
+    c = p.config.mpc
+    ens = small_ensemble(p, widths=(8, 16, 32), epochs=100)["ensemble"]
+    model = PredictionModel("KNODE ensemble (Equal)", "nominal", wide_mlp(ens))
+    x_eq, u_eq = model_equilibrium(p, model, np.array([0.5, 0.0]))
+    ing = terminal_ingredients(*linearise(p, model, x_eq, u_eq), c.Q, c.R, c.rho)
+    return model, x_eq, u_eq, ing
+
+
 class E4Tests(ExerciseTest):
     title = "Theorem 1 on samples: the terminal set, conditions (d) and (e), the largest gamma (Sec. 4.1)"
 
@@ -44,8 +68,9 @@ class E4Tests(ExerciseTest):
         """sample_terminal_set: n points filling the ellipsoid e'Pe <= gamma"""
         r = nominal_reference()
         P, gamma, n = r["ing"].P, 0.01, 2000
-        f = self.function("sample_terminal_set")
-        E = self.array("sample_terminal_set(P, gamma, n, rng)", (n, 2), f(P, gamma, n, np.random.default_rng(0)))
+        self.not_delegated("sample_terminal_set", ("sample_sublevel_set",), "the sampler (kmpc.stability)")
+        f, seed = self.function("sample_terminal_set"), int(self.hidden_rng(1).integers(2 ** 31))
+        E = self.array("sample_terminal_set(P, gamma, n, rng)", (n, 2), f(P, gamma, n, make("rng", seed=seed)))
         ratio = np.einsum("bi,ij,bj->b", E, P, E) / gamma
         rho = r["rho"]
         if ratio.max() > 1 + 1e-9:
@@ -67,6 +92,11 @@ class E4Tests(ExerciseTest):
         if np.mean(ratio < 0.9) < 0.2:
             self.fail("almost every sample sits on the boundary; X_f is the whole ellipsoid: draw the radius as "
                       "U^(1/nx) for a uniform fill.")
+        inner = np.mean(ratio < 0.25)  # radius below 1/2: a quarter of a uniformly filled disc's interior
+        if inner > 0.28:
+            self.fail(f"{inner:.0%} of your samples lie within half the radius, where a uniform fill of the ellipse "
+                      "puts a quarter of its interior: the radius is drawn as U. Areas grow as r^nx, so a uniform "
+                      "fill in nx dimensions draws the radius as U^(1/nx).")
         lam, vecs = np.linalg.eigh(P)
         reach = np.abs(E @ vecs).max(0) / np.sqrt(gamma / lam)
         if reach.min() < 0.9:
@@ -80,9 +110,10 @@ class E4Tests(ExerciseTest):
         r = nominal_reference()
         ing, gamma = r["ing"], 0.05
         F = r["model"].discrete_numpy(pendulum(), pendulum().mpc_dt)
-        E = sample_sublevel_set(ing.P, gamma, 200, np.random.default_rng(4))
+        self.not_delegated("condition_margins", ("check_conditions",), "the conditions (kmpc.stability)")
+        E = sample_sublevel_set(ing.P, gamma, 200, self.hidden_rng(4))
         f = self.function("condition_margins")
-        out = f(F, r["x_eq"], r["u_eq"], ing, gamma, E)
+        out = f(make("nominal_discrete"), r["x_eq"], r["u_eq"], ingredients_request(ing), gamma, E)
         if not (isinstance(out, (tuple, list)) and len(out) == 2):
             self.fail("condition_margins must return two arrays, (d_margin, e_margin).")
         d = self.array("d_margin", (200,), np.asarray(out[0], float).ravel())
@@ -119,9 +150,11 @@ class E4Tests(ExerciseTest):
         f = self.function("largest_gamma_bisection")
         lo, hi = 1e-8, 1e4
         # few iterations leave a wide bracket, so returning its failing end shows
-        for threshold, iters in ((0.37, 30), (3e-6, 30), (250.0, 30), (0.37, 8)):
+        self.not_delegated("largest_gamma_bisection", ("largest_gamma",), "the bisection (kmpc.stability)")
+        hidden = float(10 ** self.hidden_rng(3).uniform(-6, 3))
+        for threshold, iters in ((0.37, 30), (3e-6, 30), (250.0, 30), (0.37, 8), (hidden, 30)):
             holds = lambda g, t=threshold: g <= t
-            got = float(f(holds, lo, hi, iters))
+            got = float(f(make("at_most", threshold=threshold), lo, hi, iters))
             ref = bisection(holds, lo, hi, iters)
             if abs(got - ref) <= 1e-3 * ref:
                 continue
@@ -135,9 +168,9 @@ class E4Tests(ExerciseTest):
             self.fail(f"for conditions that hold up to gamma = {threshold:g} you return {got:.4g}; expected about "
                       f"{ref:.4g} after {iters} log-scale bisection steps in [{lo:g}, {hi:g}].")
         iters = 30
-        if float(f(lambda g: True, lo, hi, iters)) != hi:
+        if float(f(make("constant", value=True), lo, hi, iters)) != hi:
             self.fail("when the conditions hold at hi already, return hi (the search range is exhausted).")
-        if float(f(lambda g: False, lo, hi, iters)) != 0.0:
+        if float(f(make("constant", value=False), lo, hi, iters)) != 0.0:
             self.fail("when the conditions fail at lo already, return 0 (no admissible gamma in the range).")
 
     @weight(1)
@@ -146,8 +179,8 @@ class E4Tests(ExerciseTest):
         """gamma_max of the notebook's learned model, near kmpc.stability.largest_gamma"""
         from kmpc.stability import largest_gamma
         g = float(self.get("gamma_max"))
-        ref = largest_gamma(pendulum(), self.get("model"), np.asarray(self.get("x_eq")),
-                            np.asarray(self.get("u_eq")), self.get("ing"), ("d", "e"), n=4000, seed=0)
+        model, x_eq, u_eq, ing = notebook_model()
+        ref = largest_gamma(pendulum(), model, x_eq, u_eq, ing, ("d", "e"), n=4000, seed=0)
         if abs(g - ref) <= 0.1 * ref:
             return
         self.fail(f"gamma_max = {g:.4g} is more than 10 % away from what kmpc.stability.largest_gamma finds for (d) "
@@ -155,4 +188,7 @@ class E4Tests(ExerciseTest):
                   "holds(gamma) draws fresh samples of X_f for each gamma.")
 
 
+# what the public local check of a release verifies: each name's kind (and shape)
+FORM = {"sample_terminal_set": ("function",), "condition_margins": ("function",),
+        "largest_gamma_bisection": ("function",), "gamma_max": ("number",)}
 TESTS = E4Tests

@@ -6,6 +6,7 @@ from dataclasses import replace
 import numpy as np
 
 from kmpc.course.grader import ExerciseTest, timeout, weight
+from kmpc.course.remote import make
 
 from ._common import close, nominal_reference, pendulum
 
@@ -15,7 +16,7 @@ E5_IPOPT_TOL = 1e-12    # IPOPT's tolerance in the reference formulation (kmpc.n
 def opti_nmpc(F, config, u_min, u_max, mistake=None):
     """The NMPC of :class:`kmpc.nmpc.ReferenceNmpc` as a function ``solve(x0, x_ref, u_ref, P) -> (u0, X, U)``;
     ``mistake`` builds a typical wrong variant: ``'no_u_ref'``, ``'terminal_index'``, ``'no_bounds'``,
-    ``'no_terminal_set'``."""
+    ``'no_terminal_set'``, ``'terminal_reversed'``."""
     import casadi as ca
 
     nx, nu, N = F.size1_in(0), F.size1_in(1), config.N
@@ -36,6 +37,10 @@ def opti_nmpc(F, config, u_min, u_max, mistake=None):
     opti.subject_to(X[:, 0] == x0)
     if mistake == "no_terminal_set":
         opti.minimize(J + pN)
+    elif mistake == "terminal_reversed":
+        opti.minimize(J + pN + config.terminal_penalty * s)
+        opti.subject_to(pN >= config.gamma + s)
+        opti.subject_to(s >= 0)
     else:
         opti.minimize(J + pN + config.terminal_penalty * s)
         opti.subject_to(pN <= config.gamma + s)
@@ -60,7 +65,10 @@ def opti_nmpc(F, config, u_min, u_max, mistake=None):
 E5_STATES = ((0.0, 0.0), (0.3, -1.0), (-0.6, 2.0), (0.52, 0.1))
 # (config, state) pairs compared: the paper's config only where the torque bound decides u0 (with
 # R = 1e-5 the cost is so flat in u0 elsewhere that IPOPT fixes it to ~1e-5 only), R = 1e-2 everywhere
-E5_CASES = ((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (1, 3))
+E5_CASES = ((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (1, 3), (2, 3))
+# the paper's config; one where a forgotten u_ref shows; one whose terminal set (gamma = 0.5) is so
+# large that the optimum near the equilibrium lies deep inside it, where a reversed constraint shows
+E5_CONFIG_CHANGES = ({}, {"R": np.diag([1e-2])}, {"R": np.diag([1e-2]), "gamma": 0.5})
 
 
 @functools.lru_cache(maxsize=None)
@@ -70,7 +78,7 @@ def e5_cases():
     from kmpc.nmpc import ReferenceNmpc
     p, r = pendulum(), nominal_reference()
     cfg = p.config.mpc
-    configs = (cfg, replace(cfg, R=np.diag([1e-2])))
+    configs = tuple(replace(cfg, **changes) for changes in E5_CONFIG_CHANGES)
     F = r["model"].step_function(p, p.mpc_dt)
     x_ref, u_ref = np.tile(r["x_eq"], (cfg.N + 1, 1)), np.tile(r["u_eq"], (cfg.N, 1))
     nmpcs = [ReferenceNmpc(p, r["model"], c) for c in configs]
@@ -81,10 +89,18 @@ def e5_cases():
     return dict(configs=configs, F=F, x_ref=x_ref, u_ref=u_ref, P=r["ing"].P, ref=np.array(ref))
 
 
-def e5_first_inputs(builder, case):
-    """First inputs of ``builder``'s NMPC on E5_CASES (not clipped: a missing bound must show)."""
+def student_problem(changes):
+    """The nominal step function and the config with ``changes``, built in the student's kernel."""
+    return make("nominal_step_function"), make("mpc_config", **changes)
+
+
+def e5_first_inputs(builder, case, student=False):
+    """First inputs of ``builder``'s NMPC on E5_CASES (not clipped: a missing bound must show);
+    ``student``: the builder is the student's, called with its inputs built in its kernel."""
     p = pendulum()
-    solvers = [builder(case["F"], c, p.u_min, p.u_max) for c in case["configs"]]
+    problems = ([student_problem(ch) for ch in E5_CONFIG_CHANGES] if student
+                else [(case["F"], c) for c in case["configs"]])
+    solvers = [builder(F, c, p.u_min, p.u_max) for F, c in problems]
     out = []
     for ci, si in E5_CASES:
         u0 = solvers[ci](np.array(E5_STATES[si]), case["x_ref"], case["u_ref"], case["P"])[0]
@@ -99,8 +115,9 @@ class E5Tests(ExerciseTest):
     @timeout(180)
     def test_1_first_input(self):
         """the first input equals kmpc.nmpc.ReferenceNmpc's within 1e-6 on given states"""
+        self.not_delegated("build_nmpc", ("ReferenceNmpc",), "the NMPC (kmpc.nmpc.ReferenceNmpc)")
         case = e5_cases()
-        got = e5_first_inputs(self.function("build_nmpc"), case)
+        got = e5_first_inputs(self.function("build_nmpc"), case, student=True)
         err = np.abs(got - case["ref"])
         if err.max() <= 1e-6:
             return
@@ -110,8 +127,10 @@ class E5Tests(ExerciseTest):
                         "pulls the torque towards 0, away from what holds the pendulum.",
             "terminal_index": "the terminal cost sits on the wrong index: X has N + 1 columns, x_0 ... x_N, and the "
                               "terminal cost and set act on x_N = X[:, N], not X[:, N - 1].",
-            "no_bounds": "the input bounds are missing: add opti.subject_to(opti.bounded(u_min, U[:, k], u_max)) for "
-                         "every k (at these states the unconstrained optimum exceeds the 8 N m bound).",
+            "no_bounds": "the input bounds are missing: every planned input u_k must lie in [u_min, u_max] (at these "
+                         "states the unconstrained optimum exceeds the 8 N m bound).",
+            "terminal_reversed": "the terminal constraint points the wrong way: the terminal set is {e : e'Pe <= gamma}, "
+                                 "so the soft constraint keeps e_N'P e_N at most gamma + s (Sec. 4, the terminal set).",
             "no_terminal_set": "the terminal set is missing: add e_N'P e_N <= gamma + s with s >= 0 and the penalty "
                                "terminal_penalty * s in the cost (the package's exact-penalty soft constraint).",
         }
@@ -131,7 +150,7 @@ class E5Tests(ExerciseTest):
         """the returned plan X (N+1, nx), U (N, nu) satisfies the model and the bounds"""
         case = e5_cases()
         p, c = pendulum(), case["configs"][0]
-        solve = self.function("build_nmpc")(case["F"], c, p.u_min, p.u_max)
+        solve = self.function("build_nmpc")(*student_problem(E5_CONFIG_CHANGES[0]), p.u_min, p.u_max)
         x0 = np.array(E5_STATES[1])
         u0, X, U = solve(x0, case["x_ref"], case["u_ref"], case["P"])
         X = self.array("X (plan)", (c.N + 1, 2), np.asarray(X, float))
@@ -170,4 +189,6 @@ class E5Tests(ExerciseTest):
                       "reference window you pass to solve at each step.")
 
 
+# what the public local check of a release verifies: each name's kind (and shape)
+FORM = {"build_nmpc": ("function",), "x_cl": ("array", None), "u_cl": ("array", None), "theta_ref": ("number",)}
 TESTS = E5Tests

@@ -52,7 +52,7 @@ class E6Tests(ExerciseTest):
             self.fail(f"'without the widest' must hold every model but the widest (index {widest}, width "
                       f"{ens.widths[widest]}; ens.widths gives the widths).")
         three = list(m["three models"])
-        if len(set(three)) != 3 or not all(0 <= int(j) < ens.L for j in three):
+        if len(three) != 3 or len(set(three)) != 3 or not all(0 <= int(j) < ens.L for j in three):
             self.fail("'three models' must hold three different model indices.")
 
     @weight(1)
@@ -70,7 +70,8 @@ class E6Tests(ExerciseTest):
             if close(a, full[S] / full[S].sum(), atol=1e-8):
                 self.fail(f"alpha['{name}'] is the five-model weights renormalised. Without a model the optimum "
                           "changes: solve the problem again on the sub-matrix G[S][:, S] of the chosen members.")
-            self.fail(f"alpha['{name}'] is not exact_weights(G[np.ix_(S, S)], simplex=True) for its members S.")
+            self.fail(f"alpha['{name}'] is not the simplex optimum of the sub-matrix of G of its members (E3's "
+                      "simplex weights, on those models only).")
 
     @weight(2)
     def test_3_prediction(self):
@@ -133,12 +134,16 @@ class E6Tests(ExerciseTest):
 
     @weight(2)
     def test_5_answer(self):
-        """written answer (at least 40 words; the instructor reads it)"""
+        """written answer (at least 40 words; scored by the instructor)"""
         a = self.get("answer")
         if not isinstance(a, str) or len(a.split()) < 40:
             n = len(a.split()) if isinstance(a, str) else 0
             self.fail(f"`answer` has {n} words: write at least 40, saying what you measured, what it shows about "
                       "the claim of Sec. 6, and what you would run to be sure.")
+        self.await_review(a)
 
 
+# what the public local check of a release verifies: each name's kind (and shape)
+FORM = {"members": ("dict", E6_VARIANTS), "alpha": ("dict", E6_VARIANTS), "mse": ("dict", E6_VARIANTS),
+        "ss_error": ("dict", E6_VARIANTS), "answer": ("text",)}
 TESTS = E6Tests

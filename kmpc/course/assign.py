@@ -1,4 +1,4 @@
-"""The student copies of the exercises: ``python -m kmpc assign [--source DIR] [--out DIR]``.
+"""The student copies of the exercises: ``python -m kmpc assign [--source DIR] [--out DIR] [--release DIR]``.
 
 Exercise sources live in ``exercises/source/E<k>_<topic>.ipynb`` with the solutions in them:
 
@@ -8,13 +8,15 @@ Exercise sources live in ``exercises/source/E<k>_<topic>.ipynb`` with the soluti
 * a cell tagged ``solution`` is left out of the student copy;
 * the cell tagged ``check`` calls the grader, ``check("E<k>", globals())``.
 
-:func:`assign` writes the student copies (outputs cleared, deterministic).
+:func:`assign` writes the student copies (outputs cleared, deterministic); :func:`release` writes
+what students get and nothing else (the package, the student notebooks, the public local checks).
 """
 from __future__ import annotations
 
 import copy
 import pathlib
 import re
+import shutil
 
 from ..profiles import ROOT
 
@@ -115,18 +117,72 @@ def assign(source_dir=SOURCE_DIR, out_dir=STUDENT_DIR):
     return written
 
 
+# ----- the release: what students get, and nothing else -----
+# the package, the student notebooks, a short README and, as exercises/checks/E<k>.py, the public
+# local checks (kind and shape of each answer, from the check file's FORM); the sources with their
+# solutions and the graded checks with their reference solutions stay with the instructor
+
+PACKAGE_FILES = ("pyproject.toml", "environment.txt")
+README = """# Exercises
+
+Six exercises, one notebook each, in `student/`. Install the package (`pip install -e .` in the
+folder above this one, with the packages of `environment.txt`), then `jupyter lab exercises/student/`.
+Replace the lines under each `# YOUR CODE HERE`, then *Kernel -> Restart & Run All*. The last cell
+checks the kind and shape of your answers; the grade is computed by your instructor on inputs the
+notebook does not use. Hand in the notebook file itself.
+"""
+PUBLIC_CHECK = '''"""{ex}'s public local check: the kind and shape of each answer (the graded checks, on hidden
+inputs, are the instructor's)."""
+from kmpc.course.grader import form_tests
+
+TESTS = form_tests({title!r}, {form!r})
+'''
+
+
+def release(dest, source_dir=SOURCE_DIR):
+    """Write the student release into ``dest`` (which must not exist yet): the package (``kmpc/``,
+    ``pyproject.toml``, ``environment.txt``), ``exercises/student/``, ``exercises/README.md`` and the
+    public local checks ``exercises/checks/E<k>.py`` (:func:`kmpc.course.grader.form_tests`); returns ``dest``."""
+    from .grader import exercise_tests, exercises, load_checks
+
+    dest = pathlib.Path(dest)
+    if dest.exists():
+        raise SystemExit(f"{dest} exists: a release goes into a new folder")
+    shutil.copytree(ROOT / "kmpc", dest / "kmpc", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    for name in PACKAGE_FILES:
+        if (ROOT / name).exists():
+            shutil.copyfile(ROOT / name, dest / name)
+    assign(source_dir, dest / "exercises" / "student")
+    (dest / "exercises" / "README.md").write_text(README, encoding="utf-8")
+    checks = dest / "exercises" / "checks"
+    checks.mkdir()
+    for ex in exercises():
+        form = getattr(load_checks(ex), "FORM", None)
+        if form is None:
+            raise SystemExit(f"exercises/checks/{ex}.py has no FORM: the release's public check needs it")
+        (checks / f"{ex}.py").write_text(PUBLIC_CHECK.format(ex=ex, title=exercise_tests(ex).title, form=form),
+                                         encoding="utf-8")
+    return dest
+
+
 def add_parser(subparsers):
-    """The command ``assign [--source DIR] [--out DIR]``."""
+    """The command ``assign [--source DIR] [--out DIR] [--release DIR]``."""
     p = subparsers.add_parser("assign", help="write the student copies of the exercises (exercises/student/)",
                               description="Write the student copy of every exercise notebook: solutions "
                                           "replaced by their defaults, outputs cleared.")
     p.add_argument("--source", default=str(SOURCE_DIR), help="folder of the source notebooks (with solutions)")
     p.add_argument("--out", default=str(STUDENT_DIR), help="folder for the student copies")
+    p.add_argument("--release", default=None, metavar="DIR",
+                   help="instead, write what students get into the new folder DIR: the package, the student "
+                        "notebooks and the public local checks, no solution and no reference")
     p.set_defaults(main=main)
     return p
 
 
 def main(args):
+    if args.release:
+        print(f"wrote the release {release(args.release, args.source)}")
+        return 0
     for p in assign(args.source, args.out):
         print(f"wrote {p}")
     return 0

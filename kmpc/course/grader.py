@@ -1,33 +1,34 @@
 """A thin grader on unittest for the exercises (``exercises/``), in the manner of underactuated's.
 
 Each exercise's checks are a ``unittest.TestCase`` in ``exercises/checks/E<k>.py`` (named by that
-file's ``TESTS``), whose tests read the notebook's variables (``self.ns``); a test's ``@weight`` is
-its points, ``@timeout`` its time limit in seconds. A failing test says what is wrong and where to
-look. In a notebook::
+file's ``TESTS``), whose tests read the notebook's variables and call its functions through
+``self.ns`` (a :mod:`kmpc.course.bridge` namespace: plain data only, so the references, the
+comparisons and the points stay in the grader's process); a test's ``@weight`` is its points,
+``@timeout`` its time limit in seconds. A failing test says what is wrong and where to look; a test
+that records no outcome fails. In a notebook (the student's own feedback)::
 
     from kmpc.course import check
     check("E1", globals())
 
-prints points per test and the message of each failure; ``results=path`` also writes them as JSON
-(what :func:`kmpc.course.grade.grade` reads). The check files hold the reference solutions; the
-package holds none.
+prints points per test and the message of each failure. :func:`kmpc.course.grade.grade` runs the
+same tests in its own process on what the submission's kernel answers. The check files hold the
+reference solutions; the package holds none.
 """
 from __future__ import annotations
 
-import contextlib
 import importlib
 import importlib.machinery
 import importlib.util
 import json
 import re
-import signal
 import sys
 import textwrap
-import threading
-import traceback
 import unittest
 
 import numpy as np
+
+from . import remote
+from .bridge import MISSING, GradingTimeout, KernelNamespace, KernelStopped, LocalNamespace, RemoteError, RemoteFunction
 
 from ..profiles import ROOT
 
@@ -94,26 +95,11 @@ def timeout(seconds):
     return mark
 
 
-class GradingTimeout(Exception):
-    pass
+MAX_REVIEW_CHARS = 6000  # a written answer's length in the instructor's report
 
 
-@contextlib.contextmanager
-def time_limit(seconds):
-    """Raise :class:`GradingTimeout` in the main thread after ``seconds`` (no limit elsewhere)."""
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGALRM"):
-        yield
-        return
-
-    def handler(signum, frame):
-        raise GradingTimeout(f"the test took longer than {seconds} s")
-    old = signal.signal(signal.SIGALRM, handler)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+class AwaitingReview(Exception):
+    """A test's answer that a person scores (its text is the argument)."""
 
 
 class ExerciseTest(unittest.TestCase):
@@ -123,9 +109,10 @@ class ExerciseTest(unittest.TestCase):
     ns: dict = {}
 
     def get(self, name):
-        if name not in self.ns:
+        value = self.ns.get(name, MISSING)
+        if value is MISSING:
             self.fail(f"`{name}` is not defined: run the cell that defines it (and every cell above it).")
-        return self.ns[name]
+        return value
 
     def array(self, name, shape, value=None):
         """``ns[name]`` as a float array of ``shape`` (or fail saying what it is instead)."""
@@ -133,7 +120,7 @@ class ExerciseTest(unittest.TestCase):
         try:
             a = np.asarray(v.detach() if hasattr(v, "detach") else v, dtype=float)
         except (TypeError, ValueError):
-            self.fail(f"`{name}` must be a numpy array of shape {shape}, got {type(v).__name__}.")
+            self.fail(f"`{name}` must be a numpy array of shape {shape}, got {_type_name(v)}.")
         if a.shape != tuple(shape):
             if a.size == int(np.prod(shape)) and a.shape != tuple(shape)[::-1]:
                 return a.reshape(shape)
@@ -142,11 +129,75 @@ class ExerciseTest(unittest.TestCase):
             self.fail(f"`{name}` holds NaN or inf.")
         return a
 
+    def await_review(self, text):
+        """End the test with no points until the instructor reads and scores ``text``."""
+        raise AwaitingReview(str(text)[:MAX_REVIEW_CHARS])
+
+    def hidden_rng(self, key):
+        """A generator of the grader's hidden inputs for ``key`` (an int): fresh each grading run."""
+        return np.random.default_rng([key, self.ns.seed])
+
+    def not_delegated(self, name, forbidden, step):
+        """Fail if the code of function ``name`` (or, for a variable, the notebook's code) calls one of
+        ``forbidden``, the package's own implementation of ``step``, the very thing being taught."""
+        f = self.ns.get(name, MISSING)
+        text = self.ns.source(f) if isinstance(f, RemoteFunction) else self.ns.notebook_source
+        code = "\n".join(line.split("#")[0] for line in (text or "").splitlines())
+        used = [n for n in forbidden if re.search(rf"\b{re.escape(n)}\b", code)]
+        if used:
+            self.fail(f"{'`' + name + '`' if isinstance(f, RemoteFunction) else 'your notebook'} calls "
+                      f"`{used[0]}`, the package's own implementation of {step}: that is the step this exercise "
+                      "teaches, so this part earns nothing. Write it yourself (the package may check your result).")
+
     def function(self, name):
         f = self.get(name)
-        if not callable(f):
-            self.fail(f"`{name}` must be a function, got {type(f).__name__}.")
+        if not isinstance(f, RemoteFunction):
+            self.fail(f"`{name}` must be a function, got {_type_name(f)}.")
         return f
+
+
+def _type_name(v):
+    return v.type_name if isinstance(v, (remote.Opaque, remote.ModuleData)) else type(v).__name__
+
+
+def _check_form(case, name, spec):
+    """Fail ``case`` unless ``name`` has the kind (and shape) ``spec`` of a check file's ``FORM``."""
+    kind, arg = spec[0], (spec[1] if len(spec) > 1 else None)
+    if kind == "array":
+        v = np.asarray(case.get(name).detach() if hasattr(case.get(name), "detach") else case.get(name))
+        if arg is not None:
+            case.array(name, arg)
+        elif v.dtype == object or v.size == 0:
+            case.fail(f"`{name}` must be a non-empty numeric array.")
+    elif kind == "function":
+        case.function(name)
+    elif kind == "dict":
+        v = case.get(name)
+        if not isinstance(v, dict) or (arg is not None and set(v) != set(arg)):
+            case.fail(f"`{name}` must be a dict" + (f" with the keys {list(arg)}." if arg is not None else "."))
+    elif kind == "number":
+        try:
+            float(case.get(name))
+        except (TypeError, ValueError):
+            case.fail(f"`{name}` must be a number.")
+    elif kind == "text" and not isinstance(case.get(name), str):
+        case.fail(f"`{name}` must be a string.")
+    else:
+        case.get(name)
+
+
+def form_tests(title, form):
+    """A test class that checks only the kind and shape of each name of ``form`` (a check file's
+    ``FORM``: ``{name: ('array', shape) | ('function',) | ('dict', keys) | ('number',) | ('text',) |
+    ('object',)}``): the public local check of a release, which holds no reference."""
+    def make(name, spec):
+        def test(self):
+            _check_form(self, name, spec)
+        test.__doc__ = f"`{name}` is defined, of the expected kind" + (" and shape" if spec[0] == "array" else "")
+        return test
+    tests = {f"test_{i:02d}_{name}": make(name, spec) for i, (name, spec) in enumerate(form.items(), 1)}
+    return type("FormTests", (ExerciseTest,), dict(tests, title=f"{title} (public check of form only; the "
+                                                                  "grade is computed on hidden inputs)"))
 
 
 def test_names(cls):
@@ -163,52 +214,66 @@ def _points(cls, name):
 
 
 class _Result(unittest.TestResult):
+    """The outcome of one test; a test that records none (``None``) fails."""
+
     def __init__(self):
         super().__init__()
         self.outcome = None
+
+    def addSuccess(self, test):
+        self.outcome = ("pass", None)
 
     def addFailure(self, test, err):
         self.outcome = ("fail", err)
 
     def addError(self, test, err):
-        self.outcome = ("error", err)
-
-
-def _is_grader_frame(frame):
-    """A frame of the grader or of the checks, not of the student's code."""
-    return frame.filename.endswith(("grader.py", "unittest/case.py")) or frame.filename.startswith(str(CHECKS_DIR))
+        self.outcome = ("review", err[1].args[0]) if isinstance(err[1], AwaitingReview) else ("error", err)
 
 
 def _error_message(err):
     exc_type, exc, tb = err
     if isinstance(exc, GradingTimeout):
         return f"{exc}: look for a loop that does far more work than asked."
-    frames = [f for f in traceback.extract_tb(tb) if not _is_grader_frame(f)]
-    where = f" (in `{frames[-1].name}`, line {frames[-1].lineno} of its cell)" if frames else ""
-    return f"your code raised {exc_type.__name__}: {str(exc)[:300]}{where}."
+    if isinstance(exc, KernelStopped):
+        return f"{exc}."
+    if isinstance(exc, RemoteError) and exc.type_name == "GradingTimeout":
+        return f"{exc}: look for a loop that does far more work than asked."
+    if isinstance(exc, RemoteError):
+        where = f" (in `{exc.where[0]}`, line {exc.where[1]} of its cell)" if exc.where else ""
+        return f"your code raised {exc.type_name}: {str(exc)[:300]}{where}."
+    return f"your answer could not be checked ({exc_type.__name__}: {str(exc)[:200]}): check its type and shape."
 
 
 def run_tests(exercise, namespace, only=None):
     """Run the tests of ``exercise`` (or those named in ``only``) on ``namespace``; one dict per test:
     ``name, title, points, max_points, message`` (message empty when the test passed)."""
     cls = exercise_tests(exercise)
+    ns = namespace if isinstance(namespace, (LocalNamespace, KernelNamespace)) else LocalNamespace(namespace)
     rows = []
     for name in test_names(cls):
         if only is not None and name not in only:
             continue
         points, limit = _points(cls, name), getattr(getattr(cls, name), "timeout", 60)
         case = cls(name)
-        case.ns = namespace
+        case.ns = ns
         res = _Result()
-        with time_limit(limit):
+        with ns.limit(limit):
             try:
                 case.run(res)
             except GradingTimeout as err:  # raised between unittest's own steps
                 res.outcome = ("error", (GradingTimeout, err, None))
-        if res.outcome is None:
+        if res.outcome is not None and res.outcome[0] == "pass":
             rows.append(dict(name=name, title=_title(cls, name), points=points, max_points=points, message=""))
             continue
+        if res.outcome is None:
+            rows.append(dict(name=name, title=_title(cls, name), points=0, max_points=points,
+                             message="the test recorded no outcome, so it counts as failed"))
+            continue
         kind, err = res.outcome
+        if kind == "review":
+            rows.append(dict(name=name, title=_title(cls, name), points=0, max_points=points, review=err,
+                             message="awaiting review: the instructor reads and scores this answer"))
+            continue
         msg = str(err[1]) if kind == "fail" else _error_message(err)
         rows.append(dict(name=name, title=_title(cls, name), points=0, max_points=points, message=msg))
     return rows

@@ -6,7 +6,10 @@ SIGINT, a blocking C call), its whole process group is killed.
 """
 from __future__ import annotations
 
+import os
 import queue
+import shutil
+import tempfile
 import time
 
 INTERRUPT_GRACE = 5.0   # seconds a kernel gets to answer an interrupt before it is killed
@@ -17,15 +20,28 @@ class KernelDied(RuntimeError):
     pass
 
 
+def _manager(wrap):
+    """A KernelManager class whose kernel command is passed through ``wrap`` (e.g. into a sandbox)."""
+    from jupyter_client import KernelManager
+
+    if wrap is None:
+        return KernelManager
+
+    class Wrapped(KernelManager):
+        def format_kernel_cmd(self, extra_arguments=None):
+            return wrap(super().format_kernel_cmd(extra_arguments))
+    return Wrapped
+
+
 class Kernel:
-    """A fresh ``python3`` kernel in folder ``cwd`` with environment ``env``."""
+    """A fresh ``python3`` kernel in folder ``cwd`` with environment ``env``; ``wrap(cmd)`` is the
+    command that starts it (default: ``cmd`` itself); its sockets go in a new folder in ``sockets_dir``."""
 
-    def __init__(self, cwd, env, kernel_cmd=None):
-        from jupyter_client import KernelManager
-
-        self.km = KernelManager(kernel_name="python3")
-        if kernel_cmd is not None:  # e.g. the kernel started inside an OS sandbox
-            self.km.kernel_cmd = kernel_cmd
+    def __init__(self, cwd, env, wrap=None, sockets_dir=None):
+        # local sockets: no TCP port, works without a network
+        self._sockets = tempfile.mkdtemp(prefix="kmpc-sock-", dir=sockets_dir)
+        self.km = _manager(wrap)(kernel_name="python3", transport="ipc", ip=os.path.join(self._sockets, "k"))
+        self.km.connection_file = os.path.join(self._sockets, "kernel.json")
         self.km.start_kernel(cwd=str(cwd), env=env)
         self.kc = self.km.client()
         self.kc.start_channels()
@@ -101,6 +117,7 @@ class Kernel:
             self.km.shutdown_kernel(now=True)
         except Exception:  # already gone
             pass
+        shutil.rmtree(self._sockets, ignore_errors=True)
 
     def __enter__(self):
         return self

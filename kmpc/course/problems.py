@@ -1,6 +1,8 @@
 """The exercises' small problems, one definition for the exercise notebooks and their checks."""
 from __future__ import annotations
 
+import os
+import pathlib
 from dataclasses import replace
 
 import numpy as np
@@ -35,3 +37,44 @@ def small_ensemble(system, widths=(8, 16, 32), epochs=100, n=600, seed=0, holdou
 def closed_loop_tasks(system, n=2, duration=5.0, seed=7):
     """``n`` closed-loop test cases ``(x0, x_ref)`` with the closed-loop study's command schedule."""
     return [system.sample_task(np.random.default_rng([seed, i]), duration, closed_loop=True) for i in range(n)]
+
+
+COURSE_DATA_VAR = "KMPC_COURSE_DATA"  # a folder of the grader's stage data (npz), set in graded kernels
+
+
+def stage_data(system):
+    """The trained ensemble, the hold-out Gram matrix ``G`` and the test trajectories of the active
+    profile, ``dict(ens, G, tests)``: from ``$KMPC_COURSE_DATA/<system>_stages.npz`` when that is set
+    (the grader's data, plain arrays), else from :mod:`kmpc.study.stages` (cached per profile)."""
+    folder = os.environ.get(COURSE_DATA_VAR)
+    if not folder:
+        from ..study import stages
+        ens, _ = stages.trained_ensemble(system)
+        return dict(ens=ens, G=stages.ensemble_weights(system)["G"], tests=stages.test_trajectories(system))
+    import torch
+
+    from ..knode import KnodeEnsemble
+
+    with np.load(pathlib.Path(folder) / f"{system.name}_stages.npz", allow_pickle=False) as z:
+        d = {k: z[k] for k in z.files}
+    ens = KnodeEnsemble(system.nx, system.nu, tuple(int(w) for w in d["widths"]), tuple(int(s) for s in d["seeds"]))
+    ens.load_state_dict({k[4:]: torch.as_tensor(v) for k, v in d.items() if k.startswith("ens/")})
+    n = int(d["n_tests"])
+    tests = [{k.split("/", 2)[2]: v for k, v in d.items() if k.startswith(f"test/{i}/")} for i in range(n)]
+    return dict(ens=ens, G=d["G"], tests=tests)
+
+
+def export_stage_data(system, folder):
+    """Write :func:`stage_data` of ``system`` (from :mod:`kmpc.study.stages`) as plain arrays to
+    ``folder/<system>_stages.npz``, for :func:`stage_data` to read in a graded kernel."""
+    from ..study import stages
+    ens, _ = stages.trained_ensemble(system)
+    data = dict(G=stages.ensemble_weights(system)["G"], tests=stages.test_trajectories(system))
+    arrays = {f"ens/{k}": v.detach().cpu().numpy() for k, v in ens.state_dict().items()}
+    arrays.update(widths=np.array(ens.widths), seeds=np.array(ens.seeds), G=np.asarray(data["G"]),
+                  n_tests=np.array(len(data["tests"])))
+    for i, tr in enumerate(data["tests"]):
+        arrays.update({f"test/{i}/{k}": np.asarray(v) for k, v in tr.items()})
+    path = pathlib.Path(folder) / f"{system.name}_stages.npz"
+    np.savez(path, **arrays)
+    return path

@@ -1,0 +1,207 @@
+"""The plain-data exchange between the grader and a student's kernel.
+
+The grader never holds a student's object: it asks the kernel for a variable or calls one of its
+functions, and receives plain data (numbers, strings, arrays, lists, dicts; functions as handles to
+call again). This module is both sides' codec, and the kernel side's :func:`serve`. The grader
+sends this file's text to the kernel and runs it there in a fresh namespace (so nothing the
+notebook patched beforehand is in it); decoding never runs code (arrays are ``.npy`` bytes read
+with ``allow_pickle=False``).
+
+Inputs that are objects (the pendulum, a torch tensor, a random generator, a model's step
+function, ...) are sent as :func:`make` requests and built in the kernel by :data:`FACTORIES`.
+"""
+import base64
+import io
+import json
+import traceback
+import types
+
+import numpy as np
+
+MAX_DEPTH = 12
+MAX_REPLY_BYTES = 64 * 2 ** 20   # a reply larger than this is refused (no answer here is that big)
+REMOTE_FILE = "<kmpc-remote>"    # this module's file name when it runs in a kernel
+
+
+class make:
+    """A request to build object ``kind`` (a key of :data:`FACTORIES`) in the kernel from ``kw``."""
+
+    def __init__(self, kind, **kw):
+        self.kind, self.kw = kind, kw
+
+
+class Opaque:
+    """An object that has no plain form (only its type is sent)."""
+
+    def __init__(self, type_name):
+        self.type_name = type_name
+
+    def __repr__(self):
+        return f"<{self.type_name}>"
+
+
+class ModuleData:
+    """A torch module as data: its type name, ``widths`` (if it has them) and named parameters."""
+
+    def __init__(self, type_name, widths, params):
+        self.type_name, self.widths, self.params = type_name, widths, params
+
+
+# ----- the codec -----
+
+def _array_to_plain(a, is_torch=False):
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+    return {"__array__": base64.b64encode(buf.getvalue()).decode("ascii"), "torch": is_torch}
+
+
+def encode(v, handles=None, depth=0):
+    """``v`` as JSON-able plain data; a callable becomes a handle registered in ``handles`` (or opaque)."""
+    if depth > MAX_DEPTH:
+        return {"__object__": "too deeply nested"}
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    if isinstance(v, make):
+        return {"__make__": v.kind, "kw": {k: encode(x, None, depth + 1) for k, x in v.kw.items()}}
+    if isinstance(v, np.generic):
+        return v.item() if not isinstance(v, np.void) else {"__object__": "numpy record"}
+    if isinstance(v, np.ndarray):
+        return _array_to_plain(v) if v.dtype != object else {"__object__": "object array"}
+    torch = _torch()
+    if torch is not None and isinstance(v, torch.Tensor):
+        return _array_to_plain(v.detach().cpu().numpy(), True)
+    if torch is not None and isinstance(v, torch.nn.Module):
+        params = {n: q.detach().cpu().numpy() for n, q in v.named_parameters()}
+        widths = getattr(v, "widths", None)
+        return {"__module__": type(v).__name__, "params": encode(params, None, depth + 1),
+                "widths": encode(list(widths) if widths is not None else None, None, depth + 1)}
+    if isinstance(v, dict):
+        return {"__dict__": [[encode(k, None, depth + 1), encode(x, handles, depth + 1)] for k, x in v.items()]}
+    if isinstance(v, (list, tuple)):
+        return {"__list__": [encode(x, handles, depth + 1) for x in v], "tuple": isinstance(v, tuple)}
+    if type(v).__name__ == "DM":  # a CasADi matrix
+        return _array_to_plain(np.array(v.full()))
+    if callable(v):
+        if handles is None:
+            return {"__object__": "function"}
+        handles.append(v)
+        return {"__handle__": len(handles) - 1}
+    return {"__object__": type(v).__name__}
+
+
+def decode(v, handle=None, factories=None, depth=0):
+    """The value of plain data ``v``; ``handle(i)`` builds what a function handle becomes, ``factories``
+    builds :func:`make` requests (the kernel side only)."""
+    if depth > MAX_DEPTH:
+        raise ValueError("too deeply nested")
+    if not isinstance(v, (dict, list)):
+        return v
+    if isinstance(v, list):
+        return [decode(x, handle, factories, depth + 1) for x in v]
+    rec = lambda x: decode(x, handle, factories, depth + 1)
+    if "__array__" in v:
+        a = np.load(io.BytesIO(base64.b64decode(v["__array__"])), allow_pickle=False)
+        torch = _torch() if v.get("torch") else None
+        return torch.as_tensor(a) if torch is not None else a
+    if "__dict__" in v:
+        return {_key(rec(k)): rec(x) for k, x in v["__dict__"]}
+    if "__list__" in v:
+        items = [rec(x) for x in v["__list__"]]
+        return tuple(items) if v.get("tuple") else items
+    if "__module__" in v:
+        return ModuleData(str(v["__module__"]), rec(v["widths"]), rec(v["params"]))
+    if "__handle__" in v:
+        return handle(int(v["__handle__"])) if handle is not None else Opaque("function")
+    if "__make__" in v:
+        if factories is None or v["__make__"] not in factories:
+            raise ValueError(f"cannot build {v['__make__']!r} here")
+        return factories[v["__make__"]](**{k: rec(x) for k, x in v["kw"].items()})
+    if "__object__" in v:
+        return Opaque(str(v["__object__"]))
+    raise ValueError("not plain data")
+
+
+def _key(k):
+    return tuple(k) if isinstance(k, list) else k
+
+
+def _torch():
+    import sys
+    return sys.modules.get("torch")
+
+
+# ----- the kernel side -----
+
+def _pendulum():
+    from kmpc.systems import make_system
+    return make_system("pendulum")
+
+
+def _nominal(method):
+    from kmpc.nmpc import PredictionModel
+    p = _pendulum()
+    return getattr(PredictionModel("nominal", "nominal"), method)(p, p.mpc_dt)
+
+
+def _knode_ensemble(widths, seed, x, u):
+    from kmpc.knode import make_ensemble
+    return make_ensemble(_pendulum(), tuple(widths), seed, x, u)
+
+
+def _mpc_config(**changes):
+    from dataclasses import replace
+    return replace(_pendulum().config.mpc, **changes)
+
+
+def _tensor(value):
+    import torch
+    return torch.as_tensor(np.asarray(value))
+
+
+FACTORIES = {
+    "pendulum": _pendulum,
+    "tensor": _tensor,
+    "rng": lambda seed: np.random.default_rng(seed),
+    "namespace": lambda **fields: types.SimpleNamespace(**fields),
+    "knode_ensemble": _knode_ensemble,
+    "nominal_discrete": lambda: _nominal("discrete_numpy"),
+    "nominal_step_function": lambda: _nominal("step_function"),
+    "mpc_config": _mpc_config,
+    "at_most": lambda threshold: (lambda g: g <= threshold),
+    "constant": lambda value: (lambda g: value),
+}
+
+_HANDLES = []
+
+
+def _where(tb):
+    """The function and line of the last frame of the student's code in traceback ``tb``."""
+    frames = [f for f in traceback.extract_tb(tb) if f.filename != REMOTE_FILE and "kmpc/course/" not in f.filename]
+    return [frames[-1].name, frames[-1].lineno] if frames else None
+
+
+def serve(request, reply_path, namespace):
+    """Answer one request (JSON text) on ``namespace``; write the reply (JSON) to ``reply_path``."""
+    with open(reply_path, "w", encoding="utf-8") as fh:
+        json.dump(answer(json.loads(request), namespace), fh)
+
+
+def answer(req, namespace):
+    """The reply to ``req``: ``get`` a variable of ``namespace``, ``call`` a handle or send its ``source``."""
+    try:
+        if req["op"] == "source":  # a function's own text, to see what it calls
+            import inspect
+            try:
+                return {"value": inspect.getsource(_HANDLES[req["handle"]])}
+            except (OSError, TypeError):
+                return {"value": None}
+        if req["op"] == "get":
+            name = req["name"]
+            reply = {"value": encode(namespace[name], _HANDLES)} if name in namespace else {"missing": True}
+        else:
+            f = _HANDLES[req["handle"]]
+            args = decode(req["args"], factories=FACTORIES)
+            reply = {"value": encode(f(*args), _HANDLES)}
+    except Exception as err:
+        reply = {"error": {"type": type(err).__name__, "message": str(err)[:300], "where": _where(err.__traceback__)}}
+    return reply
