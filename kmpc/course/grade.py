@@ -12,6 +12,7 @@ import os
 import pathlib
 import re
 import secrets
+import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -61,15 +62,27 @@ def _kernel_env(home, data_dir):
                 KMPC_PROGRESS="0", MPLBACKEND="Agg")
 
 
+def _interpreter_outside(root):
+    """The interpreter's installation folders (a virtual environment and its base) outside ``root``."""
+    out = []
+    for p in {pathlib.Path(sys.prefix).resolve(), pathlib.Path(sys.base_prefix).resolve()}:
+        if not p.is_relative_to(root) and p not in out:
+            out.append(p)
+    return sorted(out)
+
+
 def _sandbox(context, own):
     """The kernel's sandbox: the repository and the grader's data read-only; the temporary folders
     empty but for the submission's own (``own``) and the data; the exercises' folder, ``build/`` and
     the submissions hidden, but for a private layer over the compiled models' cache."""
     hide = [ROOT / "exercises", ROOT / "build"] + [pathlib.Path(context[k]).resolve() for k in ("submissions_dir",)
                                                    if context.get(k)]
-    read_only = [ROOT] + ([context["data_dir"]] if context.get("data_dir") else [])
+    data = [pathlib.Path(context["data_dir"])] if context.get("data_dir") else []
+    read_only = [ROOT, *_interpreter_outside(ROOT)] + data
     caches = [d for d in [ROOT / "build" / "casadi"] if d.is_dir()]
-    keep = [own] + ([context["data_dir"]] if context.get("data_dir") else [])
+    # the repository and the interpreter stay in sight where they live under a temporary folder
+    in_tmp = [d for d in [ROOT, *_interpreter_outside(ROOT)] if any(d.is_relative_to(t) for t in sandbox.SHARED_TMP)]
+    keep = [own, *in_tmp] + data
     return sandbox.wrapper(read_only=read_only, hide=[d for d in hide if d.is_dir()], caches=caches,
                            scratch=own / "layers", keep=keep)
 
