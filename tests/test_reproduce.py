@@ -92,7 +92,7 @@ def test_a_successful_run_replaces_the_committed_outputs_and_says_nothing_else(r
     assert committed(repo)[source] == before[source], "quick runs store executed notebooks under build/ only"
     assert not (repo / "build" / "staging").exists()
     for line in (run.stdout + run.stderr).splitlines():
-        assert "IPKernelApp" not in line and "WARNING" not in line and "Traceback" not in line, line
+        assert "IPKernelApp" not in line and "WARNING" not in line and "Traceback" not in line, run.stdout + run.stderr
     for path in (out / "seed0" / "notebooks").glob("*.ipynb"):  # no progress bars, no paths, no stderr stored
         outputs = [o for c in nbformat.read(path, as_version=4).cells for o in c.get("outputs", [])]
         assert all(o.get("name") != "stderr" for o in outputs) and "PosixPath" not in json.dumps(outputs), path

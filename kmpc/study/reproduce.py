@@ -12,8 +12,10 @@ import atexit
 import contextlib
 import hashlib
 import os
+import pathlib
 import shutil
 import signal
+import sys
 import tempfile
 import threading
 import time
@@ -204,10 +206,11 @@ def execute(src, dest, sockets):
                         ip=sockets)
     client = NotebookClient(nb, km=km, timeout=None, resources={"metadata": {"path": str(src.parent)}})
     failure, stop = [], threading.Event()
+    log = open(sockets + ".kernel.log", "wb")  # the kernel process's own output: shown when the notebook fails
 
     def run():
-        try:
-            client.execute(cleanup_kc=True)  # shut the kernel down afterwards, although we made its manager
+        try:  # shut the kernel down afterwards, although we made its manager
+            client.execute(cleanup_kc=True, stdout=log, stderr=log)
         except Exception as err:
             failure.append(err)
 
@@ -226,9 +229,11 @@ def execute(src, dest, sockets):
         atexit.unregister(client._cleanup_kernel)  # nbclient's exit hook would wait on a kernel that is gone
         dest.parent.mkdir(parents=True, exist_ok=True)
         nbformat.write(nb, dest)
+    log.close()
     if stop.is_set():
         raise KeyboardInterrupt
     if failure:
+        print(pathlib.Path(log.name).read_text(errors="replace"), end="", file=sys.stderr)
         raise failure[0]
 
 
