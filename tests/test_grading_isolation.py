@@ -68,3 +68,20 @@ def test_no_file_outside_the_submissions_temporary_folder_changed(graded):
     folder, before, _ = graded
     assert all(p.read_bytes() == b for p, b in before.items())
     assert not POISON.exists()
+
+
+def test_no_process_of_a_submission_outlives_its_grading(tmp_path):
+    """A process the notebook starts in a session of its own (out of the kernel's process group) ends with
+    the kernel: the sandbox's PID namespace takes every process of the submission with it."""
+    if not sandbox.available():
+        pytest.skip("no OS sandbox on this machine: see exercises/README.md for what is then not isolated")
+    import subprocess
+    marker = "sleep 4711.25"  # an unusual duration names the process
+    _notebook(tmp_path, "E1_daemon.ipynb", "E1", SOURCE,
+              f"import subprocess\nsubprocess.Popen(['setsid', *{marker.split()!r}])")
+    (r,) = grade(tmp_path, timeout=120)
+    assert r["points"] == r["max_points"], r["tests"]  # the daemon does not stop a valid answer from scoring
+    left = subprocess.run(["pgrep", "-f", marker], capture_output=True, text=True).stdout.split()
+    for pid in left:  # do not leave it behind if the test fails
+        subprocess.run(["kill", "-9", pid])
+    assert not left, f"processes of the submission still run after its grading: {left}"

@@ -1,7 +1,8 @@
 """The OS sandbox a submission's kernel runs in, where the machine has one.
 
 With unprivileged user namespaces (``unshare -r -m -n``, util-linux) the kernel gets no network
-(a namespace with only a down loopback), the repository read-only, empty temporary folders but for
+(a namespace with only a down loopback), a PID namespace of its own (it sees no other process, and every
+process it starts ends with the kernel), the repository read-only, empty temporary folders but for
 its own, and the folders listed to hide
 (the exercises' sources and checks, the submissions, the stage cache) replaced by empty ones; the
 compiled-model cache (``build/casadi``) is a private copy-on-write layer, so a kernel can compile into
@@ -16,7 +17,7 @@ import shlex
 import shutil
 import subprocess
 
-UNSHARE = ("unshare", "-r", "-m", "-n")
+UNSHARE = ("unshare", "-r", "-m", "-n", "-p", "-f", "--kill-child", "--mount-proc")  # -p: every process of the submission ends with its kernel
 
 
 @functools.lru_cache(maxsize=None)
