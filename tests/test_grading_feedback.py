@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from kmpc.course.assign import BEGIN, END
+from kmpc.course.assign import solution_split
 from kmpc.course.grade import grade
 from kmpc.course.grader import load_checks, run_tests
 
@@ -23,17 +23,7 @@ common, e2_checks = load_checks("_common"), load_checks("E2")
 
 
 def _solution_code():
-    lines = set()
-    for path in SOURCE.glob("E*.ipynb"):
-        for cell in nbformat.read(path, as_version=4).cells:
-            inside = False
-            for line in cell.source.splitlines():
-                s = line.strip()
-                if s.startswith(BEGIN) or s.startswith(END):
-                    inside = s.startswith(BEGIN)
-                elif inside and not s.startswith("#"):
-                    lines.add(s)
-    return lines
+    return {s for s in solution_split()[0] if s and not s.startswith("#")}
 
 
 def _messages_of(tree):

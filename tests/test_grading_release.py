@@ -10,7 +10,7 @@ import sys
 import nbformat
 import pytest
 
-from kmpc.course.assign import BEGIN, DEFAULT, END
+from kmpc.course.assign import BEGIN, END, solution_split
 from kmpc.course.kernel import Kernel
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -19,19 +19,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 def solution_lines():
     """Every line between the solution markers of the source notebooks that says something and is
     not also a line outside them (``for name in VARIANTS:`` is both)."""
-    inside_lines, outside_lines = set(), set()
-    for path in (ROOT / "exercises" / "source").glob("E*.ipynb"):
-        for cell in nbformat.read(path, as_version=4).cells:
-            inside = False
-            for line in cell.source.splitlines():
-                s = line.strip()
-                if s.startswith(BEGIN) or s.startswith(END):
-                    inside = s.startswith(BEGIN)
-                elif s.startswith(DEFAULT):  # a default the student copy shows
-                    outside_lines.add(s[len(DEFAULT):].strip())
-                elif len(s) >= 12 and not s.startswith("#"):
-                    (inside_lines if inside else outside_lines).add(s)
-    return inside_lines - outside_lines
+    inside, outside = solution_split()
+    return {s for s in inside - outside if len(s) >= 12 and not s.startswith("#")}
 
 
 def _defined(paths):

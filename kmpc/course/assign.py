@@ -56,6 +56,26 @@ def strip_solutions(source):
     return "\n".join(out)
 
 
+def solution_split(source_dir=SOURCE_DIR):
+    """``(inside, outside)``: the stripped lines of the source notebooks' code cells within their solution
+    regions, and those the student copies keep (the ``# STUDENT DEFAULT:`` lines among them); markers left out."""
+    import nbformat
+
+    inside_lines, outside_lines = set(), set()
+    for path in source_notebooks(source_dir):
+        for cell in nbformat.read(path, as_version=4).cells:
+            inside = False
+            for line in cell.source.splitlines():
+                s = line.strip()
+                if s.startswith(BEGIN) or s.startswith(END):
+                    inside = s.startswith(BEGIN)
+                elif s.startswith(DEFAULT):  # a default the student copy shows
+                    outside_lines.add(s[len(DEFAULT):].strip())
+                else:
+                    (inside_lines if inside else outside_lines).add(s)
+    return inside_lines, outside_lines
+
+
 def _clean_cell(cell, index, stem):
     cell = copy.deepcopy(cell)
     cell["id"] = f"{stem.lower().replace('_', '-')}-{index:02d}"
