@@ -11,11 +11,11 @@ import math
 
 import numpy as np
 import torch
-from torchdiffeq import odeint
 
 from .progress import progress
 
 DTYPE = torch.float64
+_ONE_THIRD = 1 / 3  # torchdiffeq's constant
 
 
 class KnodeEnsemble(torch.nn.Module):
@@ -88,20 +88,29 @@ class KnodeEnsemble(torch.nn.Module):
         return W1, b1, self.W2[j, :w].detach().numpy().T.copy(), self.b2[j, 0].detach().numpy().copy()
 
 
-def one_step(system, ensemble, x, u, dt):
-    """One-step predictions of every KNODE model by torchdiffeq RK4 (u held constant): x ``(B, nx)``
-    (or per model ``(L, B, nx)``, with u ``(L, B, nu)``), u ``(B, nu)`` -> ``(L, B, nx)``."""
-    t = torch.tensor([0.0, dt], dtype=DTYPE)
+def rk4_step(f, y0, dt):
+    """One step of torchdiffeq's ``method="rk4"`` (the 3/8 rule) of ``y' = f(y)``, written out: the
+    same operations in the same order as ``odeint(..., method="rk4", options=dict(step_size=dt))``, so
+    bitwise the same values and gradients (``tests/test_knode.py``), without odeint's per-call set-up
+    (measured: 5-10 % of a training step)."""
+    dt = torch.tensor(dt, dtype=y0.dtype)
+    k1 = f(y0)
+    k2 = f(y0 + dt * k1 * _ONE_THIRD)
+    k3 = f(y0 + dt * (k2 - k1 * _ONE_THIRD))
+    k4 = f(y0 + dt * (k1 - k2 + k3))
+    return y0 + (k1 + 3 * (k2 + k3) + k4) * dt * 0.125
 
-    def rhs(_, X):
-        return system.f(X, u) + ensemble.residual(X, u)
+
+def one_step(system, ensemble, x, u, dt):
+    """One-step predictions of every KNODE model by RK4 (:func:`rk4_step`, u held constant): x ``(B, nx)``
+    (or per model ``(L, B, nx)``, with u ``(L, B, nu)``), u ``(B, nu)`` -> ``(L, B, nx)``."""
     X0 = x if x.dim() == 3 else x.expand(ensemble.L, *x.shape)
-    return odeint(rhs, X0, t, method="rk4", options=dict(step_size=dt))[-1]
+    return rk4_step(lambda X: system.f(X, u) + ensemble.residual(X, u), X0, dt)
 
 
 def nominal_one_step(system, x, u, dt, which="nominal"):
-    t = torch.tensor([0.0, dt], dtype=DTYPE)
-    return odeint(lambda _, X: system.f(X, u, which), x, t, method="rk4", options=dict(step_size=dt))[-1]
+    """One RK4 step (:func:`rk4_step`) of the nominal model (or ``which``): x ``(B, nx)``, u ``(B, nu)``."""
+    return rk4_step(lambda X: system.f(X, u, which), x, dt)
 
 
 def make_ensemble(system, widths, seed, x, u):
@@ -125,12 +134,15 @@ def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
     and the switches below), one RK4 step of ``system.dt``.
 
     The batch loss is the *sum* of the L models' losses, so each model sees exactly its own gradient.
-    After every epoch the full training loss of each model is evaluated; with ``keep_best_epoch`` each
-    model keeps the weights of its best epoch (at the paper's learning rates Adam can jump out of a
-    very low loss late in training: measured on the quadrotor, 1e-9 to 1e-5), otherwise its last.
+    An epoch's loss is the mean of its mini-batch losses (weighted by the batches' sizes), read off
+    the training steps. With ``keep_best_epoch`` the full training loss of each model is evaluated
+    after every epoch instead (a forward pass over all samples: measured, half the pendulum's training
+    time), and each model keeps the weights of its best epoch (at the paper's learning rates Adam can
+    jump out of a very low loss late in training: measured on the quadrotor, 1e-9 to 1e-5); otherwise
+    each model keeps its last.
     ``full_batch``: one Adam step per epoch on all samples. ``bootstrap``: each model trains on its own
     resample (with replacement) of the samples, drawn from ``seed`` (the deep-ensembles recipe).
-    Returns the per-epoch full training loss of each model, ``(epochs, L)``.
+    Returns the per-epoch training loss of each model, ``(epochs, L)``.
     """
     for name, a in (("x", x), ("u", u), ("x_next", x_next)):
         if not np.all(np.isfinite(a)):
@@ -151,7 +163,7 @@ def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
     bag = torch.randint(M, (L, M), generator=gen) if config.bootstrap else None
     history = np.zeros((epochs, L))
     params = (ensemble.W1, ensemble.b1, ensemble.W2, ensemble.b2)
-    best_loss = torch.full((L,), float("inf"), dtype=DTYPE)
+    best_loss = torch.full((L,), float("inf"), dtype=DTYPE)  # keep_best_epoch: each model's best so far
     best = [p.detach().clone() for p in params]
 
     def loss(idx):  # per-model loss on the positions idx of each model's bag
@@ -162,20 +174,26 @@ def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
 
     for ep in progress(range(epochs), desc=desc):
         perm = torch.randperm(M, generator=gen)
+        epoch_loss = torch.zeros(L, dtype=DTYPE)
         for i in range(0, M, batch_size):
-            per_model = loss(perm[i:i + batch_size])  # (L,)
+            idx = perm[i:i + batch_size]
+            per_model = loss(idx)  # (L,)
             opt.zero_grad()
             per_model.sum().backward()
             opt.step()
+            epoch_loss += per_model.detach() * len(idx)
+        history[ep] = (epoch_loss / M).numpy()
+        if config.keep_best_epoch:
+            with torch.no_grad():
+                full = loss(torch.arange(M))
+                better = full < best_loss
+                best_loss = torch.where(better, full, best_loss)
+                for b, p in zip(best, params):
+                    b[better] = p[better]
+            history[ep] = full.numpy()
+    if config.keep_best_epoch:
         with torch.no_grad():
-            full = loss(torch.arange(M))
-            better = full < best_loss if config.keep_best_epoch else torch.ones(L, dtype=torch.bool)
-            best_loss = torch.where(better, full, best_loss)
             for b, p in zip(best, params):
-                b[better] = p[better]
-        history[ep] = full.numpy()
-    with torch.no_grad():
-        for b, p in zip(best, params):
-            p.copy_(b)
+                p.copy_(b)
     torch.set_num_threads(threads)
     return history

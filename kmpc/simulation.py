@@ -1,29 +1,14 @@
-"""True plant (scipy RK45 under zero-order hold), the MPC closed loop, and the study's controller and task."""
+"""The MPC closed loop on the true plant (:mod:`kmpc.plant`: RK45 under zero-order hold, compiled), and the
+study's controller and task."""
 from __future__ import annotations
 
 from dataclasses import replace
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from .nmpc import make_nmpc
+from .plant import plant_hold, plant_step  # noqa: F401  (plant_step: kmpc.simulation.plant_step in notebooks)
 from .stability import linearise, model_equilibrium, terminal_ingredients
-
-
-def plant_step(system, x, u, dt=None):
-    """True plant over one sample: explicit RK45 (scipy ``solve_ivp``), ``u`` held (ZOH)."""
-    return plant_hold(system, x, u, 1, dt)[-1]
-
-
-def plant_hold(system, x, u, samples, dt=None):
-    """True plant over ``samples`` samples with ``u`` held: one RK45 integration (scipy ``solve_ivp``),
-    the state read at every sample and projected onto the state manifold. Returns ``(samples, nx)``."""
-    dt = system.dt if dt is None else dt
-    t = dt * np.arange(1, samples + 1)
-    sol = solve_ivp(lambda _, s: system.f(s, u, "true"), (0.0, t[-1]), x, method="RK45", t_eval=t, rtol=1e-10, atol=1e-12)
-    if not sol.success:
-        raise RuntimeError(f"plant integration failed at x={x}, u={u}: {sol.message}")
-    return system.project(sol.y.T)
 
 
 class TrackingController:

@@ -88,8 +88,10 @@ class System:
             us = [u[i] for i in range(self.nu)]
             return ca.vertcat(*self.components(xs, us, p, ca))
         self.check_shapes(x, u)
-        xs = [x[..., i] for i in range(self.nx)]
-        us = [u[..., i] for i in range(self.nu)]
+        if xp is torch:  # one unbind: its gradient is one stack, where 13 index ops would add 13 zero-padded ones
+            xs, us = list(x.unbind(-1)), list(u.unbind(-1))
+        else:
+            xs, us = [x[..., i] for i in range(self.nx)], [u[..., i] for i in range(self.nu)]
         out = self.components(xs, us, p, xp)
         if xp is torch:
             out = torch.broadcast_tensors(*[torch.as_tensor(o, dtype=x.dtype) for o in out])
@@ -215,8 +217,11 @@ class Quadrotor(System):
         r13 = 2 * (qx * qz + qw * qy)
         r23 = 2 * (qy * qz - qw * qx)
         r33 = qw * qw - qx * qx - qy * qy + qz * qz
-        speed = xp.sqrt(vx * vx + vy * vy + vz * vz + p["eps"] ** 2)
-        drag = [-(p["k1"] + p["k2"] * speed) * v for v in (vx, vy, vz)]
+        if p["k1"] or p["k2"]:
+            speed = xp.sqrt(vx * vx + vy * vy + vz * vz + p["eps"] ** 2)
+            drag = [-(p["k1"] + p["k2"] * speed) * v for v in (vx, vy, vz)]
+        else:  # no drag (the nominal model): the same values, without the work (a third of the torch ops)
+            drag = [0.0, 0.0, 0.0]
         ax = (r13 * eta + drag[0]) / m
         ay = (r23 * eta + drag[1]) / m
         az = (r33 * eta + drag[2]) / m - p["g"]

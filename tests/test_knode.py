@@ -77,3 +77,58 @@ def test_widths_and_seeds_must_match():
     with pytest.raises(ValueError, match="one seed per width"):
         from kmpc.knode import KnodeEnsemble
         KnodeEnsemble(2, 1, [4, 8], [1])
+
+
+@pytest.mark.parametrize("name", ["pendulum", "quadrotor"])
+def test_written_out_rk4_is_torchdiffeqs_step_bitwise(name):
+    """``one_step`` writes out torchdiffeq's ``rk4`` (3/8 rule): the same values and gradients, bit for bit."""
+    from torchdiffeq import odeint
+
+    s = make_system(name)
+    rng = np.random.default_rng(3)
+    x = torch.as_tensor(rng.standard_normal((64, s.nx)))
+    u = torch.as_tensor(rng.standard_normal((64, s.nu)))
+    ens = make_ensemble(s, [4, 9, 6], seed=2, x=x.numpy(), u=u.numpy())
+    weights = torch.as_tensor(rng.standard_normal((3, 64, s.nx)))
+    t = torch.tensor([0.0, s.dt], dtype=torch.float64)
+
+    def by_odeint():
+        rhs = lambda _, X: s.f(X, u) + ens.residual(X, u)
+        return odeint(rhs, x.expand(3, *x.shape), t, method="rk4", options=dict(step_size=s.dt))[-1]
+
+    results = []
+    for step in (by_odeint, lambda: one_step(s, ens, x, u, s.dt)):
+        ens.zero_grad()
+        y = step()
+        (y * weights).sum().backward()
+        results.append([y.detach()] + [p.grad.clone() for p in ens.parameters()])
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+    nominal = odeint(lambda _, X: s.f(X, u), x, t, method="rk4", options=dict(step_size=s.dt))[-1]
+    assert torch.equal(nominal_one_step(s, x, u, s.dt), nominal)
+
+
+def test_epoch_loss_is_the_mean_of_its_mini_batch_losses():
+    """Without ``keep_best_epoch`` an epoch's loss is read off its training steps: with one Adam step of
+    learning rate 0 per epoch (full batch) it is the full training loss of the (unchanged) models."""
+    s = make_system("pendulum")
+    x, u, xn = random_transitions(s, 200, 4)
+    ens = make_ensemble(s, [8, 16], seed=1, x=x, u=u)
+    X, U, Y = (torch.as_tensor(a) for a in (x, u, xn))
+    with torch.no_grad():
+        full = ((one_step(s, ens, X, U, s.dt) - Y) ** 2).sum(-1).mean(-1).numpy()
+    history = train(s, ens, x, u, xn, replace(cfg(s, 2, 50, lr=0.0, weight_decay=0.0), full_batch=True), seed=0)
+    np.testing.assert_allclose(history, np.tile(full, (2, 1)), rtol=1e-12)
+    mini = train(s, ens, x, u, xn, cfg(s, 1, 64, lr=0.0, weight_decay=0.0), seed=0)  # 64+64+64+8 samples
+    np.testing.assert_allclose(mini[0], full, rtol=1e-12)
+
+
+def test_keep_best_epoch_keeps_each_models_best_full_loss():
+    s = make_system("pendulum")
+    x, u, xn = random_transitions(s, 200, 5)
+    ens = make_ensemble(s, [8, 16], seed=1, x=x, u=u)
+    history = train(s, ens, x, u, xn, replace(cfg(s, 12, 50, lr=0.3), keep_best_epoch=True), seed=0)
+    X, U, Y = (torch.as_tensor(a) for a in (x, u, xn))
+    with torch.no_grad():
+        kept = ((one_step(s, ens, X, U, s.dt) - Y) ** 2).sum(-1).mean(-1).numpy()
+    np.testing.assert_allclose(kept, history.min(0), rtol=1e-12)

@@ -254,3 +254,47 @@ def test_clean_lists_then_removes_stale_cache_entries(repo):
     assert run.returncode == 0 and f"removed {stale}" in run.stdout and not stale.exists(), run.stderr
     run = kmpc(repo, "clean", "--profile", "quick", "--all-seeds")
     assert run.returncode == 0 and "removed 0 stale cache entries" in run.stdout, run.stderr
+
+
+# a notebook that names a system and its prediction stages: reproduce computes those first, in a process group
+USES_STAGES = 'if False:\n    stages.trained_ensemble(make_system("pendulum"))'
+# on the copy's path: the prefetch's process says it runs ($PREFETCH_RUNNING), then runs on, or fails ($PREFETCH_FAILS)
+SLOW_PREFETCH = """import os, pathlib, sys, time
+if any("compute_stages" in a for a in sys.orig_argv) and os.environ.get("PREFETCH_RUNNING"):
+    pathlib.Path(os.environ["PREFETCH_RUNNING"]).write_text(str(os.getpid()))
+    if os.environ.get("PREFETCH_FAILS"):
+        print("RuntimeError: no data", file=sys.stderr, flush=True)
+        os._exit(3)
+    time.sleep(120)
+"""
+
+
+def test_the_notebooks_prediction_stages_are_found_in_their_code():
+    from kmpc.study.reproduce import NOTEBOOKS, prefetch_systems
+
+    assert prefetch_systems(NOTEBOOKS) == ["pendulum", "quadrotor"]
+    assert prefetch_systems([p for p in NOTEBOOKS if p.name[:2] in ("05", "06")]) == ["quadrotor"]
+    assert prefetch_systems([p for p in NOTEBOOKS if p.name[:2] in ("01", "07")]) == []
+
+
+@pytest.mark.parametrize("fails", [False, True])
+def test_an_interrupted_or_failed_prefetch_ends_the_run_and_its_processes(repo, tmp_path, fails):
+    write_notebook(repo, "02_record", RECORD_B, USES_STAGES)
+    (repo / "sitecustomize.py").write_text(SLOW_PREFETCH)
+    before = committed(repo)
+    running = tmp_path / "prefetch_running"
+    proc = start(repo, PREFETCH_RUNNING=str(running), **(dict(PREFETCH_FAILS="1") if fails else {}))
+    with killed_afterwards(proc, running):
+        assert wait_for(running, proc), "the prediction stages were never computed"
+        if not fails:
+            proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        assert time.monotonic() - t0 < 20, "the run must end within seconds"
+        assert proc.returncode != 0 and committed(repo) == before
+        if fails:
+            assert "RuntimeError: no data" in err, err
+            assert "reproduce failed while computing the prediction stages of pendulum (exit code 3" in err, err
+        else:
+            assert "reproduce interrupted while computing the prediction stages of pendulum" in err, err
+        assert gone_within(pid_in(running), 10), "the prefetch outlived the run"

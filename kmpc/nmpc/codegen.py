@@ -94,15 +94,15 @@ def compiled(fun, what="model"):
     return ca.external(name, _COMPILED[key])
 
 
-def _compile_c(stem, sources, what):
+def _compile_c(stem, sources, what, flags=GCC_FLAGS):
     """The path of a shared library ``<stem>_<digest>.so`` in ``build/casadi/`` compiled from
     ``sources``, ``[(relative path, bytes)]`` (the ``.c`` files compiled, each header found next to its
-    file), its digest taken over every path, every text and the compiler flags."""
+    file), by gcc with ``flags``, its digest taken over every path, every text and the flags."""
     from ..profiles import ROOT
 
     folder = ROOT / "build" / "casadi"
     content = b"".join(path.encode() + b"\0" + text for path, text in sources)
-    digest = hashlib.sha256(content + " ".join(GCC_FLAGS).encode()).hexdigest()[:20]
+    digest = hashlib.sha256(content + " ".join(flags).encode()).hexdigest()[:20]
     lib = folder / f"{stem}_{digest}.so"
     if lib.exists():
         return str(lib)
@@ -116,7 +116,7 @@ def _compile_c(stem, sources, what):
             (pathlib.Path(tmp) / path).write_bytes(text)
         c_files = [str(pathlib.Path(tmp) / path) for path, _ in sources if path.endswith(".c")]
         out = pathlib.Path(tmp) / "lib.so"
-        res = subprocess.run(["gcc", *GCC_FLAGS, *c_files, "-o", str(out), "-lm"], capture_output=True, text=True)
+        res = subprocess.run(["gcc", *flags, *c_files, "-o", str(out), "-lm"], capture_output=True, text=True)
         if res.returncode != 0:
             raise RuntimeError(f"gcc failed to compile the MPC ({what}):\n{res.stderr[-2000:]}")
         os.replace(out, lib)
