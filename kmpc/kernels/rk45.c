@@ -207,7 +207,9 @@ int kmpc_plant_hold(const double *x, const double *u, double dt, int samples, do
     int rejected = 0;
     if (h_abs < min_step) h_abs = min_step;
     for (;;) {
-      if (h_abs < min_step) return KMPC_TOO_SMALL_STEP;
+      /* h_abs == 0: where denormals flush to zero (a library linked with -ffast-math in the process, as
+         the NMPC's are), min_step at t = 0 is 0 and a step that shrinks to 0 would loop for ever */
+      if (h_abs < min_step || h_abs == 0) return KMPC_TOO_SMALL_STEP;
       if (isnan(h_abs)) return KMPC_NOT_FINITE;
       t_new = t + h_abs;
       if (t_new - t_bound > 0) t_new = t_bound;

@@ -1,4 +1,6 @@
-"""``python -m kmpc bench``: per-step NMPC solve time of the paper-style formulation against ours, in one run.
+"""``python -m kmpc bench``: speed, measured before and after a change, in one run. ``--part nmpc`` (here):
+per-step NMPC solve time of the paper-style formulation against ours; ``--part plant`` and ``--part training``
+(:mod:`kmpc.study.bench_pipeline`): the compiled true plant against scipy's, and the training step.
 
 Both solve the same problem at the same sequence of states (taken from a closed loop driven by
 the reference formulation); each warm-starts from its own previous solution. Each formulation goes
@@ -18,7 +20,7 @@ from ..profiles import ENV_VAR, PROFILES, get_profile
 from ..results import clean, versions, write_atomic
 from ..simulation import controller, plant_hold, reference_window
 from ..systems import SYSTEMS, make_system
-from . import stages
+from . import bench_pipeline, stages
 
 REFERENCE = "Opti/MX/IPOPT (reference)"
 
@@ -65,18 +67,27 @@ def run(system_name="pendulum", steps=200, profile=None):
 
 
 def add_parser(subparsers):
-    b = subparsers.add_parser("bench", help="NMPC solve times: paper-style formulation against ours")
-    b.add_argument("--system", default="pendulum", choices=sorted(SYSTEMS))
-    b.add_argument("--steps", type=int, default=200)
+    b = subparsers.add_parser("bench", help="speed, measured before and after: NMPC solve times (paper-style "
+                              "formulation against ours), the compiled true plant, the training step")
+    b.add_argument("--part", default="nmpc", choices=("nmpc", "plant", "training"),
+                   help="nmpc (default): NMPC solve times; plant: compiled RK45 against scipy's; training: "
+                        "the written-out RK4 step against odeint's, and an epoch of train")
+    b.add_argument("--system", default="pendulum", choices=sorted(SYSTEMS), help="(nmpc) the system")
+    b.add_argument("--steps", type=int, help="nmpc: MPC steps (200); plant: random calls per system "
+                   f"({bench_pipeline.PLANT_CALLS}); training: timed Adam steps ({bench_pipeline.TRAINING_STEPS})")
+    b.add_argument("--epochs", type=int, default=bench_pipeline.TRAINING_EPOCHS, help="(training) epochs timed")
     b.add_argument("--profile", choices=sorted(PROFILES), help=f"default ${ENV_VAR}, else quick")
     b.set_defaults(main=main)
 
 
 def main(args):
+    if args.part != "nmpc":
+        return bench_pipeline.main(args)
+    steps = 200 if args.steps is None else args.steps
     prof = get_profile(args.profile)
-    out = run(args.system, args.steps, prof)
+    out = run(args.system, steps, prof)
     ref = out[REFERENCE]["median_ms"]
-    print(f"{args.system}: ensemble NMPC (EnKNODE Different), {args.steps} MPC steps, same state sequence, one run")
+    print(f"{args.system}: ensemble NMPC (EnKNODE Different), {steps} MPC steps, same state sequence, one run")
     print(f"{'formulation':44s} {'median ms':>10s} {'p90 ms':>8s} {'p99 ms':>8s} {'worst ms':>9s} {'speed-up':>9s} "
           f"{'max rel du':>11s} {'>1e-5':>6s} {'fails':>6s} {'>period':>8s}")
     for n, r in out.items():
@@ -85,5 +96,5 @@ def main(args):
               f"{r['over_period']:8d}")
     path = prof.out_dir / f"bench_{args.system}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(path, json.dumps(clean(dict(steps=args.steps, versions=versions(), results=out)), indent=1))
+    write_atomic(path, json.dumps(clean(dict(steps=steps, versions=versions(), results=out)), indent=1))
     print(f"written to {path}")

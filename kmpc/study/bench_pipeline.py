@@ -1,0 +1,180 @@
+"""``python -m kmpc bench --part plant|training``: two speed-ups, each against the route it replaced, in one run.
+
+``plant``: the compiled true plant :func:`kmpc.plant.plant_hold` (``kernels/rk45.c``) against scipy's ``solve_ivp``
+(:func:`kmpc.plant.plant_hold_scipy`), per call and in agreement. ``training``: an Adam step by the written-out RK4
+(:func:`kmpc.knode.one_step`) against torchdiffeq's ``odeint``, and an epoch of :func:`kmpc.knode.train` without and
+with ``keep_best_epoch`` (its full-set evaluation). Times are only compared within a run, never asserted in tests.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+from dataclasses import replace
+from timeit import repeat
+
+import numpy as np
+import torch
+from torchdiffeq import odeint
+
+from ..knode import make_ensemble, one_step, train
+from ..plant import plant_hold, plant_hold_scipy
+from ..profiles import PROFILES, ROOT, get_profile
+from ..results import clean, versions, write_atomic
+from ..systems import make_system
+from .stages import scaled
+
+SAMPLES = {"pendulum": 1, "quadrotor": 10}  # samples per plant call: one sample, one MPC step
+PLANT_CALLS, TRAINING_STEPS, TRAINING_EPOCHS = 500, 150, 10  # the defaults
+
+
+def best_time(fun, times=3):
+    """The shortest of ``times`` wall times of ``fun()`` [s]."""
+    return min(repeat(fun, number=1, repeat=times))
+
+
+def random_calls(system, rng, n):
+    """``n`` plant calls ``(x, u)``: the pendulum over a full turn and fast rates, any torque; the quadrotor
+    anywhere, moving and turning at any attitude, any thrust, moments of the whole or a tenth of their range."""
+    for _ in range(n):
+        if system.name == "pendulum":
+            yield rng.uniform(-np.pi, np.pi, 2) * [1, 4], rng.uniform(system.u_min, system.u_max)
+        else:
+            x = system.hover_state(rng.uniform(-2, 2, 3))
+            x[3:6], x[10:13] = rng.uniform(-2, 2, 3), rng.uniform(-3, 3, 3)
+            q = rng.normal(size=4)
+            x[6:10] = q / np.linalg.norm(q)
+            yield x, rng.uniform(system.u_min, system.u_max) * np.r_[1.0, np.full(3, rng.choice([1.0, 0.1]))]
+
+
+# a nominal-MPC closed loop's plant calls, recorded in a process of its own: the NMPC's libraries are built with
+# -ffast-math, and loading one turns on flush-to-zero (FTZ/DAZ) for the rest of the process
+_CLOSED_LOOP = """import sys, numpy as np
+from kmpc.nmpc import PredictionModel
+from kmpc.simulation import run_task
+from kmpc.systems import make_system
+out = {}
+for name, k in %r.items():
+    s = make_system(name)
+    o = run_task(s, PredictionModel("nominal", "nominal"), np.random.default_rng(1), int(sys.argv[1]) * k * s.dt)
+    out[name + "_x"], out[name + "_u"] = o["x"][:-1:k], o["u"][::k]
+np.savez(sys.argv[2], **out)""" % SAMPLES
+
+
+def run_plant(n=PLANT_CALLS):
+    """Per system: the time of a call [us] of either plant at the states and inputs of a nominal-MPC closed loop
+    (min(n, 300) calls, best of 3 passes), and over ``n`` random calls the share of bitwise-identical results
+    and the largest absolute difference. The closed loop runs in a subprocess, so this process keeps the
+    arithmetic it had (plain IEEE, unless an NMPC was loaded before)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([sys.executable, "-c", _CLOSED_LOOP, str(min(n, 300)), f"{tmp}/loop.npz"],
+                       check=True, cwd=ROOT)
+        loop = dict(np.load(f"{tmp}/loop.npz"))
+    out = {}
+    for name, samples in SAMPLES.items():
+        s = make_system(name)
+        pairs = list(zip(loop[name + "_x"], loop[name + "_u"]))
+        scipy_us, compiled_us = (best_time(lambda: [f(s, x, u, samples) for x, u in pairs]) / len(pairs) * 1e6
+                                 for f in (plant_hold_scipy, plant_hold))
+        res = [(plant_hold(s, x, u, samples), plant_hold_scipy(s, x, u, samples))
+               for x, u in random_calls(s, np.random.default_rng(7), n)]
+        out[name] = dict(samples=samples, calls_timed=len(pairs), scipy_us=scipy_us, compiled_us=compiled_us,
+                         ratio=scipy_us / compiled_us, random_calls=n,  # bitwise: the sign of zero included
+                         share_bitwise=float(np.mean([a.tobytes() == b.tobytes() for a, b in res])),
+                         max_abs_diff=float(max(np.max(np.abs(a - b)) for a, b in res)))
+    return out
+
+
+def synthetic_data(system):
+    """The training split's size of random transitions ``(x, u, x_next)`` (as many samples as the case study's)."""
+    c = system.config.data
+    rng = np.random.default_rng(0)
+    M = int(round(c.train_fraction * c.samples))
+    x, u = rng.standard_normal((M, system.nx)) * 0.3, rng.standard_normal((M, system.nu)) * 0.1
+    if system.name == "quadrotor":
+        x[:, 6] += 1  # near the upright attitude
+    return x, u, x + 0.01 * rng.standard_normal(x.shape)
+
+
+def run_training(steps=TRAINING_STEPS, epochs=TRAINING_EPOCHS):
+    """Per system, the case study's widths, batch size and Adam settings: an Adam step [ms] by either RK4 route
+    (alternating, best of 2 rounds of ``steps``), and whether their losses and gradients are bitwise equal; an
+    epoch of ``train`` [s] (over ``epochs``) without and with ``keep_best_epoch``; and the paper profile's
+    training time of one ensemble [s], its epochs times that epoch time."""
+    out = {}
+    for name in SAMPLES:
+        s = make_system(name)
+        c = s.config.training
+        x, u, xn = synthetic_data(s)
+        X, U, Y = (torch.as_tensor(a)[:c.batch_size] for a in (x, u, xn))
+        t = torch.tensor([0.0, s.dt], dtype=X.dtype)
+        routes = {"one_step": lambda ens: one_step(s, ens, X, U, s.dt),
+                  "odeint": lambda ens: odeint(lambda _, Z: s.f(Z, U) + ens.residual(Z, U), X.expand(ens.L, *X.shape),
+                                               t, method="rk4", options=dict(step_size=s.dt))[-1]}
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # as train does
+        grads, steppers = {}, {}
+        for route, predict in routes.items():
+            ens = make_ensemble(s, c.widths, 0, x, u)  # the same initial weights for both routes
+            opt = torch.optim.Adam(ens.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+
+            def adam_steps(predict=predict, ens=ens, opt=opt, n=steps):
+                for _ in range(n):
+                    opt.zero_grad()
+                    loss = ((predict(ens) - Y) ** 2).sum(-1).mean(-1)
+                    loss.sum().backward()
+                    opt.step()
+                return [loss.detach()] + [p.grad.clone() for p in ens.parameters()]
+            grads[route], steppers[route] = adam_steps(n=1), adam_steps  # the first step's loss and gradients
+        rounds = [{r: best_time(f, 1) / steps * 1e3 for r, f in steppers.items()} for _ in range(2)]
+        step_ms = {r: min(d[r] for d in rounds) for r in routes}
+        torch.set_num_threads(threads)
+        epoch_s = [best_time(lambda: train(s, make_ensemble(s, c.widths, 0, x, u), x, u, xn,
+                                           replace(c, epochs=epochs, keep_best_epoch=keep), seed=0), 1) / epochs
+                   for keep in (False, True)]
+        paper_epochs = scaled(c.epochs, PROFILES["paper"].epoch_scale)
+        out[name] = dict(samples=len(x), batch_size=c.batch_size, widths=c.widths,
+                         step_ms_one_step=step_ms["one_step"], step_ms_odeint=step_ms["odeint"],
+                         step_ratio=step_ms["odeint"] / step_ms["one_step"],
+                         bitwise_equal=all(torch.equal(a, b) for a, b in zip(grads["one_step"], grads["odeint"])),
+                         epoch_s=epoch_s[0], epoch_s_keep_best=epoch_s[1], keep_best_ratio=epoch_s[1] / epoch_s[0],
+                         paper_epochs=paper_epochs, paper_s=paper_epochs * epoch_s[0],
+                         paper_s_keep_best=paper_epochs * epoch_s[1])
+    return out
+
+
+# the printed tables: (header, key, format) per column, one row per system
+COLUMNS = dict(
+    plant=(("samples", "samples", "d"), ("scipy us", "scipy_us", ".1f"), ("compiled us", "compiled_us", ".2f"),
+           ("ratio", "ratio", ".0f"), ("bitwise", "share_bitwise", ".2%"), ("max |diff|", "max_abs_diff", ".3g")),
+    training=(("one_step ms", "step_ms_one_step", ".2f"), ("odeint ms", "step_ms_odeint", ".2f"),
+              ("ratio", "step_ratio", ".3f"), ("bitwise", "bitwise_equal", ""), ("epoch s", "epoch_s", ".3f"),
+              ("keep_best epoch s", "epoch_s_keep_best", ".3f"), ("ratio", "keep_best_ratio", ".2f"),
+              ("paper epochs", "paper_epochs", "d"), ("paper s", "paper_s", ".0f"),
+              ("keep_best paper s", "paper_s_keep_best", ".0f")))
+
+
+def main(args):
+    """Run ``args.part`` (``plant`` or ``training``), print its table and write ``bench_<part>.json``."""
+    prof = get_profile(args.profile)
+    if min(1 if args.steps is None else args.steps, args.epochs) < 1:
+        raise SystemExit("python -m kmpc bench: --steps and --epochs must be at least 1")
+    if args.part == "plant":
+        sizes = dict(random_calls=PLANT_CALLS if args.steps is None else args.steps)
+        out = run_plant(sizes["random_calls"])
+        print(f"true plant, scipy's solve_ivp RK45 against the compiled rk45.c, one run: time per call at a "
+              f"closed loop's calls, agreement over {sizes['random_calls']} random calls")
+    else:
+        sizes = dict(steps=TRAINING_STEPS if args.steps is None else args.steps, epochs=args.epochs)
+        out = run_training(**sizes)
+        print(f"KNODE training, one run: an Adam step by the written-out RK4 (one_step) against odeint's "
+              f"({sizes['steps']} steps), an epoch of train without and with keep_best_epoch ({args.epochs} epochs)")
+    columns = COLUMNS[args.part]
+    print(f"{'system':10s}" + "".join(f" {h:>{max(len(h), 8)}}" for h, _, _ in columns))
+    for name, r in out.items():
+        print(f"{name:10s}" + "".join(f" {format(r[k], f):>{max(len(h), 8)}}" for h, k, f in columns))
+    path = prof.out_dir / f"bench_{args.part}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps(clean(dict(sizes, versions=versions(), results=out)), indent=1))
+    print(f"written to {path}")
