@@ -111,3 +111,12 @@ def test_clean_removes_stale_entries_only(copy):
     assert not any(map(current, r["removed"])), "an entry the current code points to was removed"
     assert all(map(current, r["kept"])), "a stale entry was kept"
     assert {f"pendulum_{stage}" for stage in ALL} <= {n.split(".")[0] for n in r["kept"]}
+
+
+def test_the_simulating_stages_follow_the_plants_code():
+    """The true plant (kmpc/plant.py and its C kernel) is part of what data, test sets and closed loops run."""
+    from kmpc.study.stages import PACKAGE, STAGES, _source_files
+
+    for stage in ("data", "test", "closed_loop"):
+        files = {p.relative_to(PACKAGE).as_posix() for m in STAGES[stage].modules for p in _source_files(m)}
+        assert {"plant.py", "kernels/rk45.c", "simulation.py", "nmpc/kernels/mlp.c"} <= files, stage

@@ -37,7 +37,7 @@ from .cluster import run_tasks
 
 STAGE = dict(data=1, test=2, closed_loop=3, train=4)
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent
-SIMULATION_CODE = ("systems", "simulation", "nmpc", "stability", "casadi_bridge")  # what a closed loop runs
+SIMULATION_CODE = ("systems", "plant", "kernels", "simulation", "nmpc", "stability", "casadi_bridge")  # what a closed loop runs
 
 
 @dataclass(frozen=True)
