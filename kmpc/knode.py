@@ -128,22 +128,7 @@ def make_ensemble(system, widths, seed, x, u):
     return KnodeEnsemble(system.nx, system.nu, widths, seeds, z.mean(0), std)
 
 
-def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
-    """Adam on the paper's loss, mean over samples of ``||x_hat_next - x_next||^2``, per model, with the
-    settings of ``config`` (a :class:`kmpc.params.TrainConfig`: epochs, lr, weight decay, batch size,
-    and the switches below), one RK4 step of ``system.dt``.
-
-    The batch loss is the *sum* of the L models' losses, so each model sees exactly its own gradient.
-    An epoch's loss is the mean of its mini-batch losses (weighted by the batches' sizes), read off
-    the training steps. With ``keep_best_epoch`` the full training loss of each model is evaluated
-    after every epoch instead (a forward pass over all samples: measured, half the pendulum's training
-    time), and each model keeps the weights of its best epoch (at the paper's learning rates Adam can
-    jump out of a very low loss late in training: measured on the quadrotor, 1e-9 to 1e-5); otherwise
-    each model keeps its last.
-    ``full_batch``: one Adam step per epoch on all samples. ``bootstrap``: each model trains on its own
-    resample (with replacement) of the samples, drawn from ``seed`` (the deep-ensembles recipe).
-    Returns the per-epoch training loss of each model, ``(epochs, L)``.
-    """
+def _check_training_inputs(x, u, x_next, config):
     for name, a in (("x", x), ("u", u), ("x_next", x_next)):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"training data {name} holds NaN or inf: clean the data set before training")
@@ -151,6 +136,22 @@ def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
         raise ValueError(f"x, u, x_next must have the same number of samples, got {len(x)}, {len(u)}, {len(x_next)}")
     if config.epochs < 1 or config.batch_size < 1:
         raise ValueError(f"epochs and batch_size must be >= 1, got {config.epochs} and {config.batch_size}")
+
+
+def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
+    """Adam on the paper's loss, mean over samples of ``||x_hat_next - x_next||^2``, per model, with the
+    settings of ``config`` (a :class:`kmpc.params.TrainConfig`: epochs, lr, weight decay, batch size,
+    and the switches below), one RK4 step of ``system.dt``.
+
+    The batch loss is the *sum* of the L models' losses, so each model sees exactly its own gradient.
+    An epoch's loss is the mean of its mini-batch losses (by size). ``keep_best_epoch``: each model's
+    full training loss after every epoch instead (a pass over all samples: half the pendulum's
+    training time), and each model keeps its best epoch's weights (Adam can jump out of a very low
+    loss late: measured on the quadrotor, 1e-9 to 1e-5), else its last. ``full_batch``: one Adam step
+    per epoch on all samples. ``bootstrap``: each model trains on its own resample (with replacement)
+    of the samples, drawn from ``seed`` (deep ensembles). Returns the epoch losses, ``(epochs, L)``.
+    """
+    _check_training_inputs(x, u, x_next, config)
     epochs, dt, M, L = config.epochs, system.dt, len(x), ensemble.L
     batch_size = M if config.full_batch else config.batch_size
     X, U, Y = (torch.as_tensor(a, dtype=DTYPE) for a in (x, u, x_next))
