@@ -9,6 +9,9 @@ QP solvers, the seam: a class built as ``cls(layout)`` (a built :class:`Structur
 ``start`` a :class:`QpStart`; the solution a dict with ``x``, ``lam_a``, ``lam_x``; ``None`` when it
 failed) and ``failures``, its failed attempts; registered in ``QP_SOLVERS`` under the name
 ``MpcConfig.solver`` gives. A new solver is a new class and a registry entry.
+
+:class:`Convexifier`: the same QP with its Hessian made convex on the null space of the dynamics, for
+the SQP's iterations far from the solution (solved by qrqp).
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ QP_MAX_ITER = 200    # active-set iterations per QP (bounds the worst case)
 HPIPM_INF = 1e8      # HPIPM's infinity (1e20 stalls its interior point)
 HPIPM_MAX_ITER = 15  # interior-point iterations per QP (measured: 4-6 in the quadrotor's steady tracking)
 PROXIMAL = 1e-6      # the proximal term of the last QP retry (changes the step, not the SQP's solution)
+CONVEX_FLOOR = 1e-8  # a mirrored eigenvalue's least magnitude, relative to the largest (bounds the conditioning)
 NO_BOUND = 1e20      # CasADi's conic interface reads bounds beyond this as none
 
 
@@ -207,8 +211,9 @@ class Qrqp:
     OPTIONS = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
                "max_iter": QP_MAX_ITER}
 
-    def __init__(self, layout):
-        self.qrqp = ca.conic("nmpc_qp", "qrqp", layout.sparsity, self.OPTIONS)
+    def __init__(self, layout, sparsity=None):
+        """``sparsity``: of the QPs it solves, default ``layout.sparsity``."""
+        self.qrqp = ca.conic("nmpc_qp", "qrqp", layout.sparsity if sparsity is None else sparsity, self.OPTIONS)
         self.failures = 0
 
     def solve(self, d, start):
@@ -260,6 +265,107 @@ class ProximalGaussNewton:
             return sol
         self.failures += 1
         return None
+
+
+def _vector(v):
+    """The column ``v`` (a CasADi DM) as a numpy vector (its nonzeros when dense: 5x faster than ``full``)."""
+    return np.array(v.nonzeros()) if v.is_dense() else np.asarray(v).ravel()
+
+
+def _nonzeros(sparsity, rows, cols):
+    """The indices of the entries ``(rows[i], cols[i])`` among ``sparsity``'s nonzeros (-1: none)."""
+    r, c = sparsity.get_triplet()
+    where = {(i, j): k for k, (i, j) in enumerate(zip(r, c))}
+    return np.array([where.get((i, j), -1) for i, j in zip(rows, cols)], dtype=int)
+
+
+class Convexifier:
+    """The QP of ``qpdata`` made convex where its Hessian is not, as IPOPT's inertia correction does
+    for its Newton steps: the Hessian reduced to the null space of the linearised dynamics (``x_0``
+    fixed, the states eliminated: ``(N nu, N nu)`` in the inputs), when it has negative eigenvalues,
+    has them replaced by their absolute values (at least ``CONVEX_FLOOR`` times the largest), by a
+    change of the inputs' block alone. That block is dense over the horizon, so ``qp`` (qrqp of that
+    sparsity) solves the convexified QPs. The slack has no curvature and is not in the dynamics."""
+
+    def __init__(self, layout):
+        self.layout = layout
+        nx, nu, N, nw = layout.system.nx, layout.system.nu, layout.config.N, layout.nw
+        iu = layout.iu.ravel()
+        rows, cols = np.repeat(iu, iu.size).tolist(), np.tile(iu, iu.size).tolist()
+        h, a = layout.sparsity["h"], layout.sparsity["a"]
+        self.sparsity = h + ca.Sparsity.triplet(nw, nw, rows, cols)
+        bounds, (hr, hc) = layout.off + [nw], (np.array(i) for i in h.get_triplet())
+        self._blocks = []  # H is block diagonal by stage: (first row, size, its nonzeros, their rows, columns)
+        for first, end in zip(bounds[:-1], bounds[1:]):
+            at = np.flatnonzero((hr >= first) & (hr < end))
+            self._blocks.append((first, end - first, at, hr[at] - first, hc[at] - first))
+        self._h_out = _nonzeros(self.sparsity, *h.get_triplet())  # where they go in the convexified H
+        self._inputs_out = _nonzeros(self.sparsity, rows, cols)   # the inputs' block there, row-major
+        jr = [k * nx + i for k in range(N) for i in range(nx) for _ in range(nx + nu)]
+        jc = [layout.off[k] + j for k in range(N) for _ in range(nx) for j in range(nx + nu)]
+        self._jacobians = _nonzeros(a, jr, jc).reshape(N, nx, nx + nu)  # the dynamics rows' [A_k B_k]
+        self._jacobians[self._jacobians < 0] = a.nnz()  # a structural zero reads the 0 appended to A's nonzeros
+        self.qp = Qrqp(layout, {"h": self.sparsity, "a": a})
+        self._tol = 1e-6 * layout.scale  # of keeps_bounds
+
+    def reduced_hessian(self, d):
+        """``Z' H Z (N nu, N nu)`` of the QP data ``d``: ``Z (nw, N nu)`` the null space of the
+        linearised dynamics, the states' sensitivities to the inputs through the stages' Jacobians."""
+        L, nx, nu, N = self.layout, self.layout.system.nx, self.layout.system.nu, self.layout.config.N
+        J = np.append(d[2].nonzeros(), 0.0)[self._jacobians]
+        Z, S = np.zeros((L.nw, N * nu)), np.zeros((nx, N * nu))
+        Z[L.iu.ravel(), np.arange(N * nu)] = 1.0
+        for k in range(N):
+            S = J[k, :, :nx] @ S
+            S[:, k * nu:(k + 1) * nu] += J[k, :, nx:]
+            Z[L.off[k + 1]:L.off[k + 1] + nx] = S
+        h, Hr = np.asarray(d[0].nonzeros()), np.zeros((N * nu, N * nu))
+        for k, (first, size, at, rows, cols) in enumerate(self._blocks):  # small products: a large one
+            Hk = np.zeros((size, size))                                      # goes multi-threaded, slowly
+            Hk[rows, cols] = h[at]
+            Zk = Z[first:first + size, :(k + 1) * nu]  # the inputs after stage k do not reach it
+            Hr[:(k + 1) * nu, :(k + 1) * nu] += Zk.T @ (Hk @ Zk)
+        return Hr
+
+    def solve(self, qp, d, start, convexify):
+        """``(solution, convexified)`` of the QP data ``d`` (solution ``None``: failed): by the QP solver
+        ``qp``; the convexified QP's by qrqp instead with ``convexify``, or, out of steady tracking, once
+        ``qp`` failed or stepped outside the bounds (a nonconvex QP it could not solve), should the
+        Hessian not be convex."""
+        convex = self.data(d) if convexify else None
+        sol = qp.solve(d, start) if convex is None else self.qp.solve(convex, start)
+        if not convexify and not start.steady and not self.keeps_bounds(sol, d):
+            convex = self.data(d)
+            if convex is not None:
+                sol = self.qp.solve(convex, start)
+        return sol, convex is not None
+
+    def keeps_bounds(self, sol, d):
+        """Whether the QP solution ``sol`` (``None``: failed) keeps the step bounds of ``d``, to 1e-6 of
+        the input range (measured: qrqp reported indefinite QPs solved with steps 5-50 outside them)."""
+        if sol is None:
+            return False
+        dw = _vector(sol["x"])
+        return bool(np.all(dw >= _vector(d[5]) - self._tol) and np.all(dw <= _vector(d[6]) + self._tol))
+
+    def data(self, d):
+        """The QP data ``d`` with the Hessian convexified, or ``None`` when its reduced Hessian is positive
+        definite already (``d`` is then the convex QP itself)."""
+        Hr = self.reduced_hessian(d)
+        try:
+            np.linalg.cholesky(Hr)  # positive definite: the QP is convex (and Cholesky costs a tenth of eigh)
+            return None
+        except np.linalg.LinAlgError:
+            pass
+        ev, V = np.linalg.eigh(Hr)
+        if ev[0] >= 0.0:
+            return None
+        floor = CONVEX_FLOOR * float(np.max(np.abs(ev)))
+        shift = np.where(ev < 0.0, np.maximum(-ev, floor) - ev, 0.0)
+        h = np.zeros(self.sparsity.nnz())
+        h[self._h_out] = d[0].nonzeros()
+        h[self._inputs_out] += ((V * shift) @ V.T).ravel()
+        return (ca.DM(self.sparsity, h),) + tuple(d[1:])
 
 
 QP_SOLVERS = {"qrqp": Qrqp, "hpipm": HpipmFirst}  # MpcConfig.solver -> QP solver class(layout)

@@ -4,13 +4,24 @@ compiled C function per problem (:class:`kmpc.nmpc.qp.StructuredQp`).
 * Warm start: the previous primal-dual solution shifted by one step, the new tail simulated.
 * Each iteration solves one QP with the solver ``config.solver`` names (:data:`kmpc.nmpc.qp.QP_SOLVERS`);
   an iteration whose QP fails every retry is retried with the Gauss-Newton Hessian and a proximal term.
+* Where the exact Hessian is not convex on the null space of the dynamics, the QP is convexified
+  (:class:`kmpc.nmpc.qp.Convexifier`: its negative curvature mirrored, solved by qrqp) when the SQP
+  shows it is far off: the first iteration from a start that is not steady tracking, an iteration
+  after a step the merit cut short or a QP that failed, or after a convexified step of at least
+  ``SMALL_STEP``; and at once, out of steady tracking, when the QP solver fails or steps outside the
+  bounds. Measured on the pendulum's transients (start-up, command changes; the terminal set out of
+  reach, its multiplier at the penalty weight): qrqp took the indefinite QPs' whole budget or
+  reported steps 5-50 outside the input bounds as solved, and the SQP wandered. Near the solution
+  the exact Hessian keeps the convergence quadratic; a solve from steady tracking with full steps and
+  QPs that solve never convexifies (its steps are bitwise those without).
 * Stops when the step, scaled by the input range, is below ``config.tol``, or when quadratic
   convergence predicts the next one below ``config.predicted_tol`` (exact Hessian;
   :class:`ContractionPredictor`): measured, two iterations on most steps of steady tracking (one
   where the warm start is close enough: the quick profile's pendulum), first inputs within 5e-7
   (relative) of the reference.
 * The worst case is bounded: at most ``config.max_iter`` SQP iterations (``RECOVERY_BUDGET`` times as
-  many for the first solve and after a failed step), ``QP_MAX_ITER`` active-set and
+  many for the first solve, after a failed step and once a step is at least ``SMALL_STEP``: a start far
+  from the solution, where convexified steps converge linearly), ``QP_MAX_ITER`` active-set and
   ``HPIPM_MAX_ITER`` interior-point iterations per QP, and ``config.time_budget`` seconds of wall time
   if set (off in the studies, so that their numbers do not depend on the machine's load). A step that
   does not converge within them gets a second opinion from :class:`kmpc.nmpc.ReferenceNmpc` (not
@@ -28,14 +39,14 @@ import numpy as np
 from .base import Nmpc
 from .codegen import compiled
 from .derivatives import step_function
-from .qp import ProximalGaussNewton, QpStart, StructuredQp, qp_solver_class
+from .qp import Convexifier, ProximalGaussNewton, QpStart, StructuredQp, qp_solver_class
 from .reference import ReferenceNmpc
 
 C_REUSE = 4        # solves in a row that may stop on the last solve's measured contraction (keeps C current)
 STEADY_STEPS = 3   # a solve that converged within this many steps measured a contraction for the next
-RECOVERY_BUDGET = 3  # SQP budget factor for a start that is not a converged plan (start-up, recovery)
+RECOVERY_BUDGET = 3  # SQP budget factor for a start that is not a converged plan (start-up, recovery) or far off
 SECOND_OPINION_ITER = 100  # IPOPT's budget when it re-solves a step the SQP could not
-SMALL_STEP = 1e-3  # a full step below this (scaled) is taken without a line search: SQP converges there
+SMALL_STEP = 1e-3  # a step below this (scaled) is near the solution: full steps, no line search, no convexifying
 
 
 @dataclass
@@ -67,13 +78,14 @@ class ContractionPredictor:
         """No measured contraction: the next solve measures its own."""
         self.C, self.uses = None, 0
 
-    def converged(self, steps, t, tol):
-        """``steps``: this solve's scaled step sizes so far; ``t``: the last step's length."""
+    def converged(self, steps, t, tol, newton=0):
+        """``steps``: this solve's scaled step sizes so far; ``t``: the last step's length; ``newton``: the
+        first of ``steps`` in the exact-Hessian tail (a convexified step measures no contraction)."""
         n = steps[-1]
         if self.C is not None and self.uses < C_REUSE and t == 1.0 and n < SMALL_STEP and self.C * n ** 2 < tol:
             self.uses += 1
             return True
-        if len(steps) >= 2 and steps[-2] > 0 and n < 1e-2:
+        if len(steps) - newton >= 2 and steps[-2] > 0 and n < 1e-2:
             C = n / steps[-2] ** 2
             if C * n ** 2 < tol:
                 self.C, self.uses = (C, 0) if len(steps) <= STEADY_STEPS else (None, 0)
@@ -117,6 +129,7 @@ class CompiledNmpc(Nmpc, method="fast"):
         exact = self.config.hessian == "exact"
         self.layout = StructuredQp(self.system, self.config).build(self.model, self.dt, exact)
         self.qp, self.proximal = solver(self.layout), ProximalGaussNewton(self.layout)
+        self.convexifier = Convexifier(self.layout) if exact else None
         self.sim = compiled(step_function(self.system, self.model, self.dt), self.model.name)
         self.predictor = ContractionPredictor()
         self._pd = None  # the last primal-dual solution (w, mu, lam_a, lam_x)
@@ -169,11 +182,12 @@ class CompiledNmpc(Nmpc, method="fast"):
         exact, zero = self.config.hessian == "exact", np.zeros((self.system.nx, self.N))
         steady, failures = self._steady, self.stats["qp_failures"]
         it, steps, nu, d = 0, [], 0.0, None  # d: the QP data at x.w, when the line search has computed them
+        convexify, newton = exact and not steady, 0  # newton: the first step after the last convexified one
         while it < budget:
             if deadline is not None and it and time.perf_counter() > deadline:
                 return False, "over the wall-time budget", it, x
-            it += 1
-            sol, d = self._qp_step(x, p, x.lam_dyn if exact else zero, steady, d)
+            it, before = it + 1, self.stats["qp_failures"]
+            sol, d, convexified = self._qp_step(x, p, x.lam_dyn if exact else zero, steady, d, convexify)
             steady = steady and self.stats["qp_failures"] == failures
             if sol is None:
                 return False, "QP failed (every retry)", it, x
@@ -185,27 +199,35 @@ class CompiledNmpc(Nmpc, method="fast"):
             scale = self.layout.scale.copy()
             scale[self.layout.islk] = max(1.0, abs(x.w[self.layout.islk]))
             steps.append(float(np.max(np.abs(t * dw) / scale)))
+            if steps[-1] >= SMALL_STEP:  # a start far from the solution, as at start-up
+                budget = max(budget, RECOVERY_BUDGET * self.config.max_iter)
+            # far off (see the module): a step the merit cut short, a failed QP, a long convexified step
+            failed = self.stats["qp_failures"] != before
+            convexify = exact and (t < 1.0 or failed or (convexified and steps[-1] >= SMALL_STEP))
+            newton = len(steps) if convexified else newton  # a convexified step measures no contraction
             if self.config.rti:
                 return True, "one real-time iteration", it, x
-            if exact and self.predictor.converged(steps, t, self.config.predicted_tol):
+            if exact and not convexified and self.predictor.converged(steps, t, self.config.predicted_tol, newton):
                 return True, "converged", it, x
             if steps[-1] < self.config.tol:
                 self.predictor.converged_by_size(steps)
                 return True, "converged", it, x
         return False, "iteration budget reached", it, x
 
-    def _qp_step(self, x, p, lam_dyn, steady, d=None):
-        """One SQP step's QP ``(solution, data)`` (``(None, None)`` if every retry fails): the QP solver,
-        then the Gauss-Newton QP with a proximal term. ``d``: the QP data at ``x.w`` if already computed."""
+    def _qp_step(self, x, p, lam_dyn, steady, d=None, convexify=False):
+        """One SQP step's QP ``(solution, data, convexified)`` (``(None, None, False)`` if every retry fails):
+        the QP solver (through :meth:`kmpc.nmpc.qp.Convexifier.solve` for the exact Hessian), then the
+        Gauss-Newton QP with a proximal term. ``d``: the QP data at ``x.w`` if already computed."""
         if d is None:
             d = self.layout.qpdata(x.w, p, x.mu, lam_dyn)
         start = QpStart(x.lam_a, x.lam_x, steady)
-        sol = self.qp.solve(d, start)
+        cv = self.convexifier
+        sol, convexified = (self.qp.solve(d, start), False) if cv is None else cv.solve(self.qp, d, start, convexify)
         if sol is None:
             d = self.layout.qpdata(x.w, p, x.mu, np.zeros_like(lam_dyn))
             sol = self.proximal.solve(d, start)
-        self.stats["qp_failures"] = self.qp.failures + self.proximal.failures
-        return (sol, d) if sol is not None else (None, None)
+        self.stats["qp_failures"] = self.qp.failures + self.proximal.failures + (cv.qp.failures if cv else 0)
+        return (sol, d, convexified) if sol is not None else (None, None, False)
 
     def _line_search(self, x, dw, qp_a, p, refs, nu, d, exact, zero):
         """:func:`line_search` from ``x`` along ``dw``; the trial's QP data use the QP's multipliers ``qp_a``."""
@@ -225,8 +247,7 @@ class CompiledNmpc(Nmpc, method="fast"):
 
     def _second_opinion(self, x0, Xr, Ur, P):
         """The reference formulation (IPOPT, exact Hessian) from the shifted last plan, at most
-        ``SECOND_OPINION_ITER`` iterations: ``(X, U, slack)`` if it solves, else ``None``. Needed on the
-        pendulum's transients, where the full-step SQP meets indefinite QPs it cannot solve."""
+        ``SECOND_OPINION_ITER`` iterations: ``(X, U, slack)`` if it solves, else ``None``."""
         if self._reference is None:
             self._reference = ReferenceNmpc(self.system, self.model, self.config, self.dt, SECOND_OPINION_ITER)
         ok, _, X, U, sl = self._reference.plan(x0, Xr, Ur, P, self._warm)
