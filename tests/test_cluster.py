@@ -1,10 +1,12 @@
-"""Closed-loop runs on a Dask cluster give the same numbers as on local processes."""
+"""Closed-loop runs on a Dask cluster give the same numbers as on local processes; local workers run one BLAS thread."""
+import os
+
 import numpy as np
 import pytest
 
 from kmpc.nmpc import PredictionModel
 from kmpc.study import stages
-from kmpc.study.cluster import run_tasks, scheduler_address
+from kmpc.study.cluster import SCHEDULER_VAR, run_tasks, scheduler_address
 from kmpc.systems import make_system
 
 
@@ -30,3 +32,16 @@ def test_a_bad_scheduler_address_is_a_clear_error(monkeypatch):
     monkeypatch.setenv("KMPC_SCHEDULER", "localhost")
     with pytest.raises(ValueError, match="not a scheduler address"):
         scheduler_address()
+
+
+def _blas_threads(_):
+    import os
+
+    return os.environ.get("OPENBLAS_NUM_THREADS")
+
+
+def test_local_workers_run_one_blas_thread_and_the_parent_keeps_its_environment(monkeypatch):
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv(SCHEDULER_VAR, raising=False)
+    assert run_tasks(_blas_threads, [0, 1], processes=2) == ["1", "1"]
+    assert "OPENBLAS_NUM_THREADS" not in os.environ

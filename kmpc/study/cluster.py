@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+from contextlib import contextmanager
 
 from ..progress import progress
 
 SCHEDULER_VAR = "KMPC_SCHEDULER"
+# one BLAS/OpenMP thread per worker: two workers with the default two threads each oversubscribe two
+# cores (measured: closed-loop runs 10 % faster in wall time, bitwise the same)
+ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def scheduler_address():
@@ -33,7 +37,7 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None):
     scheduler = scheduler_address() if scheduler is None else scheduler
     if scheduler is None:
         out = [None] * len(tasks)
-        with mp.get_context("spawn").Pool(processes) as pool:
+        with _environment(ONE_THREAD), mp.get_context("spawn").Pool(processes) as pool:
             for i, value in progress(pool.imap_unordered(_indexed, [(fn, i, t) for i, t in enumerate(tasks)]),
                                      total=len(tasks), desc=desc):
                 out[i] = value
@@ -51,6 +55,21 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None):
     finally:
         if client is not scheduler:
             client.close()
+
+
+@contextmanager
+def _environment(values):
+    """``os.environ`` with ``values`` set while the workers are spawned (they read it at start), then as it was."""
+    before = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _indexed(args):
