@@ -157,7 +157,7 @@ def prediction_mse(system, model, traj, N):
 
 def solver_summary(runs, period=None):
     """Per controller: share of MPC steps with the terminal slack active, failed steps (fallback used),
-    median, p99 and worst solve time, and (given the MPC ``period`` in s) the share of solves slower
+    steps that IPOPT's second opinion solved (where the runs record it), median, p99 and worst solve time, and (given the MPC ``period`` in s) the share of solves slower
     than the period, i.e. that would have missed their deadline on this machine."""
     out = {}
     for n, rs in runs.items():
@@ -166,6 +166,8 @@ def solver_summary(runs, period=None):
                       fallbacks=int(sum(r["fallback"].sum() for r in rs)), mpc_steps=int(t.size),
                       median_solve_ms=1e3 * float(np.median(t)), p99_solve_ms=1e3 * float(np.percentile(t, 99)),
                       worst_solve_ms=1e3 * float(t.max()))
+        if all("second_opinion" in r for r in rs):
+            out[n]["second_opinions"] = int(sum(r["second_opinion"].sum() for r in rs))
         if period is not None:
             out[n]["over_period_pct"] = 100 * float(np.mean(t > period))
     return out

@@ -76,7 +76,7 @@ def closed_loop(system, controller, x0, x_ref, steps=None):
     ``system.control_every`` samples and its input is held in between.
 
     Returns states ``x (steps+1, nx)``, inputs ``u (steps, nu)``, the reference, and per MPC step the
-    terminal slack, whether the fallback was used and the solve time.
+    terminal slack, whether the fallback was used, whether IPOPT's second opinion solved it, and the solve time.
     """
     steps = len(x_ref) - 1 if steps is None else steps
     every = system.control_every
@@ -84,16 +84,17 @@ def closed_loop(system, controller, x0, x_ref, steps=None):
     U = np.zeros((steps, system.nu))
     X[0] = x0
     n_mpc = -(-steps // every)
-    slack, fail, times = np.zeros(n_mpc), np.zeros(n_mpc, bool), np.zeros(n_mpc)
+    slack, fail, second, times = np.zeros(n_mpc), np.zeros(n_mpc, bool), np.zeros(n_mpc, bool), np.zeros(n_mpc)
     controller.nmpc.reset()
     for k in range(0, steps, every):
         u, info = controller(X[k], reference_window(x_ref, k, controller.N, every))
         i = k // every
-        slack[i], fail[i], times[i] = info.slack, info.fallback, info.solve_time
+        slack[i], fail[i], second[i], times[i] = info.slack, info.fallback, info.second_opinion, info.solve_time
         n = min(every, steps - k)
         U[k:k + n] = u
         X[k + 1:k + 1 + n] = plant_hold(system, X[k], u, n)
-    return dict(x=X, u=U, x_ref=x_ref[: steps + 1], slack=slack, fallback=fail, solve_time=times)
+    return dict(x=X, u=U, x_ref=x_ref[: steps + 1], slack=slack, fallback=fail, second_opinion=second,
+                solve_time=times)
 
 
 def controller(system, model, method="fast", **overrides):

@@ -86,8 +86,20 @@ def test_nominal_mpc_regression(pendulum):
     ctl = TrackingController(pendulum, PredictionModel("nominal", "nominal"))
     x_ref = np.tile([0.2, 0.0], (31, 1))
     out = closed_loop(pendulum, ctl, np.array([0.1, 0.0]), x_ref)
-    assert not out["fallback"].any()
+    assert not out["fallback"].any() and not out["second_opinion"].any()
     np.testing.assert_allclose(out["x"][-1], REGRESSION_FINAL_STATE, rtol=0, atol=1e-6)
+
+
+def test_a_step_ipopt_solves_is_counted_as_a_second_opinion(pendulum, monkeypatch):
+    """The SQP forced to fail: IPOPT's second opinion solves the step, the closed loop records it and the
+    solver summary counts it (the report's solver table shows that count)."""
+    from kmpc import metrics
+
+    ctl = TrackingController(pendulum, PredictionModel("nominal", "nominal"))
+    monkeypatch.setattr(ctl.nmpc, "_iterate", lambda x, *args: (False, "forced failure", 1, x))
+    out = closed_loop(pendulum, ctl, np.array([0.1, 0.0]), np.tile([0.2, 0.0], (7, 1)))
+    assert out["second_opinion"].all() and not out["fallback"].any()
+    assert metrics.solver_summary({"nominal": [out]})["nominal"]["second_opinions"] == out["second_opinion"].size
 
 
 REGRESSION_FINAL_STATE = np.array([0.18044548213482403, 0.05093959797170957])

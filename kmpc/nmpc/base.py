@@ -59,6 +59,7 @@ class SolveInfo:
     fallback: bool = False
     X: np.ndarray | None = None
     U: np.ndarray | None = None
+    second_opinion: bool = False  # solved by IPOPT after the SQP could not (:class:`kmpc.nmpc.CompiledNmpc`)
 
 
 class Nmpc:
@@ -147,7 +148,8 @@ class Nmpc:
             if sl > 1e-6:
                 self.stats["slack_active"] += 1
         return np.clip(u0, self.system.u_min, self.system.u_max), SolveInfo(
-            ok, str(stats.get("return_status", "")), sl, dt, int(stats.get("iter_count", -1)), not ok, X, U)
+            ok, str(stats.get("return_status", "")), sl, dt, int(stats.get("iter_count", -1)), not ok, X, U,
+            ok and bool(stats.get("second_opinion", False)))
 
     def _fallback(self, u_ref):
         """A failed solve, counted: the shifted previous plan's first input (the plan shifted for the

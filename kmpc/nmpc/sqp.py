@@ -163,7 +163,7 @@ class CompiledNmpc(Nmpc, method="fast"):
                                              np.zeros(self.layout.nw)), False
                 self._steady = False
                 self.stats["iterations"].append(it)
-                return True, {"return_status": "solved by IPOPT (second opinion)", "iter_count": it}, X2, U2, sl2
+                return True, {"return_status": "solved by IPOPT (second opinion)", "iter_count": it, "second_opinion": True}, X2, U2, sl2
         # after a failed step the next one starts from this one's start, the last converged plan shifted:
         # a failed iterate can be far off (measured: QPs that fail from it in the steps after)
         self._pd = (x.w, x.mu, x.lam_a, x.lam_x) if ok else start

@@ -100,16 +100,17 @@ def baseline_lines(results):
 
 
 def solver_lines(results):
-    lines = ["| seed | study | controller | MPC steps | failed steps (fallback used) | terminal slack active [%] | "
-             "median solve [ms] | p99 solve [ms] | worst solve [ms] | slower than the MPC period [%] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| seed | study | controller | MPC steps | failed steps (fallback used) | solved by IPOPT's second opinion | "
+             "terminal slack active [%] | median solve [ms] | p99 solve [ms] | worst solve [ms] | "
+             "slower than the MPC period [%] |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s, d in results.items():
         for study, where in [("F3 pendulum", ("F3_cl_plots", "steady_state")), ("F4 quadrotor", ("F4_cl_quad", "solver"))]:
             for name, row in (lookup(d, where) or {}).items():
                 if "mpc_steps" in row:
                     p99 = f"{row['p99_solve_ms']:.1f}" if "p99_solve_ms" in row else "not recorded"
                     over = f"{row['over_period_pct']:.1f}" if "over_period_pct" in row else "not recorded"
-                    lines.append(f"| {s} | {study} | {name} | {row['mpc_steps']} | {row['fallbacks']} | "
+                    second = row.get("second_opinions", "not recorded")
+                    lines.append(f"| {s} | {study} | {name} | {row['mpc_steps']} | {row['fallbacks']} | {second} | "
                                  f"{row['slack_active_pct']:.1f} | {row['median_solve_ms']:.1f} | {p99} | "
                                  f"{row['worst_solve_ms']:.0f} | {over} |")
     return lines
