@@ -109,10 +109,38 @@ def test_a_paper_seed_sees_the_other_seeds_and_a_partial_run_adds_up(repo):
     assert "Seeds: 0, 1." in (repo / "figures" / "REPORT.md").read_text(), "the report is written on the committed one"
     assert (repo / "build" / "paper" / "seed1" / "notebooks" / "03_report.ipynb").exists()
 
-    (seed1 / "results.json").write_text(json.dumps(dict(kept=1, profile="paper", seed=1)))
+    (seed1 / "results.json").write_text(json.dumps(results(seed1) | dict(kept=1)))
     run = kmpc(repo, "reproduce", "--profile", "paper", "--first-seed", "1", "--only", "02")
     assert run.returncode == 0, run.stderr
     assert {"kept", "B", "run_partial"} <= set(results(seed1)), "a partial run starts from the committed results"
+
+
+def test_a_run_resumes_where_the_results_of_this_code_end_and_never_mixes_in_other_code(repo):
+    run = kmpc(repo, "reproduce", "--profile", "quick")
+    assert run.returncode == 0, run.stderr
+    out = repo / "build" / "quick" / "results.json"
+    made = json.loads(out.read_text())
+    assert set(made["provenance"]) == {"pendulum", "quadrotor"}
+    assert set(made["provenance"]["pendulum"]["closed_loop"]) == {"key", "setup", "code"}
+
+    run = kmpc(repo, "reproduce", "--profile", "quick", "--seeds", "2")
+    assert run.returncode == 0, run.stderr
+    assert "seed 0: its committed results were made by this code" in run.stdout
+    assert json.loads(out.read_text()) == made, "seed 0 was skipped, its results untouched"
+    seed1 = json.loads((repo / "build" / "quick" / "seed1" / "results.json").read_text())
+    assert seed1["provenance"]["pendulum"]["data"]["setup"] == made["provenance"]["pendulum"]["data"]["setup"]
+    assert seed1["provenance"]["pendulum"]["data"]["key"] != made["provenance"]["pendulum"]["data"]["key"]
+
+    with open(repo / "kmpc" / "plant.py", "a") as f:  # the plant's code changes: what the data stage runs
+        f.write("\n# changed\n")
+    run = kmpc(repo, "reproduce", "--profile", "quick", "--only", "02")
+    assert run.returncode != 0 and "made by other code" in run.stderr, run.stderr
+    assert json.loads(out.read_text()) == made, "a partial run never adds to results of other code"
+    run = kmpc(repo, "reproduce", "--profile", "quick")
+    assert run.returncode == 0 and "skipped" not in run.stdout, run.stdout + run.stderr
+    now = json.loads(out.read_text())["provenance"]["pendulum"]
+    assert now["data"]["code"] != made["provenance"]["pendulum"]["data"]["code"]
+    assert now["ensemble"]["code"] != made["provenance"]["pendulum"]["ensemble"]["code"], "its data's code is its own"
 
 
 def test_a_failing_notebook_changes_nothing_committed(repo):
@@ -298,3 +326,11 @@ def test_an_interrupted_or_failed_prefetch_ends_the_run_and_its_processes(repo, 
         else:
             assert "reproduce interrupted while computing the prediction stages of pendulum" in err, err
         assert gone_within(pid_in(running), 10), "the prefetch outlived the run"
+
+
+def test_a_run_during_which_the_code_changes_publishes_nothing(repo):
+    write_notebook(repo, "02_record", RECORD_B, 'open("../kmpc/plant.py", "a").write("\\n# changed mid-run\\n")')
+    before = committed(repo)
+    run = kmpc(repo, "reproduce", "--profile", "quick")
+    assert run.returncode != 0 and "the code or parameters changed while seed 0 ran" in run.stderr, run.stderr
+    assert committed(repo) == before

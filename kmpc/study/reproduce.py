@@ -14,8 +14,8 @@ import hashlib
 import json
 import os
 import pathlib
-import shutil
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -60,6 +60,10 @@ def main(args):
             raise SystemExit(f"python -m kmpc: {err}") from None
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         prof = get_profile(name, seed)
+        if not args.only and not args.fresh and made_by_this_code(prof):
+            print(f"seed {seed}: its committed results were made by this code and these parameters; skipped "
+                  "(--fresh runs it again)")
+            continue
         if args.fresh:
             shutil.rmtree(prof.cache_dir, ignore_errors=True)
         run_seed(prof, notebooks, partial=bool(args.only))
@@ -67,15 +71,40 @@ def main(args):
             print(f"report: {write_report(figures_dir(ROOT))} (and the README's headline table)")
 
 
+def seed_provenance(prof):
+    """``{system: {stage: {"key", "setup", "code"}}}`` (:func:`kmpc.study.stages.provenance`) of every system under
+    ``prof``: what a seed's results record of the code, parameters and sizes that made them."""
+    from ..systems import SYSTEMS, make_system
+    from . import stages
+    return {s: stages.provenance(make_system(s), prof) for s in SYSTEMS}
+
+
+def made_by_this_code(prof):
+    """Whether ``prof``'s committed results are a whole run made by the current code and parameters."""
+    done = load(prof)
+    return "run" in done and done.get("provenance") == seed_provenance(prof)
+
+
 def run_seed(prof, notebooks, partial=False):
     """Run ``notebooks`` for one profile and seed in a staging folder and publish what they wrote; on a failure or an
-    interrupt exit with a message, leaving every committed file as it was and the partial outputs in staging."""
+    interrupt exit with a message, leaving every committed file as it was and the partial outputs in staging.
+    The results record the stages' provenance (:func:`seed_provenance`); a partial run adds only to results made by
+    the same code, and a run during which the code changed publishes nothing."""
+    made_by = seed_provenance(prof)
+    if partial and load(prof) and load(prof).get("provenance") != made_by:
+        raise SystemExit(f"reproduce --only adds to the committed results of seed {prof.seed}, but they were made by "
+                         "other code or parameters (or do not record theirs): run the whole seed instead "
+                         "(without --only); nothing was changed")
     staging, before = stage(prof, partial)
     t0 = time.time()
     with kernel_environment(prof, staging):
         stages_seconds = prefetch(prof, notebooks, staging)
         times = execute_all(prof, notebooks, staging)
         wall = time.time() - t0
+        if seed_provenance(prof) != made_by:
+            raise SystemExit(f"the code or parameters changed while seed {prof.seed} ran (its stage keys differ before "
+                             f"and after): nothing committed was changed; run it again. Partial outputs: {staging}/")
+        record("provenance", made_by, prof)
         if partial:  # partial runs add up: their notebooks' times are merged with the earlier ones
             times = load(prof).get("run_partial", {}).get("notebook_seconds", {}) | times
             wall = float(sum(times.values()))
@@ -352,7 +381,9 @@ def add_parser(subparsers):
     r.add_argument("--seeds", type=int, default=1, help="number of independent seeds to run (default 1)")
     r.add_argument("--first-seed", type=int, default=0,
                    help="first seed (default 0); seeds k >= 1 write to figures/seeds/")
-    r.add_argument("--fresh", action="store_true", help="clear the profile's stage cache first (recompute every stage)")
+    r.add_argument("--fresh", action="store_true",
+                   help="clear the profile's stage cache first (recompute every stage); runs also the seeds whose "
+                        "committed results this code made (else skipped: a run resumes where they end)")
     r.add_argument("--scheduler", metavar="ADDRESS",
                    help="a Dask scheduler (tcp://HOST:8786): the closed-loop runs go to that cluster (default: 2 local "
                         "processes)")

@@ -104,17 +104,33 @@ def _source_digest(spec):
     return h.hexdigest()
 
 
-def stage_key(system, stage, profile):
-    """The cache key of ``stage`` for ``system`` (its name and its config) under ``profile``."""
+def stage_key(system, stage, profile, part="key"):
+    """The cache key of ``stage`` for ``system`` (its name and its config) under ``profile``.
+
+    ``part="setup"``: the same without the seed (the code, the parameters and the profile's sizes: seeds
+    with equal setups may be pooled); ``part="code"``: the stage's code alone, its upstream's included
+    (variants of one code differ in their setup only)."""
+    if part not in ("key", "setup", "code"):
+        raise ValueError(f"part must be 'key', 'setup' or 'code', got {part!r}")
     spec = STAGES[stage]
+    upstream = tuple(stage_key(system, u, profile, part) for u in spec.upstream)
+    if part == "code":
+        return hashlib.sha256(repr((stage, _source_digest(spec), upstream)).encode()).hexdigest()[:20]
     sizes = []
     for name in spec.sizes:
         v = getattr(profile, name)
         sizes.append((name, v.get(system.name) if isinstance(v, dict) else v))
-    text = repr((stage, system.name, profile.name, profile.seed, tuple(sizes),
+    text = repr((stage, system.name, profile.name, profile.seed if part == "key" else None, tuple(sizes),
                  tuple((c, _canon(getattr(system.config, c))) for c in spec.config),
-                 _source_digest(spec), tuple(stage_key(system, u, profile) for u in spec.upstream)))
+                 _source_digest(spec), upstream))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def provenance(system, profile, stages=None):
+    """``{stage: {"key", "setup", "code"}}`` of ``system``'s ``stages`` (default all) under ``profile``: what a
+    stored result records of the stages that made it (:func:`stage_key`)."""
+    return {st: {part: stage_key(system, st, profile, part) for part in ("key", "setup", "code")}
+            for st in (STAGES if stages is None else stages)}
 
 
 def rng(profile, stage, *more):
