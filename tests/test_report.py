@@ -1,10 +1,16 @@
-"""The report is generated, never typed; its verdict rules do what the report says; every claim is defined
-once; seeds are checked."""
+"""The report is generated, never typed; its verdicts follow their intervals as the report says; it pools only seeds
+of one setup and sets beside the claims only a sensitivity study of the same code; every claim is defined once."""
+import json
+import pathlib
+
+import numpy as np
 import pytest
 
 from kmpc.profiles import get_profile
 from kmpc.study.claims import BASELINES, CLAIMS, CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, REGISTRY
-from kmpc.study.report import README, figures_dir, load_results, readme_with_table, render, verdict
+from kmpc.study.report import (README, figures_dir, load_results, pooled, readme_with_table, render,
+                               sensitivity_lines)
+from kmpc.study.verdicts import interval_verdict, summary, yes_no_verdict
 
 
 def test_committed_report_is_what_the_report_command_makes():
@@ -15,14 +21,71 @@ def test_committed_report_is_what_the_report_command_makes():
 
 
 def test_verdict_rules():
-    assert verdict("reduction", 18.1, [20.0, 25.0, 16.0]) == "agrees in direction and size"
-    assert verdict("reduction", 56.2, [28.0, 30.0]) == "agrees in direction only"
-    assert verdict("reduction", 3.8, [-5.0, -2.0, 1.0]) == "disagrees"
-    assert verdict("share", 60.0, [100.0]) == "agrees in direction only"
-    assert verdict("share", 60.0, [40.0]) == "disagrees"
-    assert verdict("yes/no", True, [True, False, True]) == "agrees in 2 of 3 seeds"
-    assert verdict("yes/no", True, [True, True]) == "agrees"
-    assert verdict("reduction", 3.8, [None]) == "not run"
+    assert interval_verdict("reduction", 18.1, 10.0, 30.0) == "agrees"
+    assert interval_verdict("reduction", 18.1, -5.0, 30.0) == "inconclusive"
+    assert interval_verdict("reduction", 56.2, 20.0, 40.0) == "agrees in direction"
+    assert interval_verdict("reduction", 3.8, -1.0, 1.0) == "disagrees (no effect found)"
+    assert interval_verdict("reduction", 3.8, -9.0, -2.0) == "disagrees (the opposite effect)"
+    assert interval_verdict("share", 60.0, 52.0, 58.0) == "agrees in direction"
+    assert interval_verdict("share", 60.0, 10.0, 40.0) == "disagrees (the opposite effect)"
+    assert yes_no_verdict(3, 3)[0] == "inconclusive", "three seeds of three cannot exclude a coin flip"
+    assert yes_no_verdict(5, 5)[0] == "agrees" and yes_no_verdict(0, 5)[0] == "disagrees"
+
+
+def fake_seed(seed, ens, singles, setup="a"):
+    """A seed's results with one reduction claim's per-run values and a provenance of setup ``setup``."""
+    from kmpc.stats import reduction_pct
+    table = {"EnKNODE Equal": list(ens)} | {f"KNODE {i + 1} (w=8)": list(v) for i, v in enumerate(singles)}
+    return {"F1_stats_pen": {"per_trajectory_one_step": table,
+                             "one_step": {"equal_reduction_pct": reduction_pct(np.array(singles), np.array(ens))}},
+            "provenance": {"pendulum": {"data": {"key": f"k{seed}", "setup": setup, "code": setup}}}}
+
+
+def test_the_interval_is_a_stratified_bootstrap_over_seeds_and_their_runs():
+    claim = CLAIMS["F1_equal_vs_individual_median_reduction_pct"]
+    r = np.random.default_rng(0)
+    runs = lambda n, scale: (scale * r.lognormal(0, 0.3, n), r.lognormal(0, 0.3, (5, n)))
+    few = {k: fake_seed(k, *runs(10, 0.8)) for k in range(3)}
+    many = {k: fake_seed(k, *runs(200, 0.8)) for k in range(10)}
+    s_few, s_many = summary(claim, few, 1000), summary(claim, many, 1000)
+    assert s_few["resampled"] == "seeds and runs" and s_few["seeds"] == 3
+    for s in (s_few, s_many):
+        lo, hi = s["interval"]
+        assert lo <= s["median"] <= hi and s["median"] == np.median(list(s["per_seed"].values()))
+    assert np.ptp(s_many["interval"]) < np.ptp(s_few["interval"]), "more seeds and runs: a narrower interval"
+    assert 10 < s_many["median"] < 30 and s_many["verdict"] == "agrees", "an ensemble 20 % below its singles"
+    assert summary(claim, {0: fake_seed(0, *runs(10, 0.8))} | {1: {}}, 200)["seeds"] == 1, "a seed without the claim"
+
+
+def test_only_seeds_of_one_setup_are_pooled_and_the_others_are_named():
+    r = np.random.default_rng(1)
+    seed = lambda k, setup: fake_seed(k, r.lognormal(0, 0.3, 10), r.lognormal(0, 0.3, (5, 10)), setup)
+    results = {0: seed(0, "new"), 1: seed(1, "new"), 2: seed(2, "old"), 3: {"F1_stats_pen": {}}}
+    keep, excluded = pooled(results)
+    assert list(keep) == [0, 1]
+    assert "made by other code or parameters (pendulum data)" in excluded[2] and "no provenance" in excluded[3]
+    text = render(results, folder=pathlib.Path("no such folder"))
+    assert "Seeds pooled: 0, 1," in text and "Not pooled: seed 2, made by other code" in text
+
+
+def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is_labelled(tmp_path):
+    from kmpc.study import sensitivity, stages
+    from kmpc.study.reproduce import seed_provenance
+    prof = get_profile("paper", 3)
+    for name in sensitivity.SYSTEMS:  # the same keys: the headline variant reads the claims' cached stages
+        assert stages.provenance(sensitivity.variant_system(name, "headline"), prof) == seed_provenance(prof)[name]
+    results = {0: fake_seed(0, [1.0, 2.0], [[2.0, 3.0]] * 5)}
+    value = results[0]["F1_stats_pen"]["one_step"]["equal_reduction_pct"]
+    entry = lambda v, code: {"summary_one_step": {"equal_reduction_pct": v, "different_reduction_pct": 1.0,
+                                                  "different_beats_equal_pct": 50.0},
+                             "provenance": {"data": {"key": "k0", "setup": code, "code": code}}}
+    (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value, "a")}}}))
+    assert "Made by the code of the claims above" in "\n".join(sensitivity_lines(tmp_path, results))
+    (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value + 1, "a")}}}))
+    with pytest.raises(ValueError, match="differs from the claims' results of the same stages"):
+        sensitivity_lines(tmp_path, results)
+    (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value + 1, "b")}}}))
+    assert "Made by other code than the claims above" in "\n".join(sensitivity_lines(tmp_path, results))
 
 
 def test_every_claim_and_baseline_is_defined_once_and_read_from_the_results():

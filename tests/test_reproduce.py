@@ -106,7 +106,8 @@ def test_a_paper_seed_sees_the_other_seeds_and_a_partial_run_adds_up(repo):
     seed1 = repo / "figures" / "seeds" / "seed1"
     assert {"A", "B", "run"} <= set(results(seed1)) and "old" not in results(seed1)
     assert (repo / "figures" / "results.json").read_bytes() == seed0, "another seed's results are left alone"
-    assert "Seeds: 0, 1." in (repo / "figures" / "REPORT.md").read_text(), "the report is written on the committed one"
+    report = (repo / "figures" / "REPORT.md").read_text()
+    assert "Seeds pooled: 0," in report and "seed 1, made by other code" in report, "written on the committed one"
     assert (repo / "build" / "paper" / "seed1" / "notebooks" / "03_report.ipynb").exists()
 
     (seed1 / "results.json").write_text(json.dumps(results(seed1) | dict(kept=1)))

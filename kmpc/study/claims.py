@@ -143,6 +143,7 @@ REGISTRY = (
           _closed("F4 Equal below KNODE-MPC, position MSE [%]", "quadrotor", "position_reduction_equal_pct")),
     Claim("F4_position_mse_reduction_different_pct", F4, "position MSE: median of Different below KNODE-MPC's, by",
           "reduction", 1.7, ("F4_cl_quad", "position_reduction_different_pct"),
+          PerRun(("F4_cl_quad", "position_mse"), DIFFERENT, "position MSE: median of Different below KNODE-MPC's [%]"),
           sensitivity=_closed("F4 Different below KNODE-MPC, position MSE [%]", "quadrotor",
                               "position_reduction_different_pct")),
     Claim("F4_velocity_mse_reduction_equal_pct", F4, "velocity MSE: median of Equal below KNODE-MPC's, by",
@@ -151,6 +152,7 @@ REGISTRY = (
           _closed("F4 Equal below KNODE-MPC, velocity MSE [%]", "quadrotor", "velocity_reduction_equal_pct")),
     Claim("F4_velocity_mse_reduction_different_pct", F4, "velocity MSE: median of Different below KNODE-MPC's, by",
           "reduction", 10.4, ("F4_cl_quad", "velocity_reduction_different_pct"),
+          PerRun(("F4_cl_quad", "velocity_mse"), DIFFERENT, "velocity MSE: median of Different below KNODE-MPC's [%]"),
           sensitivity=_closed("F4 Different below KNODE-MPC, velocity MSE [%]", "quadrotor",
                               "velocity_reduction_different_pct")),
     # "single case: ensembles 1.125 vs singles 1.128 to 1.260"

@@ -5,22 +5,24 @@ for the others) and writes ``figures/REPORT.md``; ``figures/`` follows the outpu
 Nothing in the report is typed by hand: the claims and baselines come from :mod:`kmpc.study.claims`, and
 a test checks that the committed file is what :func:`render` makes from the committed results.
 
-Verdicts. A *number* (a reduction or a share, in %) agrees in direction when our median over the
-seeds lies on the same side of the no-effect value as the paper's (a median exactly at it disagrees) (0 % for a reduction, 50 % for a share of runs); it agrees
-in size too when the paper's value lies inside our range over the seeds widened by a quarter of the
-paper's value. A *yes/no* claim agrees when it holds in every seed, partly when in some.
+Verdicts come from a 95 % interval over seeds (:mod:`kmpc.study.verdicts`). Seeds are pooled only when their
+results were made by the same code, parameters and sizes (the stages' ``setup`` in each results file's
+``provenance``): the largest such group is reported, and every other seed is named with the reason. The
+sensitivity study is set beside the claims only where its entries were made by the same code.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
 
 from ..profiles import PROFILES, ROOT, output_root
 from ..results import write_atomic
-from ..stats import binomial_two_sided_p, bootstrap_reduction, reduction_pct, wilson_interval
+from ..stats import binomial_two_sided_p
 from .claims import BASELINES, CLAIMS, lookup
 from .variants import CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, closed_loop_table, effects, table
+from .verdicts import summaries
 
 PAPER_RUNS = 30  # test runs behind each of the paper's shares
 
@@ -43,22 +45,48 @@ def load_results(folder=None):
     return dict(sorted(out.items()))
 
 
-def verdict(kind, paper, ours):
-    """Verdict of one claim from our per-seed values (``None`` where a seed lacks the number)."""
-    vals = [v for v in ours if v is not None]
-    if not vals:
-        return "not run"
-    if kind == "yes/no":
-        held = sum(bool(v) == bool(paper) for v in vals)
-        return "agrees" if held == len(vals) else ("disagrees" if held == 0 else f"agrees in {held} of {len(vals)} seeds")
-    neutral = 0.0 if kind == "reduction" else 50.0
-    med = float(np.median(vals))
-    if np.sign(med - neutral) != np.sign(paper - neutral):
-        return "disagrees"
-    slack = 0.25 * abs(paper)
-    if min(vals) - slack <= paper <= max(vals) + slack:
-        return "agrees in direction and size"
-    return "agrees in direction only"
+def setup_of(results):
+    """What made one seed's results, seed aside: ``((system, stage, setup), ...)``, ``None`` when not recorded."""
+    made = results.get("provenance")
+    if not made:
+        return None
+    return tuple(sorted((system, stage, keys["setup"]) for system, st in made.items() for stage, keys in st.items()))
+
+
+def code_of(results):
+    """``{(system, stage): code digest}`` of one seed's results (empty when not recorded)."""
+    return {(system, stage): keys["code"] for system, st in (results.get("provenance") or {}).items()
+            for stage, keys in st.items()}
+
+
+def pooled(results):
+    """``(pooled, excluded)``: the largest group of seeds made by one setup (ties: the group of the smallest
+    seed), and ``{seed: why}`` for the others."""
+    groups = {}
+    for seed, d in results.items():
+        groups.setdefault(setup_of(d), []).append(seed)
+    if not groups:
+        return {}, {}
+    best = max(groups, key=lambda g: (len(groups[g]), -min(groups[g])))
+    keep = {k: results[k] for k in groups[best]}
+    excluded = {}
+    for seed, d in results.items():
+        if seed in keep:
+            continue
+        if setup_of(d) is None or best is None:
+            excluded[seed] = "records no provenance" if setup_of(d) is None else "made by other code (the pooled "\
+                "seeds record none)"
+            continue
+        ref = dict(((s, st), k) for s, st, k in best)
+        differ = sorted({f"{s} {st}" for s, st, k in setup_of(d) if ref.get((s, st)) != k})
+        excluded[seed] = "made by other code or parameters (" + ", ".join(differ) + ")"
+    return keep, excluded
+
+
+def made_by(results):
+    """A short digest of the setup that made ``results`` (every seed of a pooled group has the same)."""
+    setup = setup_of(next(iter(results.values()))) if results else None
+    return "not recorded" if setup is None else hashlib.sha256(repr(setup).encode()).hexdigest()[:12]
 
 
 def _fmt(kind, vals):
@@ -74,16 +102,39 @@ def _fmt(kind, vals):
     return f"{med:.1f}", rng
 
 
-def claim_lines(results):
-    """The table of the paper's claims (the README's headline table)."""
-    lines = ["| figure | claim | paper | ours (median) | ours (range) | seeds | verdict |", "|---|---|---|---|---|---|---|"]
+def _pct(v):
+    return "-" if v is None else f"{v:.1f}"
+
+
+def claim_lines(results, summary=None):
+    """The table of the paper's claims (the README's headline table): per claim the median over the seeds, its 95 %
+    interval and the verdict (:mod:`kmpc.study.verdicts`); a yes/no claim as the share of seeds where it holds."""
+    summary = summaries(results) if summary is None else summary
+    lines = ["| figure | claim | paper | ours: median over seeds | 95 % interval | seeds | verdict |",
+             "|---|---|---|---|---|---|---|"]
     for c in CLAIMS.values():
-        ours = [lookup(d, c.ours) for d in results.values()]
-        p = ("yes" if c.paper else "no") if c.kind == "yes/no" else f"{c.paper:.1f}"
-        med, rng = _fmt(c.kind, ours)
-        n = sum(v is not None for v in ours)
-        unit = " [%]" if c.kind != "yes/no" else ""
-        lines.append(f"| {c.figure} | {c.text}{unit} | {p} | {med} | {rng} | {n} | {verdict(c.kind, c.paper, ours)} |")
+        q = summary[c.id]
+        lo_hi = "-" if q["interval"] is None else f"{q['interval'][0]:.1f} .. {q['interval'][1]:.1f}"
+        if c.kind == "yes/no":
+            p = "yes" if c.paper else "no"
+            ours = "-" if q["median"] is None else f"holds in {q['held']} of {q['seeds']} seeds"
+            unit, lo_hi = "", "-" if q["interval"] is None else lo_hi + " % of seeds"
+        else:
+            p, ours, unit = f"{c.paper:.1f}", _pct(q["median"]), " [%]"
+        lines.append(f"| {c.figure} | {c.text}{unit} | {p} | {ours} | {lo_hi} | {q['seeds']} | {q['verdict']} |")
+    return lines
+
+
+def per_seed_lines(results, summary):
+    """Every claim's value in every pooled seed (the numbers the medians and intervals rest on)."""
+    seeds = list(results)
+    lines = ["| claim | " + " | ".join(f"seed {k}" for k in seeds) + " | resampled |",
+             "|---|" + "---|" * (len(seeds) + 1)]
+    for c in CLAIMS.values():
+        q = summary[c.id]["per_seed"]
+        cell = lambda v: ("yes" if v else "no") if isinstance(v, bool) else _pct(v)
+        lines.append(f"| {c.id} | " + " | ".join(cell(q[k]) if k in q else "-" for k in seeds)
+                     + f" | {summary[c.id]['resampled'] or '-'} |")
     return lines
 
 
@@ -117,8 +168,8 @@ def solver_lines(results):
 
 
 def run_lines(results):
-    lines = ["| seed | profile | wall time | notebooks | casadi | torch | control | numpy | python |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| seed | made by (setup) | profile | wall time | notebooks | casadi | torch | control | numpy | python |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for s, d in results.items():
         run = d.get("run") or d.get("run_partial") or {}
         wall = f"{run['total_seconds'] / 60:.1f} min" if "total_seconds" in run else "not recorded"
@@ -126,95 +177,117 @@ def run_lines(results):
             wall += f" ({run['note']})"
         nbs = ", ".join(k[:2] for k in run.get("notebook_seconds", {})) or "-"
         v = d.get("versions", {})
-        lines.append(f"| {s} | {d.get('profile')} | {wall} | {nbs} | {v.get('casadi')} | {v.get('torch')} | "
+        lines.append(f"| {s} | `{made_by({s: d})}` | {d.get('profile')} | {wall} | {nbs} | {v.get('casadi')} | {v.get('torch')} | "
                      f"{v.get('control')} | {v.get('numpy')} | {v.get('python')} |")
     return lines
 
 
+RULES = ("Verdicts (`kmpc.study.verdicts`), with I our 95 % interval, Z no effect (0 % for a reduction, 50 % for a share "
+         "of runs) and P the paper's value: *agrees*: P in I, Z not; *agrees in direction*: neither in I, I on P's side "
+         "of Z; *inconclusive*: both in I; *disagrees*: Z in I and P not (no effect found), or I on the other side of Z "
+         "(the opposite effect). A yes/no claim: the share of seeds where it holds, with its Wilson interval; it agrees "
+         "when the interval lies above 50 %, disagrees below, is inconclusive otherwise.")
+
+
 def render(results, folder=None):
     """The report's Markdown text from ``{seed: results}`` (and ``folder``'s sensitivity study, default
-    :func:`figures_dir`)."""
+    :func:`figures_dir`): the seeds of one setup pooled (:func:`pooled`), the others named."""
+    keep, excluded = pooled(results)
+    summary = summaries(keep)
     lines = ["# Reproduction report: Chee, Hsieh, Matni (L4DC 2023), KNODE ensembles for MPC", "",
              "Generated by `python -m kmpc report` from the committed results of the `paper` profile; do not edit.",
-             f"Seeds: {', '.join(map(str, results)) or 'none'}. Ours: median over the seeds, and the range (min .. max).",
-             "", "## The paper's claims", ""]
-    lines += claim_lines(results)
-    lines += ["", "Verdict rules: a number agrees in direction when our median lies on the paper's side of no effect (0 % for a",
-              "reduction, 50 % for a share of runs) and in size when the paper's value lies within our range over",
-              "the seeds widened by a quarter of the paper's value; a yes/no claim agrees when it holds in every seed.", ""]
-    lines += ["## Verdicts with their statistics", "",
-              "Ours pooled over the seeds' test runs, with a 95 % interval (Wilson for a share of runs, bootstrap over "
-              "runs for a reduction of medians); the paper's own noise where its n = 30 runs allow it.", "",
-              "| figure | claim | paper | the paper's own noise | ours (pooled) | ours, 95 % interval |",
-              "|---|---|---|---|---|---|"]
-    lines += ["| " + " | ".join(r) + " |" for r in statistics_rows(results)]
-    lines += ["", "## Our baselines (the paper does not report them)", ""] + baseline_lines(results)
-    lines += ["", "## Solver statistics (closed loop, per controller)", ""] + solver_lines(results)
+             f"Seeds pooled: {', '.join(map(str, keep)) or 'none'}, made by one setup (code, parameters and sizes: "
+             f"`{made_by(keep)}`). Ours: the median over these seeds, and its 95 % interval from a stratified "
+             "bootstrap (the seeds resampled, and the runs inside each where a claim has per-run values)."]
+    if excluded:
+        lines += ["", "Not pooled: " + "; ".join(f"seed {k}, {why}" for k, why in excluded.items()) + "."]
+    lines += ["", "## The paper's claims", ""] + claim_lines(keep, summary) + ["", RULES, ""]
+    lines += ["## Per seed", "", "The value of each claim in each pooled seed, and what the bootstrap resampled.", ""]
+    lines += per_seed_lines(keep, summary)
+    lines += ["", "## The paper's own noise", "",
+              "What the paper's n = 30 runs allow for its shares of runs: a two-sided binomial test against a coin flip. "
+              "The paper gives no per-run values, so the noise of its reductions cannot be computed.", "",
+              "| figure | claim | paper | the paper's own noise |", "|---|---|---|---|"]
+    lines += [f"| {c.figure} | {c.text} | {c.paper:.1f} | {paper_noise(c.paper)} |"
+              for c in CLAIMS.values() if c.kind == "share"]
+    lines += ["", "## Our baselines (the paper does not report them)", ""] + baseline_lines(keep)
+    lines += ["", "## Solver statistics (closed loop, per controller)", ""] + solver_lines(keep)
     lines += ["", "## Runs", ""] + run_lines(results)
-    lines += sensitivity_lines(figures_dir() if folder is None else folder)
+    lines += sensitivity_lines(figures_dir() if folder is None else folder, keep)
     return "\n".join(lines) + "\n"
 
 
-# ---------------- verdicts with their statistics, and the sensitivity study ----------------
-
-def _share_row(claim, results):
-    """A share of runs pooled over the seeds, with its Wilson interval and the paper's binomial noise."""
-    wins = n = 0
-    for d in results.values():
-        t = lookup(d, claim.per_run.table)
-        if isinstance(t, dict) and claim.per_run.name in t:
-            a, b = np.asarray(t[claim.per_run.name], float), np.asarray(t[claim.per_run.against], float)
-            wins, n = wins + int(np.sum(a < b)), n + a.size
-    if not n:
-        return None
-    k = int(round(claim.paper / 100 * PAPER_RUNS))
+def paper_noise(share):
+    """The paper's share of ``PAPER_RUNS`` runs against a coin flip, in words."""
+    k = int(round(share / 100 * PAPER_RUNS))
     p = binomial_two_sided_p(k, PAPER_RUNS)
-    noise = (f"{k}/{PAPER_RUNS} runs; two-sided binomial p = {p:.2f} against 50 %: "
-             + ("within its own sampling noise of no effect" if p > 0.05 else "distinguishable from a coin flip"))
-    lo, hi = wilson_interval(wins, n)
-    return (claim.figure, claim.per_run.text, f"{claim.paper:.1f}", noise, f"{100 * wins / n:.1f} ({wins}/{n})",
-            f"{lo:.1f} .. {hi:.1f}")
+    return (f"{k}/{PAPER_RUNS} runs; two-sided binomial p = {p:.2f} against 50 %: "
+            + ("within its own sampling noise of no effect" if p > 0.05 else "distinguishable from a coin flip"))
 
 
-def _reduction_row(claim, results):
-    """A reduction of medians below the single models, pooled over the seeds' runs, with a bootstrap interval."""
-    singles, ens = [], []
-    for d in results.values():
-        t = lookup(d, claim.per_run.table)
-        if isinstance(t, dict) and claim.per_run.name in t:
-            singles.append(np.stack([np.asarray(v, float) for k, v in t.items() if k.startswith("KNODE")]))
-            ens.append(np.asarray(t[claim.per_run.name], float))
-    if not ens:
-        return None
-    S, E = np.concatenate(singles, axis=1), np.concatenate(ens)
-    lo, hi = bootstrap_reduction(S, E)
-    return (claim.figure, claim.per_run.text, f"{claim.paper:.1f}", "not computable (the paper gives no per-run values)",
-            f"{reduction_pct(S, E):.1f} ({E.size} runs)", f"{lo:.1f} .. {hi:.1f}")
+# ---------------- the sensitivity study ----------------
 
-
-def statistics_rows(results):
-    """Per claim with per-run values: ours pooled over the seeds' test runs with its 95 % interval, and what
-    the paper's own n = 30 runs allow (a share: is it distinguishable from a coin flip?); shares first."""
-    with_runs = [c for c in CLAIMS.values() if c.per_run is not None]
-    rows = [_share_row(c, results) for c in with_runs if c.kind == "share"]
-    rows += [_reduction_row(c, results) for c in with_runs if c.kind == "reduction"]
-    return [r for r in rows if r is not None]
+def current_study(data, claims):
+    """``(data, excluded)``: the sensitivity study's entries made by the claims' code, and how many were not."""
+    out, excluded = {}, 0
+    for study, block in [("prediction", {k: v for k, v in data.items() if k != "closed_loop"}),
+                         ("closed_loop", data.get("closed_loop", {}))]:
+        for name, systems in block.items():
+            for system, seeds in systems.items():
+                for seed, entry in seeds.items():
+                    code = {(system, st): keys["code"] for st, keys in (entry.get("provenance") or {}).items()}
+                    ref = code_of(next(iter(claims.values()))) if claims else {}
+                    if code and all(ref.get(k) == c for k, c in code.items()):
+                        target = out.setdefault("closed_loop", {}) if study == "closed_loop" else out
+                        target.setdefault(name, {}).setdefault(system, {})[seed] = entry
+                    else:
+                        excluded += 1
+    return out, excluded
 
 
 def _cells(row, labels):  # median [min .. max] over seeds, "-" where a claim was not run
     return ["-" if not row[c] else f"{np.median(row[c]):.1f} [{min(row[c]):.1f} .. {max(row[c]):.1f}]" for c in labels]
 
 
-def sensitivity_lines(folder):
-    """The report's sensitivity section from ``folder/sensitivity.json`` (nothing if it is absent)."""
+def check_headline(study, claims):
+    """The sensitivity study's headline is the claims' by construction (the same stages): raise if any seed both have
+    disagrees in a prediction column that is also a claim or a reported baseline."""
+    for label, q in PREDICTION_COLUMNS.items():
+        where = getattr(q, "ours", None) or getattr(q, "report", None)
+        if where is None:
+            continue
+        head = study.get("headline", {}).get(q.sensitivity.system, {})
+        for seed, entry in head.items():
+            if int(seed) in claims:
+                a = lookup(claims[int(seed)], where)
+                b = lookup(entry, q.sensitivity.key)
+                if a is not None and b is not None and abs(a - b) > 1e-9 * max(1.0, abs(a)):
+                    raise ValueError(f"the sensitivity study's headline ({label}, seed {seed}: {b}) differs from the "
+                                     f"claims' results of the same stages ({a}): the study or the results are stale")
+
+
+def sensitivity_lines(folder, claims=None):
+    """The report's sensitivity section from ``folder/sensitivity.json`` (nothing if it is absent): the entries made
+    by the code of the pooled seeds ``claims``, or, where there are none, the whole study labelled as other code's."""
     path = folder / "sensitivity.json"
     if not path.exists():
         return []
-    data = json.loads(path.read_text())
+    data, claims = json.loads(path.read_text()), claims or {}
+    current, excluded = current_study(data, claims)
+    if current:
+        check_headline(current, claims)
+        data = current
+        made = ("Made by the code of the claims above (its entries' provenance); its headline row is the claims' by "
+                "construction (the same stages)." + (f" {excluded} entries made by other code are left out."
+                                                      if excluded else ""))
+    else:
+        made = ("**Made by other code than the claims above** (its entries record no provenance, or other code's): "
+                "shown as that study found it and never pooled with the claims; its headline row is that code's and "
+                "differs from the claims table. `python -m kmpc sensitivity` on this code sets it beside them.")
     rows, labels = table(data), list(PREDICTION_COLUMNS)
     lines = ["", "## Sensitivity: what the claims depend on", "",
              "Each variant changes one of our choices (`kmpc.study.variants.VARIANTS`); median over the seeds run and the "
-             "range in brackets. Written by `python -m kmpc sensitivity`.", ""]
+             "range in brackets. Written by `python -m kmpc sensitivity`.", "", made, ""]
     if rows:
         lines += ["| variant | what it tests | " + " | ".join(labels) + " | seeds |",
                   "|---|---|" + "---|" * len(labels) + "---|"]

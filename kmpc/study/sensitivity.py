@@ -6,7 +6,8 @@ recomputes exactly the stages it changes (a weights variant reuses the trained e
 variant the data) and never overwrites the headline's entries. :func:`run` evaluates the prediction
 claims (F1, F2) of each (variant, system, seed) as an independent task (local processes or a Dask
 cluster, :mod:`kmpc.study.cluster`), :func:`run_closed_loop` the closed-loop claims (F3, F4); both
-merge them into ``figures/sensitivity.json``, which ``python -m kmpc report`` puts in REPORT.md.
+merge them into ``figures/sensitivity.json``, which ``python -m kmpc report`` puts in REPORT.md. Every entry
+records the provenance of its stages (:func:`kmpc.study.stages.provenance`).
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from .report import figures_dir, write_report
 from .variants import PREDICTION_VARIANTS, VARIANTS, check_known, controller_only, variant_config
 
 SYSTEMS = ("pendulum", "quadrotor")
+PREDICTION_STAGES = ("data", "ensemble", "weights", "test")  # what the prediction study reads
 
 
 def variant_system(system_name, name):
@@ -36,8 +38,10 @@ def _task(args):
     """One (variant, system, seed): the prediction study's summaries under the variant's settings."""
     name, system_name, profile_name, seed = args
     torch.set_num_threads(1)
-    study = stages.prediction_study(variant_system(system_name, name), get_profile(profile_name, seed))
-    return name, system_name, seed, {k: study[k] for k in ("summary_one_step", "summary_n_step")}
+    system, prof = variant_system(system_name, name), get_profile(profile_name, seed)
+    study = stages.prediction_study(system, prof)
+    return name, system_name, seed, {k: study[k] for k in ("summary_one_step", "summary_n_step")} | dict(
+        provenance=stages.provenance(system, prof, PREDICTION_STAGES))
 
 
 def _merge(path, add):
@@ -109,7 +113,10 @@ def run_closed_loop(variants, seeds, systems=SYSTEMS, profile_name="paper", proc
                     if controller_only(VARIANTS[name]) else None
                 runs = stages.closed_loop_runs(system, profile=prof, processes=processes, scheduler=scheduler,
                                                models=models)
-                summary = clean(closed_loop_summary(system, runs))
+                made = stages.provenance(system, prof)
+                if models is not None:  # the models' stages are the headline's
+                    made |= stages.provenance(make_system(system_name), prof, PREDICTION_STAGES)
+                summary = clean(closed_loop_summary(system, runs) | dict(provenance=made))
 
                 def add(data):
                     per_seed = data.setdefault("closed_loop", {}).setdefault(name, {}).setdefault(system_name, {})
