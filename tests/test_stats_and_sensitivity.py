@@ -38,9 +38,21 @@ def test_a_variant_changes_only_its_settings():
     assert case.training.keep_best_epoch is True
     assert replace(case, training=params.PENDULUM.training) == params.PENDULUM
     with pytest.raises(ValueError, match="no such settings"):
-        variant_config(params.PENDULUM, Variant("bad", "", {"plant": {"m_true": 1.0}}))
+        variant_config(params.PENDULUM, Variant("bad", "", {"plants": {"m_true": 1.0}}))
+    with pytest.raises(ValueError, match="no plant parameters"):
+        variant_config(params.PENDULUM, Variant("bad", "", {"plant": {"drag_k1": 1.0}}))
     with pytest.raises(TypeError):
         variant_config(params.PENDULUM, Variant("bad", "", {"training": {"epochz": 1}}))
+
+
+def test_a_mismatch_variant_changes_the_true_plant_alone_and_chaos_the_data_by_1e_12():
+    heavy = variant_config(params.QUADROTOR, VARIANTS["drag-x10"])
+    assert heavy.plant["drag_k1"] == pytest.approx(10 * params.QUADROTOR.plant["drag_k1"])
+    assert replace(heavy, plant=params.QUADROTOR.plant) == params.QUADROTOR
+    light = variant_config(params.PENDULUM, VARIANTS["mass-0.80"])
+    assert light.plant["m_true"] == 0.8 and light.plant["m_nominal"] == params.PENDULUM.plant["m_nominal"]
+    chaos = [variant_config(params.PENDULUM, VARIANTS[f"chaos-{i}"]).data.state_noise for i in range(1, 6)]
+    assert len(set(chaos)) == 5 and max(chaos) <= 5e-12 and params.PENDULUM.data.state_noise == 0.0
 
 
 def test_the_table_reads_every_claim_per_seed():

@@ -22,6 +22,7 @@ class Variant:
     hypothesis: str
     changes: dict                 # {config field: {setting: value}}
     systems: tuple = ("pendulum", "quadrotor")
+    group: str = "choice"         # 'choice': one of our open choices; 'chaos': the training's own noise; 'mismatch'
 
 
 VARIANTS = {v.name: v for v in [
@@ -49,6 +50,19 @@ VARIANTS = {v.name: v for v in [
             "a set that never binds)", {"mpc": {"gamma": 1e9}}),
     Variant("terminal-set-x10", "the terminal set carries much of the closed-loop result (gamma ten times the paper's)",
             {"mpc": {"gamma_scale": 10.0}}),
+    # the training process's own noise: the same data but for a perturbation of 1e-12 (the states' scale is about 1),
+    # each level another one; set beside the spread over seeds
+    *[Variant(f"chaos-{i}", f"the same seed's data perturbed by {i}e-12: how much of a claim is the training itself",
+              {"data": {"state_noise": i * 1e-12}}, group="chaos") for i in range(1, 6)],
+    # beyond the paper: the room single models leave, by the plant-model mismatch
+    Variant("drag-x3", "ensembles pay off when learning leaves room: the quadrotor's unknown drag three times as large",
+            {"plant": {"drag_scale": 3.0}}, ("quadrotor",), "mismatch"),
+    Variant("drag-x10", "ensembles pay off when learning leaves room: the quadrotor's unknown drag ten times as large",
+            {"plant": {"drag_scale": 10.0}}, ("quadrotor",), "mismatch"),
+    Variant("mass-0.80", "ensembles pay off when learning leaves room: the pendulum's true mass 0.8 kg (less mismatch)",
+            {"plant": {"m_true": 0.8}}, ("pendulum",), "mismatch"),
+    Variant("mass-0.40", "ensembles pay off when learning leaves room: the pendulum's true mass 0.4 kg (more mismatch)",
+            {"plant": {"m_true": 0.4}}, ("pendulum",), "mismatch"),
 ]}
 
 
@@ -69,14 +83,22 @@ def check_known(variants):
 
 def variant_config(case, variant):
     """``case`` (a :class:`kmpc.params.CaseStudy`) with ``variant``'s changes (``gamma_scale``: the
-    terminal set's gamma times this factor)."""
-    unknown = set(variant.changes) - {"training", "weights", "data", "mpc"}
+    terminal set's gamma times this factor; ``plant``: physical parameters, ``drag_scale`` the unknown drag's
+    coefficients times this factor)."""
+    unknown = set(variant.changes) - {"training", "weights", "data", "mpc", "plant"}
     if unknown:
         raise ValueError(f"variant {variant.name}: no such settings {sorted(unknown)}")
     changes = {k: dict(v) for k, v in variant.changes.items()}
     if "gamma_scale" in changes.get("mpc", {}):
         changes["mpc"]["gamma"] = case.mpc.gamma * changes["mpc"].pop("gamma_scale")
-    return replace(case, **{k: replace(getattr(case, k), **v) for k, v in changes.items()})
+    plant = changes.pop("plant", {})
+    if "drag_scale" in plant:
+        scale = plant.pop("drag_scale")
+        plant |= {k: case.plant[k] * scale for k in ("drag_k1", "drag_k2")}
+    missing = set(plant) - set(case.plant)
+    if missing:
+        raise ValueError(f"variant {variant.name}: {case.name} has no plant parameters {sorted(missing)}")
+    return replace(case, plant=case.plant | plant, **{k: replace(getattr(case, k), **v) for k, v in changes.items()})
 
 
 # ---------------- reading the merged results ----------------
