@@ -175,3 +175,20 @@ def test_a_controller_variant_runs_its_config_with_the_headline_models(monkeypat
         S.run_closed_loop(["no-terminal-set"], [0], ("pendulum",), "quick", path=tmp_path / "s.json")
     assert len(asked) == 1 and asked[0] is params.PENDULUM, "the models are the headline's"
     assert params.PENDULUM is before and not (tmp_path / "s.json").exists()
+
+
+def test_the_chaos_spread_sets_one_seeds_retrainings_beside_the_seeds():
+    from kmpc.study.report import chaos_lines
+    from kmpc.study.variants import chaos_spread
+    label = "F1 Equal below singles, one-step [%]"
+    entry = lambda v: {"summary_one_step": {"equal_reduction_pct": v, "different_reduction_pct": 1.0,
+                                            "different_beats_equal_pct": 50.0}}
+    data = {"headline": {"pendulum": {"0": entry(30.0), "1": entry(10.0)}}}
+    data |= {f"chaos-{i}": {"pendulum": {"0": entry(30.0 + i)}} for i in range(1, 6)}
+    claims = {k: {"F1_stats_pen": {"one_step": {"equal_reduction_pct": v}}} for k, v in enumerate([30.0, 10.0, -5.0])}
+    s = chaos_spread(data, claims)[label]
+    assert s["chaos"] == [30.0, 31.0, 32.0, 33.0, 34.0, 35.0] and s["seeds"] == [30.0, 10.0, -5.0] and s["seed"] == 0
+    text = "\n".join(chaos_lines(data, claims))
+    assert f"| {label} | 0 | 30.0 .. 35.0 (1.9) | -5.0 .. 30.0 (17.6) | 0.11 | 6 | 3 |" in text
+    del data["chaos-3"]
+    assert label not in chaos_spread(data, claims), "every chaos variant is needed"

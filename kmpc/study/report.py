@@ -21,7 +21,8 @@ from ..profiles import PROFILES, ROOT, output_root
 from ..results import write_atomic
 from ..stats import binomial_two_sided_p
 from .claims import BASELINES, CLAIMS, lookup
-from .variants import CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, closed_loop_table, effects, table
+from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, chaos_spread, closed_loop_table, effects,
+                       table)
 from .verdicts import summaries
 
 PAPER_RUNS = 30  # test runs behind each of the paper's shares
@@ -303,7 +304,29 @@ def sensitivity_lines(folder, claims=None):
         for name in [v for v in VARIANTS if v in cl]:
             n = max((len(v) for v in cl[name].values()), default=0)
             lines.append(f"| {name} | " + " | ".join(_cells(cl[name], labels)) + f" | {n} |")
-    return lines + effect_lines(data)
+    return lines + effect_lines(data) + chaos_lines(data, claims)
+
+
+def chaos_lines(data, claims):
+    """How much of each claim is the training process itself: its spread over retrainings of one seed on data
+    perturbed by 1e-12 beside its spread over the seeds (:func:`kmpc.study.variants.chaos_spread`)."""
+    spread = chaos_spread(data, claims)
+    if not spread:
+        return []
+    lines = ["", "## How much is chaos", "",
+             "One seed retrained on its own data perturbed by 1e-12 .. 5e-12 (the `chaos-*` variants) beside the same seed "
+             "unperturbed: the spread of a claim over these retrainings is the training process's own noise; beside it "
+             "the spread over the seeds. A ratio near 1: the seed changes a claim no more than a perturbation at the "
+             "last digits does.", "",
+             "| claim | seed | over the retrainings: range (sd) | over the seeds: range (sd) | sd ratio | retrainings | seeds |",
+             "|---|---|---|---|---|---|---|"]
+    cell = lambda v: f"{min(v):.1f} .. {max(v):.1f} ({np.std(v, ddof=1):.1f})" if len(v) > 1 else "-"
+    for label, s in spread.items():
+        ratio = (f"{np.std(s['chaos'], ddof=1) / np.std(s['seeds'], ddof=1):.2f}"
+                 if len(s["seeds"]) > 1 and np.std(s["seeds"]) > 0 else "-")
+        lines.append(f"| {label} | {s['seed']} | {cell(s['chaos'])} | {cell(s['seeds'])} | {ratio} | "
+                     f"{len(s['chaos'])} | {len(s['seeds'])} |")
+    return lines
 
 
 def effect_lines(data):

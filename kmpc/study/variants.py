@@ -186,3 +186,27 @@ def effects(data):
                     [value(theirs, k) for k in common], [value(mine, k) for k in common], column.paper,
                     [value(theirs, k) for k in theirs]) | dict(seeds=len(common))
     return out
+
+
+def chaos_spread(data, claims):
+    """``{column label: dict(chaos=[...], seeds=[...])}``: each column's values in the seed the chaos variants ran,
+    from the headline and every ``chaos-*`` variant (the same data but for 1e-12), beside its values over the
+    seeds: the claims' results ``claims`` (``{seed: results}``) where the column is a claim or reported baseline,
+    else the headline's entries. Only columns with at least two chaos values."""
+    from .claims import lookup
+    chaos = [n for n, v in VARIANTS.items() if v.group == "chaos"]
+    out = {}
+    for rows, columns in ((table(data), PREDICTION_COLUMNS), (closed_loop_table(data), CLOSED_LOOP_COLUMNS)):
+        for label, column in columns.items():
+            runs = {n: _summaries(data, n, column) for n in ["headline"] + chaos}
+            seeds = sorted(set.intersection(*[set(runs[n]) for n in chaos]) & set(runs["headline"]), key=int) \
+                if all(runs[n] for n in chaos) else []
+            if not seeds:
+                continue
+            k = seeds[0]
+            values = [reduce(dict.__getitem__, column.sensitivity.key, runs[n][k]) for n in ["headline"] + chaos]
+            where = getattr(column, "ours", None) or getattr(column, "report", None)
+            over = [lookup(d, where) for d in claims.values()] if where is not None and not callable(where) else []
+            over = [v for v in over if v is not None] or rows.get("headline", {}).get(label, [])
+            out[label] = dict(chaos=values, seeds=list(over), seed=int(k))
+    return out
