@@ -201,21 +201,16 @@ def prefetch(prof, notebooks, staging):
     t0 = time.time()
     with open(log, "wb") as out:
         proc = subprocess.Popen([sys.executable, "-c", code], stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
-        stop = threading.Event()
-        handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in STOP_SIGNALS}
-        try:
-            while proc.poll() is None and not stop.wait(0.1):
-                pass
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
+
+        def kill():
             if proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+        stopped = wait_or_stop(lambda: proc.poll() is None, kill)
     text = log.read_text(errors="replace")
     log.unlink()
-    if stop.is_set():
+    if stopped:
         raise SystemExit(f"reproduce interrupted while computing the prediction stages of {', '.join(systems)}: "
                          "nothing committed was changed")
     if proc.returncode != 0:
@@ -225,6 +220,25 @@ def prefetch(prof, notebooks, staging):
     seconds = time.time() - t0
     tqdm.write(f"prediction stages of {', '.join(systems)}: {seconds:.0f} s")
     return seconds
+
+
+def wait_or_stop(running, kill, poll=0.1):
+    """Wait while ``running()``; a SIGINT or SIGTERM meanwhile ends the wait. ``kill()`` runs when the wait was
+    stopped, and also when it ends by an exception (the handlers are restored either way). Returns whether a
+    signal stopped it."""
+    stop = threading.Event()
+    handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in STOP_SIGNALS}
+    done = False
+    try:
+        while running() and not stop.wait(poll):
+            pass
+        done = True
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        if stop.is_set() or not done:
+            kill()
+    return stop.is_set()
 
 
 def compute_stages(profile, seed, tasks):
@@ -315,7 +329,7 @@ def execute(src, dest, sockets):
     km = KillableKernel(kernel_name="python3", kernel_spec_manager=current_interpreter_specs(), transport="ipc",
                         ip=sockets)
     client = NotebookClient(nb, km=km, timeout=None, resources={"metadata": {"path": str(src.parent)}})
-    failure, stop = [], threading.Event()
+    failure = []
     log = open(sockets + ".kernel.log", "wb")  # the kernel process's own output: shown when the notebook fails
 
     def run():
@@ -325,22 +339,19 @@ def execute(src, dest, sockets):
             failure.append(err)
 
     worker = threading.Thread(target=run, name=src.name, daemon=True)
-    handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in STOP_SIGNALS}
+
+    def kill():
+        km.kill()  # the worker then sees a dead (or no) kernel and cleans up
+        worker.join(WORKER_GRACE)
     try:
         worker.start()
-        while worker.is_alive() and not stop.is_set():
-            worker.join(0.1)
-        if stop.is_set():
-            km.kill()  # the worker then sees a dead (or no) kernel and cleans up
-            worker.join(WORKER_GRACE)
+        stopped = wait_or_stop(worker.is_alive, kill)
     finally:
-        for s, h in handlers.items():
-            signal.signal(s, h)
         atexit.unregister(client._cleanup_kernel)  # nbclient's exit hook would wait on a kernel that is gone
         dest.parent.mkdir(parents=True, exist_ok=True)
         nbformat.write(nb, dest)
     log.close()
-    if stop.is_set():
+    if stopped:
         raise KeyboardInterrupt
     if failure:
         print(pathlib.Path(log.name).read_text(errors="replace"), end="", file=sys.stderr)
