@@ -8,7 +8,7 @@ from kmpc import params
 from kmpc.profiles import get_profile
 from kmpc.stats import binomial_two_sided_p, bootstrap_reduction, reduction_pct, wilson_interval
 from kmpc.study.claims import PREDICTION_COLUMNS
-from kmpc.study.variants import PREDICTION_VARIANTS, VARIANTS, Variant, effect, table, variant_config
+from kmpc.study.variants import PREDICTION_VARIANTS, VARIANTS, Variant, effect, headline_band, table, variant_config
 from kmpc.systems import make_system
 
 
@@ -72,21 +72,25 @@ def test_a_controller_variant_scales_the_terminal_set_and_stays_out_of_the_predi
         run(["no-terminal-set"], [0])
 
 
-def test_the_effect_of_a_variant_is_judged_against_the_seed_noise():
-    head = [28.0, 27.0, 35.0]                       # a gap to the paper's 56.2, seed range 8
-    assert effect(head, [50.0, 52.0, 55.0], 56.2)["verdict"] == "closes the gap"
-    assert effect(head, [29.0, 26.0, 36.0], 56.2)["verdict"] == "no effect"
-    assert effect(head, [18.0, 15.0, 20.0], 56.2)["verdict"] == "away from the paper"
-    assert effect(head, [38.0, 30.0, 44.0], 56.2)["verdict"] == "partly"
-    assert effect(head, [80.0, 85.0, 90.0], 56.2)["verdict"] == "past the paper"
-    assert effect([50.0, 60.0, 70.0], [50.0, 61.0, 69.0], 60.0)["verdict"] == "no gap"
-    assert effect([50.0, 60.0, 70.0], [10.0, 20.0, 30.0], 60.0)["verdict"] == "no gap; the variant moves away"
-    # one seed of a variant against the headline's three: the noise is the headline's range over all three
+def test_the_effect_of_a_variant_is_judged_against_the_headlines_interval():
+    head = [28.0, 27.0, 35.0, 30.0, 29.0]           # a gap to the paper's 56.2; the median over seeds 29
+    lo, hi = headline_band(head, 5)
+    assert 27.0 <= lo < 29.0 < hi <= 35.0
+    assert effect(head, [50.0, 52.0, 55.0, 51.0, 49.0], 56.2)["verdict"] == "closes the gap"
+    assert effect(head, [29.0, 26.0, 36.0, 31.0, 28.0], 56.2)["verdict"] == "no effect found"
+    assert effect(head, [18.0, 15.0, 20.0, 17.0, 19.0], 56.2)["verdict"] == "away from the paper"
+    assert effect(head, [38.0, 36.0, 44.0, 39.0, 40.0], 56.2)["verdict"] == "partly"
+    assert effect(head, [80.0, 85.0, 90.0, 84.0, 88.0], 56.2)["verdict"] == "past the paper"
+    wide = [50.0, 60.0, 70.0, 55.0, 65.0]           # its interval holds the paper's 60
+    assert effect(wide, [50.0, 61.0, 69.0, 56.0, 64.0], 60.0)["verdict"] == "no effect found"
+    assert effect(wide, [10.0, 20.0, 30.0, 15.0, 25.0], 60.0)["verdict"] == "no gap; the variant moves it"
+    # one seed of a variant: judged against where one headline seed lands (the band of a median of one seed)
     one = effect([28.0], [29.0], 56.2, headline_all=head)
-    assert one["noise"] == pytest.approx(8.0) and one["verdict"] == "no effect"
-    assert effect([28.0], [50.0], 56.2)["verdict"] == "not judged (one headline seed)"
-    e = effect(head, [50.0, 52.0, 55.0], 56.2)
-    assert e["shift"] == pytest.approx(22.0) and e["noise"] == pytest.approx(8.0)
+    assert one["band"] == pytest.approx((27.0, 35.0)) and one["verdict"] == "no effect found"
+    assert effect([28.0], [50.0], 56.2, headline_all=head)["verdict"] == "closes the gap"
+    assert effect([28.0, 27.0], [50.0, 52.0], 56.2)["verdict"] == "not judged (fewer than 3 headline seeds)"
+    e = effect(head, [50.0, 52.0, 55.0, 51.0, 49.0], 56.2)
+    assert e["shift"] == pytest.approx(21.0) and e["median"] == pytest.approx(51.0)  # changes 22, 25, 20, 21, 20
     with pytest.raises(ValueError, match="same seeds"):
         effect(head, [1.0], 56.2)
 

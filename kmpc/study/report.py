@@ -333,17 +333,19 @@ def effect_lines(data):
     eff = effects(data)
     if not eff:
         return []
-    lines = ["", "What each variant does to the claims with a paper value (`kmpc.study.variants.effect`): the median "
-             "paired change over the seeds both have (`seeds`), beside the headline's own range over all its seeds; "
-             "'closes the gap': every seed moves towards the paper and the median lands within half the headline's "
-             "distance of it; 'partly': towards it by less; 'past the paper': beyond it by more than half the gap; "
-             "'no effect': the change is within the seed range; 'no gap': the headline's seeds already bracket the "
-             "paper's value. A closed-loop variant run on one seed is judged on that seed's change against "
-             "the headline's range over three.", "", "| variant | claim | change | seed range | effect | seeds |",
-             "|---|---|---|---|---|---|"]
+    lines = ["", "What each variant does to the claims with a paper value (`kmpc.study.variants.effect`), judged against "
+             "the headline's interval: the variant's median over its seeds beside the headline's 95 % interval for a "
+             "median of as many seeds (seeds drawn with replacement from the headline's own), which is where a change "
+             "of seed alone puts it. Inside: 'no effect found'. Outside: 'closes the gap' (within half the headline's "
+             "distance of the paper's value), 'partly' (towards it by less), 'past the paper' (beyond it by more than "
+             "half that distance), 'away from the paper'; 'no gap; the variant moves it': the headline's interval "
+             "holds the paper's value and the variant leaves it. The change: the median paired change over the seeds "
+             "both ran.", "", "| variant | claim | variant (median) | change | headline's interval | effect | seeds |",
+             "|---|---|---|---|---|---|---|"]
     for name in [v for v in VARIANTS if v in eff]:
         for claim, e in eff[name].items():
-            lines.append(f"| {name} | {claim} | {e['shift']:+.1f} | {e['noise']:.1f} | {e['verdict']} | {e['seeds']} |")
+            band = f"{e['band'][0]:.1f} .. {e['band'][1]:.1f}" if e["band"] else "-"
+            lines.append(f"| {name} | {claim} | {e['median']:.1f} | {e['shift']:+.1f} | {band} | {e['verdict']} | {e['seeds']} |")
     return lines
 
 

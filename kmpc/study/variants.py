@@ -14,6 +14,7 @@ from functools import reduce
 import numpy as np
 
 from .claims import CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS
+from .verdicts import N_BOOT
 
 
 @dataclass(frozen=True)
@@ -128,40 +129,51 @@ def closed_loop_table(data):
     return {name: _row(data, name, CLOSED_LOOP_COLUMNS) for name in data.get("closed_loop", {})}
 
 
-def effect(headline, variant, paper, headline_all=None):
-    """What a variant does to one claim, from per-seed values of the headline and the variant (the same
-    seeds, in order) and the paper's value. Returns ``dict(shift, noise, verdict)``:
+def headline_band(every, n, n_boot=N_BOOT, seed=0):
+    """The 95 % interval of the median of ``n`` seeds drawn with replacement from the headline's per-seed values
+    ``every``: where a variant run on ``n`` seeds lands by a change of seed alone."""
+    every = np.asarray(every, float)
+    draws = np.random.default_rng(seed).integers(0, every.size, (n_boot, n))
+    lo, hi = np.percentile(np.median(every[draws], axis=1), [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def effect(headline, variant, paper, headline_all=None, n_boot=N_BOOT):
+    """What a variant does to one claim, judged against the headline's interval, from per-seed values of the
+    headline and the variant (the same seeds, in order) and the paper's value ``paper``. Returns
+    ``dict(shift, median, band, verdict)`` (``median``: the variant's over its seeds):
 
     * ``shift``: the median over seeds of the paired change ``variant - headline``;
-    * ``noise``: the headline's range over ``headline_all`` (every seed the headline ran, default
-      ``headline``): what a change of seed alone does; with fewer than two seeds nothing is judged;
-    * ``verdict``: ``'closes the gap'`` when every seed moves towards the paper and the variant's median
-      lies within half of the headline's distance from it; ``'no effect'`` when ``|shift|`` is within the
-      seed noise; ``'away from the paper'`` when it moves the other way; ``'past the paper'`` when its
-      median overshoots the paper's value by more than half the gap; else ``'partly'``; ``'no gap'``
-      when the headline's seeds already bracket the paper's value (``'no gap; the variant moves away'``
-      when the variant then moves by more than the seed noise).
+    * ``band``: the headline's 95 % interval for a median of as many seeds as the variant ran
+      (:func:`headline_band`, over ``headline_all``: every seed the headline ran, default ``headline``);
+    * ``verdict``: ``'no effect found'`` when the variant's median lies in ``band``; else ``'away from the paper'``
+      when it lies on the other side of the headline's median than the paper; ``'closes the gap'`` when it lands
+      within half of the headline's distance from the paper; ``'past the paper'`` when it lies beyond the paper by
+      more than that; else ``'partly'``. ``'no gap; the variant moves it'`` when the band holds the paper's value
+      already and the variant leaves it; ``'not judged (fewer than 3 headline seeds)'`` with too few seeds.
     """
     h, v = np.asarray(headline, float), np.asarray(variant, float)
     if h.size == 0 or h.size != v.size:
         raise ValueError(f"need the same seeds for headline and variant, got {h.size} and {v.size} values")
-    d, every = v - h, np.asarray(h if headline_all is None else headline_all, float)
-    shift, noise, gap = float(np.median(d)), float(np.ptp(every)), paper - float(np.median(every))
-    if every.size < 2:
-        verdict = "not judged (one headline seed)"
-    elif every.min() <= paper <= every.max():
-        verdict = "no gap" if abs(shift) <= noise else "no gap; the variant moves away"
-    elif abs(shift) <= noise:
-        verdict = "no effect"
-    elif np.sign(shift) != np.sign(gap):
+    every = np.asarray(h if headline_all is None else headline_all, float)
+    shift, mine, centre = float(np.median(v - h)), float(np.median(v)), float(np.median(every))
+    if every.size < 3:
+        return dict(shift=shift, median=mine, band=None, verdict="not judged (fewer than 3 headline seeds)")
+    lo, hi = headline_band(every, v.size, n_boot)
+    gap = paper - centre
+    if lo <= mine <= hi:
+        verdict = "no effect found"
+    elif lo <= paper <= hi:
+        verdict = "no gap; the variant moves it"
+    elif np.sign(mine - centre) != np.sign(gap):
         verdict = "away from the paper"
-    elif np.all(np.sign(d) == np.sign(gap)) and abs(paper - float(np.median(v))) <= 0.5 * abs(gap):
+    elif abs(paper - mine) <= 0.5 * abs(gap):
         verdict = "closes the gap"
-    elif np.sign(paper - float(np.median(v))) != np.sign(gap):
+    elif np.sign(paper - mine) != np.sign(gap):
         verdict = "past the paper"
     else:
         verdict = "partly"
-    return dict(shift=shift, noise=noise, verdict=verdict)
+    return dict(shift=shift, median=mine, band=(lo, hi), verdict=verdict)
 
 
 def effects(data):
