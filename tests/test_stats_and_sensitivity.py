@@ -111,7 +111,12 @@ def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
                     slack=np.zeros(K), fallback=np.zeros(K, bool))
     runs = {f"KNODE {j}": [run(1.0), run(1.0)] for j in range(1, 4)}
     runs |= {"EnKNODE Equal": [run(0.5), run(0.5)], "EnKNODE Different": [run(1.0), run(1.0)]}
+    assert "position_room_pct" not in closed_loop_summary(quad, runs)   # no true-model MPC: no room measured
+    runs |= {"true": [run(0.5), run(0.5)], "nominal": [run(2.0), run(2.0)]}
     out = closed_loop_summary(quad, runs)
+    # the room: the single models' MSE 1 against the true model's 0.25 (position), 4 against 1 (velocity)
+    assert out["position_room_pct"] == pytest.approx(300.0) and out["velocity_room_pct"] == pytest.approx(300.0)
+    assert out["position_nominal_gap_pct"] == pytest.approx(1500.0)
     assert out["position_reduction_equal_pct"] == pytest.approx(75.0)
     assert out["position_reduction_different_pct"] == pytest.approx(0.0)
     assert out["velocity_reduction_equal_pct"] == pytest.approx(75.0)
@@ -132,8 +137,9 @@ def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():
                     fallback=np.zeros(K, bool))
     runs = {"KNODE 1": [run(1e-3), run(3e-3)], "KNODE 2": [run(2e-3), run(4e-3)],
             "EnKNODE Equal": [run(1e-3), run(1.5e-3)], "EnKNODE Different": [run(2e-3), run(2e-3)],
-            "nominal": [run(1e-2), run(1e-2)]}
+            "nominal": [run(1e-2), run(1e-2)], "true": [run(1e-3), run(1e-3)]}
     out = closed_loop_summary(pen, runs)
+    assert out["ss_room_pct"] == pytest.approx(150.0) and out["ss_nominal_gap_pct"] == pytest.approx(900.0)
     assert out["equal_ss_reduction_pct"] == pytest.approx(100 * (1 - 1.25 / 2.5))
     assert out["different_ss_reduction_pct"] == pytest.approx(100 * (1 - 2 / 2.5))
     assert out["ensembles_lower_median"] == 1.0 and out["ensembles_lower_spread"] == 1.0
@@ -196,3 +202,36 @@ def test_the_chaos_spread_sets_one_seeds_retrainings_beside_the_seeds():
     assert f"| {label} | 0 | 30.0 .. 35.0 (1.9) | -5.0 .. 30.0 (17.6) | 0.11 | 6 | 3 |" in text
     del data["chaos-3"]
     assert label not in chaos_spread(data, claims), "every chaos variant is needed"
+
+
+def test_the_sensitivity_study_resumes_and_reruns_what_other_code_made(tmp_path, monkeypatch):
+    """Entries this code made are kept; one recorded with other provenance is run again; --fresh runs all."""
+    import json
+
+    from kmpc.study import sensitivity, stages
+    ran = []
+
+    def fake_run_tasks(f, tasks, processes, desc, scheduler):
+        ran.append([t[:2] + (t[3],) for t in tasks])
+        for v, s, p, k in tasks:
+            made = stages.provenance(sensitivity.variant_system(s, v), get_profile(p, k), sensitivity.PREDICTION_STAGES)
+            yield v, s, k, dict(summary_one_step={}, provenance=made)
+    monkeypatch.setattr(sensitivity, "run_tasks", fake_run_tasks)
+    path = tmp_path / "sensitivity.json"
+    sensitivity.run(["headline", "four-circles"], [0, 1], "quick", path=path)
+    assert sorted(ran[-1]) == sorted([("headline", "pendulum", 0), ("headline", "pendulum", 1),
+                                      ("headline", "quadrotor", 0), ("headline", "quadrotor", 1),
+                                      ("four-circles", "quadrotor", 0), ("four-circles", "quadrotor", 1)])
+    sensitivity.run(["headline", "four-circles"], [0, 1, 2], "quick", path=path)
+    assert sorted(ran[-1]) == [("four-circles", "quadrotor", 2), ("headline", "pendulum", 2), ("headline", "quadrotor", 2)]
+    data = json.loads(path.read_text())
+    data["headline"]["pendulum"]["1"]["provenance"]["ensemble"]["code"] = "other code"
+    path.write_text(json.dumps(data))
+    sensitivity.run(["headline"], [0, 1, 2], "quick", path=path)
+    assert ran[-1] == [("headline", "pendulum", 1)]
+    assert json.loads(path.read_text())["headline"]["pendulum"]["1"]["provenance"]["ensemble"]["code"] != "other code"
+    n = len(ran)
+    sensitivity.run(["headline"], [0], "quick", path=path)
+    assert len(ran) == n                                   # nothing to do: no task runs at all
+    sensitivity.run(["headline"], [0], "quick", path=path, fresh=True)
+    assert sorted(ran[-1]) == [("headline", "pendulum", 0), ("headline", "quadrotor", 0)]

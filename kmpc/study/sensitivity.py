@@ -53,17 +53,33 @@ def _merge(path, add):
     return data
 
 
-def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path=None):
+def _stored(path):
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def _done(entry, made):
+    """Whether a stored ``entry`` of the study was made by the code, parameters and data of provenance ``made``."""
+    return isinstance(entry, dict) and entry.get("provenance") == clean(made)
+
+
+def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path=None, fresh=False):
     """Run every (variant, system, seed) and merge the summaries into ``path`` (default
-    ``figures/sensitivity.json`` for the paper profile); returns the merged results."""
+    ``figures/sensitivity.json`` for the paper profile); returns the merged results. An entry stored there by
+    this code and these parameters is kept, not run again, unless ``fresh``; one of other code is replaced."""
     check_known(variants)
     controller_variants = [v for v in variants if v not in PREDICTION_VARIANTS]
     if controller_variants:
         raise ValueError(f"variants {controller_variants} change only the controller, not the predictions: "
                          "run them with --closed-loop")
-    tasks = [(v, s, profile_name, k) for v in variants for s in VARIANTS[v].systems for k in seeds]
     path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
-    results = list(run_tasks(_task, tasks, processes, "sensitivity", scheduler))
+    stored, tasks = _stored(path), []
+    for v, s, k in [(v, s, k) for v in variants for s in VARIANTS[v].systems for k in seeds]:
+        made = stages.provenance(variant_system(s, v), get_profile(profile_name, k), PREDICTION_STAGES)
+        if not fresh and _done(stored.get(v, {}).get(s, {}).get(str(k)), made):
+            print(f"sensitivity: {v}, {s}, seed {k}: stored, made by this code; kept (--fresh runs it again)")
+        else:
+            tasks.append((v, s, profile_name, k))
+    results = list(run_tasks(_task, tasks, processes, "sensitivity", scheduler)) if tasks else []
 
     def add(data):
         for name, system_name, seed, summary in results:
@@ -87,6 +103,7 @@ def closed_loop_summary(system, runs):
         table = metrics.steady_state_table(ss, {n: {} for n in ss}, list(ss))
         verdict = metrics.steady_state_verdict(table)
         base = ss[metrics.POOLED]
+        out.update(room(ss, singles, "ss"))
         out.update(equal_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.EQUAL], base),
                    different_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.DIFFERENT], base),
                    ensembles_lower_both=float(verdict["ensembles_lower_median"] and verdict["ensembles_lower_spread"]),
@@ -94,28 +111,56 @@ def closed_loop_summary(system, runs):
     else:
         pos = metrics.part_mse_runs(system, runs, "position")
         vel = metrics.part_mse_runs(system, runs, "velocity")
-        out.update(metrics.mse_reductions(pos, vel, singles))
+        out.update(metrics.mse_reductions(pos, vel, singles) | room(pos, singles, "position") | room(vel, singles, "velocity"))
     return out
 
 
-def run_closed_loop(variants, seeds, systems=SYSTEMS, profile_name="paper", processes=2, scheduler=None, path=None):
+def room(values, singles, kind):
+    """The room learning leaves, from ``values = {controller: (n_runs,)}`` of one metric (lower is better):
+    ``{kind}_room_pct``, how far the single KNODE-MPCs' median (pooled) lies above true-model MPC's, and
+    ``{kind}_nominal_gap_pct``, how far nominal MPC's does (what there is to learn), both in % of true-model
+    MPC's; empty without a true-model MPC among the runs."""
+    if "true" not in values:
+        return {}
+    above = lambda v: float(100 * (np.median(v) / np.median(values["true"]) - 1))
+    out = {f"{kind}_room_pct": above(metrics.pool(values, singles))}
+    if "nominal" in values:
+        out[f"{kind}_nominal_gap_pct"] = above(values["nominal"])
+    return out
+
+
+def closed_loop_provenance(name, system_name, prof):
+    """The provenance of variant ``name``'s closed-loop study of ``system_name`` under ``prof``: its own stages, and
+    for a controller-only variant the headline's trained models' stages."""
+    made = stages.provenance(variant_system(system_name, name), prof)
+    if controller_only(VARIANTS[name]):
+        made |= stages.provenance(make_system(system_name), prof, PREDICTION_STAGES)
+    return made
+
+
+def run_closed_loop(variants, seeds, systems=SYSTEMS, profile_name="paper", processes=2, scheduler=None, path=None,
+                    fresh=False):
     """The closed-loop claims of each (variant, system, seed), one after another, each study's runs as
-    tasks (:func:`kmpc.study.stages.closed_loop_runs`); merged into ``path`` under ``"closed_loop"``."""
+    tasks (:func:`kmpc.study.stages.closed_loop_runs`); merged into ``path`` under ``"closed_loop"``. An entry
+    stored by this code and these parameters is kept unless ``fresh``."""
     check_known(variants)
     path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
     for name in variants:
         for system_name in [s for s in systems if s in VARIANTS[name].systems]:
             for seed in seeds:
                 prof, system = get_profile(profile_name, seed), variant_system(system_name, name)
+                made = closed_loop_provenance(name, system_name, prof)
+                stored = _stored(path).get("closed_loop", {}).get(name, {}).get(system_name, {}).get(str(seed))
+                if not fresh and _done(stored, made):
+                    print(f"sensitivity --closed-loop: {name}, {system_name}, seed {seed}: stored, made by this code; "
+                          "kept (--fresh runs it again)")
+                    continue
                 # only the controller changes: the headline's trained models (the MPC settings are also
                 # read by the data stage, whose nominal MPC must stay the headline's)
                 models = stages.prediction_models(make_system(system_name), prof) \
                     if controller_only(VARIANTS[name]) else None
                 runs = stages.closed_loop_runs(system, profile=prof, processes=processes, scheduler=scheduler,
                                                models=models)
-                made = stages.provenance(system, prof)
-                if models is not None:  # the models' stages are the headline's
-                    made |= stages.provenance(make_system(system_name), prof, PREDICTION_STAGES)
                 summary = clean(closed_loop_summary(system, runs) | dict(provenance=made))
 
                 def add(data):
@@ -140,6 +185,8 @@ def add_parser(subparsers):
     v.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS),
                    help="with --closed-loop: the case studies (default both)")
     v.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://HOST:8786); default 2 local processes")
+    v.add_argument("--fresh", action="store_true",
+                   help="run also the entries figures/sensitivity.json holds from this code (else kept: a run resumes)")
     v.set_defaults(main=main)
 
 
@@ -156,9 +203,9 @@ def main(args):
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     try:
         if args.closed_loop:
-            run_closed_loop(names, seeds, args.systems, "paper", scheduler=args.scheduler)
+            run_closed_loop(names, seeds, args.systems, "paper", scheduler=args.scheduler, fresh=args.fresh)
         else:
-            run(names, seeds, "paper", scheduler=args.scheduler)
+            run(names, seeds, "paper", scheduler=args.scheduler, fresh=args.fresh)
     except ValueError as err:
         raise SystemExit(f"python -m kmpc: {err}") from None
     print(f"report: {write_report(figures_dir(ROOT))}")
