@@ -304,7 +304,53 @@ def sensitivity_lines(folder, claims=None):
         for name in [v for v in VARIANTS if v in cl]:
             n = max((len(v) for v in cl[name].values()), default=0)
             lines.append(f"| {name} | " + " | ".join(_cells(cl[name], labels)) + f" | {n} |")
-    return lines + effect_lines(data) + chaos_lines(data, claims)
+    return lines + effect_lines(data) + chaos_lines(data, claims) + mismatch_lines(data)
+
+
+# the closed-loop metrics of the mismatch sweep: (what, nominal above true, singles above true, Equal's and
+# Different's reduction below the singles), keys of the closed-loop summaries (kmpc.study.sensitivity)
+MISMATCH_METRICS = {
+    "pendulum": [("steady-state error", "ss_nominal_gap_pct", "ss_room_pct", "equal_ss_reduction_pct",
+                  "different_ss_reduction_pct")],
+    "quadrotor": [(f"{part} MSE", f"{part}_nominal_gap_pct", f"{part}_room_pct", f"{part}_reduction_equal_pct",
+                   f"{part}_reduction_different_pct") for part in ("position", "velocity")],
+}
+
+
+def mismatch_rows(data):
+    """``[(system, variant, what, seeds, {key: [value per seed]})]`` of the headline and the mismatch variants'
+    closed-loop entries that measure the room (:data:`MISMATCH_METRICS`)."""
+    closed = data.get("closed_loop", {})
+    names = ["headline"] + [n for n, v in VARIANTS.items() if v.group == "mismatch"]
+    rows = []
+    for system, metrics_ in MISMATCH_METRICS.items():
+        for name in [n for n in names if system in VARIANTS[n].systems and system in closed.get(n, {})]:
+            seeds = {k: e for k, e in closed[name][system].items() if metrics_[0][2] in e}
+            if not seeds:
+                continue
+            for what, *keys in metrics_:
+                rows.append((system, name, what, len(seeds),
+                             {key: [seeds[k][key] for k in sorted(seeds, key=int)] for key in keys}))
+    return rows
+
+
+def mismatch_lines(data):
+    """Where ensembles pay off: for each level of plant-model mismatch, the room the single KNODE-MPCs leave to
+    true-model MPC beside the ensembles' reductions (median [range] over seeds)."""
+    rows = mismatch_rows(data)
+    if not rows:
+        return []
+    cell = lambda v: f"{np.median(v):.1f} [{min(v):.1f} .. {max(v):.1f}]"
+    lines = ["", "## Where ensembles pay off: the room single models leave", "",
+             "The plant-model mismatch swept (`mismatch` variants: the quadrotor's unknown drag times 3 and 10, the "
+             "pendulum's true mass): for each level, how far nominal MPC and the single KNODE-MPCs (pooled) lie above "
+             "MPC on the true model (the room learning leaves), and how far each ensemble lies below the single "
+             "KNODE-MPCs (F3's and F4's metrics), median [range] over seeds, in %.", "",
+             "| system | variant | metric | nominal above true | single KNODE-MPCs above true | Equal below singles "
+             "| Different below singles | seeds |", "|---|---|---|---|---|---|---|---|"]
+    for system, name, what, n, values in rows:
+        lines.append(f"| {system} | {name} | {what} | " + " | ".join(cell(v) for v in values.values()) + f" | {n} |")
+    return lines
 
 
 def chaos_lines(data, claims):
