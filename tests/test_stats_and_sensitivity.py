@@ -235,3 +235,29 @@ def test_the_sensitivity_study_resumes_and_reruns_what_other_code_made(tmp_path,
     assert len(ran) == n                                   # nothing to do: no task runs at all
     sensitivity.run(["headline"], [0], "quick", path=path, fresh=True)
     assert sorted(ran[-1]) == [("headline", "pendulum", 0), ("headline", "quadrotor", 0)]
+
+
+def test_a_variant_is_paired_only_with_headline_entries_of_its_own_code():
+    """Entries of two codes in one file: each variant's effect is judged against the headline of its own code."""
+    from kmpc.study.variants import effects
+    label = "F1 Different below singles, one-step [%]"
+
+    def entry(value, code):  # every pendulum column holds ``value``
+        e = {"provenance": {"ensemble": {"code": code, "key": "k", "setup": "s"}}}
+        for q in PREDICTION_COLUMNS.values():
+            if q.sensitivity.system == "pendulum":
+                *path, last = q.sensitivity.key
+                target = e
+                for k in path:
+                    target = target.setdefault(k, {})
+                target[last] = value
+        return e
+    old_head, new_head = [30.0, 31.0, 29.0, 30.5], [50.0, 51.0, 52.0, 49.0]
+    data = {"headline": {"pendulum": {str(k): entry(v, "new") for k, v in enumerate(new_head)}
+                         | {str(k + 10): entry(v, "old") for k, v in enumerate(old_head)}},
+            "best-epoch": {"pendulum": {str(k + 10): entry(v + 25.0, "old") for k, v in enumerate(old_head)}}}
+    e = effects(data)["best-epoch"][label]
+    # against the old code's headline (about 30): a shift of 25 that closes the gap to 56.2 (against the new code's
+    # headline, about 50, it would be judged otherwise; that one is not used)
+    assert e["seeds"] == 4 and e["headline_seeds"] == 4 and e["shift"] == pytest.approx(25.0)
+    assert e["band"][1] <= 31.0 and e["verdict"] == "closes the gap"
