@@ -8,8 +8,8 @@ import pytest
 
 from kmpc.profiles import get_profile
 from kmpc.study.claims import BASELINES, CLAIMS, CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, REGISTRY
-from kmpc.study.report import (README, figures_dir, load_results, pooled, readme_with_table, render,
-                               sensitivity_lines)
+from kmpc.study.report import README, figures_dir, load_results, pooled, readme_with_table, render
+from kmpc.study.sensitivity_report import sensitivity_lines
 from kmpc.study.verdicts import interval_verdict, summary, yes_no_verdict
 
 
@@ -118,7 +118,7 @@ def test_output_root_moves_figures_and_results_but_not_the_cache(monkeypatch, tm
 
 
 def test_the_mismatch_sweep_sets_the_ensembles_gain_beside_the_room_single_models_leave():
-    from kmpc.study.report import mismatch_lines, mismatch_rows
+    from kmpc.study.sensitivity_report import mismatch_lines, mismatch_rows
     entry = lambda room, gain: {"position_room_pct": room, "position_nominal_gap_pct": 4 * room,
                                 "position_reduction_equal_pct": gain, "position_reduction_different_pct": gain / 2,
                                 "velocity_room_pct": room, "velocity_nominal_gap_pct": 4 * room,

@@ -188,7 +188,7 @@ def test_a_controller_variant_runs_its_config_with_the_headline_models(monkeypat
 
 
 def test_the_chaos_spread_sets_one_seeds_retrainings_beside_the_seeds():
-    from kmpc.study.report import chaos_lines
+    from kmpc.study.sensitivity_report import chaos_lines
     from kmpc.study.variants import chaos_spread
     label = "F1 Equal below singles, one-step [%]"
     entry = lambda v: {"summary_one_step": {"equal_reduction_pct": v, "different_reduction_pct": 1.0,

@@ -21,8 +21,7 @@ from ..profiles import PROFILES, ROOT, output_root
 from ..results import write_atomic
 from ..stats import binomial_two_sided_p
 from .claims import BASELINES, CLAIMS, lookup
-from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, chaos_spread, closed_loop_table, effects,
-                       table)
+from .sensitivity_report import sensitivity_lines
 from .verdicts import summaries
 
 PAPER_RUNS = 30  # test runs behind each of the paper's shares
@@ -52,12 +51,6 @@ def setup_of(results):
     if not made:
         return None
     return tuple(sorted((system, stage, keys["setup"]) for system, st in made.items() for stage, keys in st.items()))
-
-
-def code_of(results):
-    """``{(system, stage): code digest}`` of one seed's results (empty when not recorded)."""
-    return {(system, stage): keys["code"] for system, st in (results.get("provenance") or {}).items()
-            for stage, keys in st.items()}
 
 
 def pooled(results):
@@ -227,173 +220,6 @@ def paper_noise(share):
 
 
 # ---------------- the sensitivity study ----------------
-
-def current_study(data, claims):
-    """``(data, excluded)``: the sensitivity study's entries made by the claims' code, and how many were not."""
-    out, excluded = {}, 0
-    for study, block in [("prediction", {k: v for k, v in data.items() if k != "closed_loop"}),
-                         ("closed_loop", data.get("closed_loop", {}))]:
-        for name, systems in block.items():
-            for system, seeds in systems.items():
-                for seed, entry in seeds.items():
-                    code = {(system, st): keys["code"] for st, keys in (entry.get("provenance") or {}).items()}
-                    ref = code_of(next(iter(claims.values()))) if claims else {}
-                    if code and all(ref.get(k) == c for k, c in code.items()):
-                        target = out.setdefault("closed_loop", {}) if study == "closed_loop" else out
-                        target.setdefault(name, {}).setdefault(system, {})[seed] = entry
-                    else:
-                        excluded += 1
-    return out, excluded
-
-
-def _cells(row, labels):  # median [min .. max] over seeds, "-" where a claim was not run
-    return ["-" if not row[c] else f"{np.median(row[c]):.1f} [{min(row[c]):.1f} .. {max(row[c]):.1f}]" for c in labels]
-
-
-def check_headline(study, claims):
-    """The sensitivity study's headline is the claims' by construction (the same stages): raise if any seed both have
-    disagrees in a prediction column that is also a claim or a reported baseline."""
-    for label, q in PREDICTION_COLUMNS.items():
-        where = getattr(q, "ours", None) or getattr(q, "report", None)
-        if where is None:
-            continue
-        head = study.get("headline", {}).get(q.sensitivity.system, {})
-        for seed, entry in head.items():
-            if int(seed) in claims:
-                a = lookup(claims[int(seed)], where)
-                b = lookup(entry, q.sensitivity.key)
-                if a is not None and b is not None and abs(a - b) > 1e-9 * max(1.0, abs(a)):
-                    raise ValueError(f"the sensitivity study's headline ({label}, seed {seed}: {b}) differs from the "
-                                     f"claims' results of the same stages ({a}): the study or the results are stale")
-
-
-def sensitivity_lines(folder, claims=None):
-    """The report's sensitivity section from ``folder/sensitivity.json`` (nothing if it is absent): the entries made
-    by the code of the pooled seeds ``claims``, or, where there are none, the whole study labelled as other code's."""
-    path = folder / "sensitivity.json"
-    if not path.exists():
-        return []
-    data, claims = json.loads(path.read_text()), claims or {}
-    current, excluded = current_study(data, claims)
-    if current:
-        check_headline(current, claims)
-        data = current
-        made = ("Made by the code of the claims above (its entries' provenance); its headline row is the claims' by "
-                "construction (the same stages)." + (f" {excluded} entries made by other code are left out."
-                                                      if excluded else ""))
-    else:
-        made = ("**Made by other code than the claims above** (its entries record no provenance, or other code's): "
-                "shown as that study found it and never pooled with the claims; its headline row is that code's and "
-                "differs from the claims table. `python -m kmpc sensitivity` on this code sets it beside them.")
-    rows, labels = table(data), list(PREDICTION_COLUMNS)
-    lines = ["", "## Sensitivity: what the claims depend on", "",
-             "Each variant changes one of our choices (`kmpc.study.variants.VARIANTS`); median over the seeds run and the "
-             "range in brackets. Written by `python -m kmpc sensitivity`.", "", made, ""]
-    if rows:
-        lines += ["| variant | what it tests | " + " | ".join(labels) + " | seeds |",
-                  "|---|---|" + "---|" * len(labels) + "---|"]
-    for name in [v for v in VARIANTS if v in rows]:
-        n = max((len(v) for v in rows[name].values()), default=0)
-        lines.append(f"| {name} | {VARIANTS[name].hypothesis} | " + " | ".join(_cells(rows[name], labels)) + f" | {n} |")
-    cl = closed_loop_table(data)
-    if cl:
-        labels = [c for c in CLOSED_LOOP_COLUMNS if any(cl[n][c] for n in cl)]
-        lines += ["", "Closed loop (`python -m kmpc sensitivity --closed-loop`): every controller's closed-loop study "
-                  "under the variant; F3's yes/no claim as 1 (holds) or 0.", "",
-                  "| variant | " + " | ".join(labels) + " | seeds |", "|---|" + "---|" * len(labels) + "---|"]
-        for name in [v for v in VARIANTS if v in cl]:
-            n = max((len(v) for v in cl[name].values()), default=0)
-            lines.append(f"| {name} | " + " | ".join(_cells(cl[name], labels)) + f" | {n} |")
-    return lines + effect_lines(data) + chaos_lines(data, claims) + mismatch_lines(data)
-
-
-# the closed-loop metrics of the mismatch sweep: (what, nominal above true, singles above true, Equal's and
-# Different's reduction below the singles), keys of the closed-loop summaries (kmpc.study.sensitivity)
-MISMATCH_METRICS = {
-    "pendulum": [("steady-state error", "ss_nominal_gap_pct", "ss_room_pct", "equal_ss_reduction_pct",
-                  "different_ss_reduction_pct")],
-    "quadrotor": [(f"{part} MSE", f"{part}_nominal_gap_pct", f"{part}_room_pct", f"{part}_reduction_equal_pct",
-                   f"{part}_reduction_different_pct") for part in ("position", "velocity")],
-}
-
-
-def mismatch_rows(data):
-    """``[(system, variant, what, seeds, {key: [value per seed]})]`` of the headline and the mismatch variants'
-    closed-loop entries that measure the room (:data:`MISMATCH_METRICS`)."""
-    closed = data.get("closed_loop", {})
-    names = ["headline"] + [n for n, v in VARIANTS.items() if v.group == "mismatch"]
-    rows = []
-    for system, metrics_ in MISMATCH_METRICS.items():
-        for name in [n for n in names if system in VARIANTS[n].systems and system in closed.get(n, {})]:
-            seeds = {k: e for k, e in closed[name][system].items() if metrics_[0][2] in e}
-            if not seeds:
-                continue
-            for what, *keys in metrics_:
-                rows.append((system, name, what, len(seeds),
-                             {key: [seeds[k][key] for k in sorted(seeds, key=int)] for key in keys}))
-    return rows
-
-
-def mismatch_lines(data):
-    """Where ensembles pay off: for each level of plant-model mismatch, the room the single KNODE-MPCs leave to
-    true-model MPC beside the ensembles' reductions (median [range] over seeds)."""
-    rows = mismatch_rows(data)
-    if not rows:
-        return []
-    cell = lambda v: f"{np.median(v):.1f} [{min(v):.1f} .. {max(v):.1f}]"
-    lines = ["", "## Where ensembles pay off: the room single models leave", "",
-             "The plant-model mismatch swept (`mismatch` variants: the quadrotor's unknown drag times 3 and 10, the "
-             "pendulum's true mass): for each level, how far nominal MPC and the single KNODE-MPCs (pooled) lie above "
-             "MPC on the true model (the room learning leaves), and how far each ensemble lies below the single "
-             "KNODE-MPCs (F3's and F4's metrics), median [range] over seeds, in %.", "",
-             "| system | variant | metric | nominal above true | single KNODE-MPCs above true | Equal below singles "
-             "| Different below singles | seeds |", "|---|---|---|---|---|---|---|---|"]
-    for system, name, what, n, values in rows:
-        lines.append(f"| {system} | {name} | {what} | " + " | ".join(cell(v) for v in values.values()) + f" | {n} |")
-    return lines
-
-
-def chaos_lines(data, claims):
-    """How much of each claim is the training process itself: its spread over retrainings of one seed on data
-    perturbed by 1e-12 beside its spread over the seeds (:func:`kmpc.study.variants.chaos_spread`)."""
-    spread = chaos_spread(data, claims)
-    if not spread:
-        return []
-    lines = ["", "## How much is chaos", "",
-             "One seed retrained on its own data perturbed by 1e-12 .. 5e-12 (the `chaos-*` variants) beside the same seed "
-             "unperturbed: the spread of a claim over these retrainings is the training process's own noise; beside it "
-             "the spread over the seeds. A ratio near 1: the seed changes a claim no more than a perturbation at the "
-             "last digits does.", "",
-             "| claim | seed | over the retrainings: range (sd) | over the seeds: range (sd) | sd ratio | retrainings | seeds |",
-             "|---|---|---|---|---|---|---|"]
-    cell = lambda v: f"{min(v):.1f} .. {max(v):.1f} ({np.std(v, ddof=1):.1f})" if len(v) > 1 else "-"
-    for label, s in spread.items():
-        ratio = (f"{np.std(s['chaos'], ddof=1) / np.std(s['seeds'], ddof=1):.2f}"
-                 if len(s["seeds"]) > 1 and np.std(s["seeds"]) > 0 else "-")
-        lines.append(f"| {label} | {s['seed']} | {cell(s['chaos'])} | {cell(s['seeds'])} | {ratio} | "
-                     f"{len(s['chaos'])} | {len(s['seeds'])} |")
-    return lines
-
-
-def effect_lines(data):
-    eff = effects(data)
-    if not eff:
-        return []
-    lines = ["", "What each variant does to the claims with a paper value (`kmpc.study.variants.effect`), judged against "
-             "the headline's interval: the variant's median over its seeds beside the headline's 95 % interval for a "
-             "median of as many seeds (seeds drawn with replacement from the headline's own), which is where a change "
-             "of seed alone puts it. Inside: 'no effect found'. Outside: 'closes the gap' (within half the headline's "
-             "distance of the paper's value), 'partly' (towards it by less), 'past the paper' (beyond it by more than "
-             "half that distance), 'away from the paper'; 'no gap; the variant moves it': the headline's interval "
-             "holds the paper's value and the variant leaves it. The change: the median paired change over the seeds "
-             "both ran.", "", "| variant | claim | variant (median) | change | headline's interval | effect | seeds |",
-             "|---|---|---|---|---|---|---|"]
-    for name in [v for v in VARIANTS if v in eff]:
-        for claim, e in eff[name].items():
-            band = f"{e['band'][0]:.1f} .. {e['band'][1]:.1f}" if e["band"] else "-"
-            lines.append(f"| {name} | {claim} | {e['median']:.1f} | {e['shift']:+.1f} | {band} | {e['verdict']} | {e['seeds']} |")
-    return lines
-
 
 README = ROOT / "README.md"
 START, END = "<!-- report:claims:start -->", "<!-- report:claims:end -->"

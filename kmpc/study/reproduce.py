@@ -254,7 +254,6 @@ def _compute_stage(args):
 
     from ..systems import make_system
     from . import stages
-
     profile, seed, system, stage = args
     torch.set_num_threads(1)
     getattr(stages, stage)(make_system(system), get_profile(profile, seed))
