@@ -1,4 +1,4 @@
-"""``results.json``: every reported number, with the profile, seeds and package versions."""
+"""``results.json``: every reported number, with the profile, seeds, package versions and machine."""
 from __future__ import annotations
 
 import json
@@ -12,6 +12,25 @@ def versions():
     import casadi, control, numpy, scipy, torch, torchdiffeq  # noqa: E401
     return {m.__name__: m.__version__ for m in (casadi, control, numpy, scipy, torch, torchdiffeq)} | {
         "python": platform.python_version()}
+
+
+def machine():
+    """The CPU the numbers were computed on: its model and the vector extensions BLAS and the compiled kernels may
+    use. Float results agree across CPUs only to rounding, and the training amplifies rounding (the report's
+    'How much is chaos'), so two machines give two samples of the same seed."""
+    cpu, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    cpu = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    return dict(cpu=cpu, simd=[x for x in ("avx2", "fma", "avx512f") if x in flags], cores=os.cpu_count())
 
 
 def clean(v):
@@ -49,6 +68,6 @@ def record(section: str, values: dict, profile=None) -> None:
     path = prof.out_dir / "results.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     data = load(prof)
-    data["profile"], data["seed"], data["versions"] = prof.name, prof.seed, versions()
+    data["profile"], data["seed"], data["versions"], data["machine"] = prof.name, prof.seed, versions(), machine()
     data[section] = clean(values)
     write_atomic(path, json.dumps(data, indent=1, sort_keys=True))

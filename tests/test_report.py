@@ -137,3 +137,16 @@ def test_the_mismatch_sweep_sets_the_ensembles_gain_beside_the_room_single_model
     assert "| quadrotor | drag-x10 | position MSE | 160.0 [160.0 .. 160.0] | 40.0 [40.0 .. 40.0] | 10.0 [10.0 .. 10.0] " \
            "| 5.0 [5.0 .. 5.0] | 1 |" in text
     assert mismatch_lines({"closed_loop": {}}) == []
+
+
+def test_results_record_the_machine_and_the_report_names_it(monkeypatch, tmp_path):
+    """Float results agree across CPUs only to rounding: every results file says which CPU made it."""
+    from kmpc.results import load, machine, record
+    from kmpc.study.report import run_lines
+    monkeypatch.setenv("KMPC_OUTPUT_ROOT", str(tmp_path))
+    prof = get_profile("quick", 3)
+    record("A", dict(x=1), prof)
+    m = load(prof)["machine"]
+    assert m == machine() and isinstance(m["cpu"], str) and m["cpu"] and set(m["simd"]) <= {"avx2", "fma", "avx512f"}
+    lines = run_lines({3: load(prof), 4: {"profile": "quick"}})
+    assert m["cpu"] in lines[2] and "not recorded" in lines[3]

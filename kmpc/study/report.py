@@ -162,16 +162,17 @@ def solver_lines(results):
 
 
 def run_lines(results):
-    lines = ["| seed | made by (setup) | profile | wall time | notebooks | casadi | torch | control | numpy | python |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| seed | made by (setup) | profile | wall time | notebooks | CPU | casadi | torch | control | numpy | python |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s, d in results.items():
         run = d.get("run") or d.get("run_partial") or {}
         wall = f"{run['total_seconds'] / 60:.1f} min" if "total_seconds" in run else "not recorded"
         if "note" in run:
             wall += f" ({run['note']})"
         nbs = ", ".join(k[:2] for k in run.get("notebook_seconds", {})) or "-"
-        v = d.get("versions", {})
-        lines.append(f"| {s} | `{made_by({s: d})}` | {d.get('profile')} | {wall} | {nbs} | {v.get('casadi')} | {v.get('torch')} | "
+        v, m = d.get("versions", {}), d.get("machine")
+        cpu = f"{m['cpu']} ({', '.join(m['simd']) or 'no AVX'})" if m else "not recorded"
+        lines.append(f"| {s} | `{made_by({s: d})}` | {d.get('profile')} | {wall} | {nbs} | {cpu} | {v.get('casadi')} | {v.get('torch')} | "
                      f"{v.get('control')} | {v.get('numpy')} | {v.get('python')} |")
     return lines
 
