@@ -150,3 +150,11 @@ def test_results_record_the_machine_and_the_report_names_it(monkeypatch, tmp_pat
     assert m == machine() and isinstance(m["cpu"], str) and m["cpu"] and set(m["simd"]) <= {"avx2", "fma", "avx512f"}
     lines = run_lines({3: load(prof), 4: {"profile": "quick"}})
     assert m["cpu"] in lines[2] and "not recorded" in lines[3]
+
+
+def test_an_earlier_codes_study_is_named_apart_and_never_pooled(tmp_path):
+    from kmpc.study.sensitivity_report import EARLIER
+    assert sensitivity_lines(tmp_path) == []
+    (tmp_path / EARLIER).write_text("{}")
+    text = "\n".join(sensitivity_lines(tmp_path))
+    assert EARLIER in text and "never pooled" in text
