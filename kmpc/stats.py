@@ -25,7 +25,8 @@ def wilson_interval(k, n, z=1.96):
     ph = k / n
     centre = (ph + z * z / (2 * n)) / (1 + z * z / n)
     half = z * np.sqrt(ph * (1 - ph) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100 * (centre - half), 100 * (centre + half)
+    # within [0, 100] in exact arithmetic; clipped against rounding (0/n gave -1e-15)
+    return max(0.0, 100 * (centre - half)), min(100.0, 100 * (centre + half))
 
 
 def reduction_pct(singles, ensemble):

@@ -18,6 +18,7 @@ def test_binomial_test_and_wilson_interval():
     assert binomial_two_sided_p(30, 30) == pytest.approx(2 * 0.5 ** 30)
     lo, hi = wilson_interval(18, 30)
     assert lo < 60 < hi and hi - lo < 40
+    assert wilson_interval(0, 5)[0] == 0.0 and wilson_interval(5, 5)[1] == 100.0   # no -0.0 from rounding
     assert wilson_interval(0, 30)[0] == pytest.approx(0, abs=1e-12)
 
 
