@@ -119,9 +119,8 @@ def test_output_root_moves_figures_and_results_but_not_the_cache(monkeypatch, tm
 
 def test_the_mismatch_sweep_sets_the_ensembles_gain_beside_the_room_single_models_leave():
     from kmpc.study.sensitivity_report import mismatch_lines, mismatch_rows
-    entry = lambda room, gain: {"position_room_pct": room, "position_nominal_gap_pct": 4 * room,
-                                "position_reduction_equal_pct": gain, "position_reduction_different_pct": gain / 2,
-                                "velocity_room_pct": room, "velocity_nominal_gap_pct": 4 * room,
+    entry = lambda room, gain: {"position_room_pct": room, "position_reduction_equal_pct": gain,
+                                "position_reduction_different_pct": gain / 2, "velocity_room_pct": room,
                                 "velocity_reduction_equal_pct": gain, "velocity_reduction_different_pct": gain / 2}
     data = {"closed_loop": {"headline": {"quadrotor": {"0": entry(4.0, 0.1), "1": entry(3.0, -0.2)},
                                          "pendulum": {"0": {"equal_ss_reduction_pct": 5.0}}},   # no room recorded
@@ -134,8 +133,7 @@ def test_the_mismatch_sweep_sets_the_ensembles_gain_beside_the_room_single_model
                                                         ("quadrotor", "drag-x10", "velocity MSE", 1)]
     assert rows[0][4]["position_room_pct"] == [4.0, 3.0]
     text = "\n".join(mismatch_lines(data))
-    assert "| quadrotor | drag-x10 | position MSE | 160.0 [160.0 .. 160.0] | 40.0 [40.0 .. 40.0] | 10.0 [10.0 .. 10.0] " \
-           "| 5.0 [5.0 .. 5.0] | 1 |" in text
+    assert "| quadrotor | drag-x10 | position MSE | 40.0 [40.0 .. 40.0] | 10.0 [10.0 .. 10.0] | 5.0 [5.0 .. 5.0] | 1 |" in text
     assert mismatch_lines({"closed_loop": {}}) == []
 
 

@@ -115,8 +115,8 @@ def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
     assert "position_room_pct" not in closed_loop_summary(quad, runs)   # no true-model MPC: no room measured
     runs |= {"true": [run(0.5), run(0.5)], "nominal": [run(2.0), run(2.0)]}
     out = closed_loop_summary(quad, runs)
-    # the room: the single models' MSE 1 against the true model's 0.25 (position), 4 against 1 (velocity)
-    assert out["position_room_pct"] == pytest.approx(300.0) and out["velocity_room_pct"] == pytest.approx(300.0)
+    # the room: single models 1, true model 0.25, nominal 4 (position MSE): they leave 0.75 of nominal's excess 3.75
+    assert out["position_room_pct"] == pytest.approx(20.0) and out["velocity_room_pct"] == pytest.approx(20.0)
     assert out["position_nominal_gap_pct"] == pytest.approx(1500.0)
     assert out["position_reduction_equal_pct"] == pytest.approx(75.0)
     assert out["position_reduction_different_pct"] == pytest.approx(0.0)
@@ -140,7 +140,7 @@ def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():
             "EnKNODE Equal": [run(1e-3), run(1.5e-3)], "EnKNODE Different": [run(2e-3), run(2e-3)],
             "nominal": [run(1e-2), run(1e-2)], "true": [run(1e-3), run(1e-3)]}
     out = closed_loop_summary(pen, runs)
-    assert out["ss_room_pct"] == pytest.approx(150.0) and out["ss_nominal_gap_pct"] == pytest.approx(900.0)
+    assert out["ss_room_pct"] == pytest.approx(100 * 1.5 / 9) and out["ss_nominal_gap_pct"] == pytest.approx(900.0)
     assert out["equal_ss_reduction_pct"] == pytest.approx(100 * (1 - 1.25 / 2.5))
     assert out["different_ss_reduction_pct"] == pytest.approx(100 * (1 - 2 / 2.5))
     assert out["ensembles_lower_median"] == 1.0 and out["ensembles_lower_spread"] == 1.0

@@ -117,16 +117,15 @@ def closed_loop_summary(system, runs):
 
 def room(values, singles, kind):
     """The room learning leaves, from ``values = {controller: (n_runs,)}`` of one metric (lower is better):
-    ``{kind}_room_pct``, how far the single KNODE-MPCs' median (pooled) lies above true-model MPC's, and
-    ``{kind}_nominal_gap_pct``, how far nominal MPC's does (what there is to learn), both in % of true-model
-    MPC's; empty without a true-model MPC among the runs."""
-    if "true" not in values:
+    ``{kind}_room_pct``, the share of nominal MPC's excess over true-model MPC (medians) that the single
+    KNODE-MPCs (pooled) still leave, and ``{kind}_nominal_gap_pct``, nominal MPC's median above true-model MPC's
+    in % of the latter (what there is to learn; None where true-model MPC settles exactly); empty without a nominal and a true-model MPC among the runs."""
+    if "true" not in values or "nominal" not in values:
         return {}
-    above = lambda v: float(100 * (np.median(v) / np.median(values["true"]) - 1))
-    out = {f"{kind}_room_pct": above(metrics.pool(values, singles))}
-    if "nominal" in values:
-        out[f"{kind}_nominal_gap_pct"] = above(values["nominal"])
-    return out
+    true, nominal = float(np.median(values["true"])), float(np.median(values["nominal"]))
+    singles_ = float(np.median(metrics.pool(values, singles)))
+    return {f"{kind}_room_pct": 100 * (singles_ - true) / (nominal - true),
+            f"{kind}_nominal_gap_pct": 100 * (nominal / true - 1) if true > 0 else None}
 
 
 def closed_loop_provenance(name, system_name, prof):

@@ -105,12 +105,11 @@ def sensitivity_lines(folder, claims=None):
     return lines + effect_lines(data) + chaos_lines(data, claims) + mismatch_lines(data)
 
 
-# the closed-loop metrics of the mismatch sweep: (what, nominal above true, singles above true, Equal's and
-# Different's reduction below the singles), keys of the closed-loop summaries (kmpc.study.sensitivity)
+# the closed-loop metrics of the mismatch sweep: (what, the room the singles leave, Equal's and Different's
+# reduction below the singles), keys of the closed-loop summaries (kmpc.study.sensitivity)
 MISMATCH_METRICS = {
-    "pendulum": [("steady-state error", "ss_nominal_gap_pct", "ss_room_pct", "equal_ss_reduction_pct",
-                  "different_ss_reduction_pct")],
-    "quadrotor": [(f"{part} MSE", f"{part}_nominal_gap_pct", f"{part}_room_pct", f"{part}_reduction_equal_pct",
+    "pendulum": [("steady-state error", "ss_room_pct", "equal_ss_reduction_pct", "different_ss_reduction_pct")],
+    "quadrotor": [(f"{part} MSE", f"{part}_room_pct", f"{part}_reduction_equal_pct",
                    f"{part}_reduction_different_pct") for part in ("position", "velocity")],
 }
 
@@ -123,7 +122,7 @@ def mismatch_rows(data):
     rows = []
     for system, metrics_ in MISMATCH_METRICS.items():
         for name in [n for n in names if system in VARIANTS[n].systems and system in closed.get(n, {})]:
-            seeds = {k: e for k, e in closed[name][system].items() if metrics_[0][2] in e}
+            seeds = {k: e for k, e in closed[name][system].items() if metrics_[0][1] in e}
             if not seeds:
                 continue
             for what, *keys in metrics_:
@@ -141,11 +140,12 @@ def mismatch_lines(data):
     cell = lambda v: f"{np.median(v):.1f} [{min(v):.1f} .. {max(v):.1f}]"
     lines = ["", "## Where ensembles pay off: the room single models leave", "",
              "The plant-model mismatch swept (`mismatch` variants: the quadrotor's unknown drag times 3 and 10, the "
-             "pendulum's true mass): for each level, how far nominal MPC and the single KNODE-MPCs (pooled) lie above "
-             "MPC on the true model (the room learning leaves), and how far each ensemble lies below the single "
-             "KNODE-MPCs (F3's and F4's metrics), median [range] over seeds, in %.", "",
-             "| system | variant | metric | nominal above true | single KNODE-MPCs above true | Equal below singles "
-             "| Different below singles | seeds |", "|---|---|---|---|---|---|---|---|"]
+             "pendulum's true mass): for each level, the room learning leaves (the share of nominal MPC's excess over "
+             "MPC on the true model that the single KNODE-MPCs, pooled, still leave; medians over each study's runs) "
+             "beside how far each ensemble lies below the single KNODE-MPCs (F3's and F4's metrics); median [range] "
+             "over seeds, in %.", "",
+             "| system | variant | metric | room the single KNODE-MPCs leave | Equal below singles "
+             "| Different below singles | seeds |", "|---|---|---|---|---|---|---|"]
     for system, name, what, n, values in rows:
         lines.append(f"| {system} | {name} | {what} | " + " | ".join(cell(v) for v in values.values()) + f" | {n} |")
     return lines
@@ -175,6 +175,7 @@ def chaos_lines(data, claims):
 
 def effect_lines(data):
     eff = effects(data)
+    eff = {n: e for n, e in eff.items() if VARIANTS[n].group != "chaos"}  # the chaos variants: their own section
     if not eff:
         return []
     lines = ["", "What each variant does to the claims with a paper value (`kmpc.study.variants.effect`), judged against "
