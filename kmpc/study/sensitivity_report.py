@@ -12,12 +12,12 @@ import numpy as np
 
 from .claims import lookup
 from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, chaos_spread, closed_loop_table, effects,
-                       table)
+                       entry_code, table)
 
 EARLIER = "sensitivity_earlier.json"  # a study of earlier code, kept until its variants are run again on this code
 
 
-def code_of(results):
+def results_code(results):
     """``{(system, stage): code digest}`` of one seed's results (empty when not recorded)."""
     return {(system, stage): keys["code"] for system, st in (results.get("provenance") or {}).items()
             for stage, keys in st.items()}
@@ -26,14 +26,14 @@ def code_of(results):
 def current_study(data, claims):
     """``(data, excluded)``: the sensitivity study's entries made by the claims' code, and how many were not."""
     out, excluded = {}, 0
+    ref = results_code(next(iter(claims.values()))) if claims else {}
     for study, block in [("prediction", {k: v for k, v in data.items() if k != "closed_loop"}),
                          ("closed_loop", data.get("closed_loop", {}))]:
         for name, systems in block.items():
             for system, seeds in systems.items():
                 for seed, entry in seeds.items():
-                    code = {(system, st): keys["code"] for st, keys in (entry.get("provenance") or {}).items()}
-                    ref = code_of(next(iter(claims.values()))) if claims else {}
-                    if code and all(ref.get(k) == c for k, c in code.items()):
+                    code = entry_code(entry)
+                    if code and all(ref.get((system, stage)) == c for stage, c in code):
                         target = out.setdefault("closed_loop", {}) if study == "closed_loop" else out
                         target.setdefault(name, {}).setdefault(system, {})[seed] = entry
                     else:

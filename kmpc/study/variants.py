@@ -176,7 +176,7 @@ def effect(headline, variant, paper, headline_all=None, n_boot=N_BOOT):
     return dict(shift=shift, median=mine, band=(lo, hi), verdict=verdict)
 
 
-def code_of(entry):
+def entry_code(entry):
     """The code that made a stored entry of the study: its stages' code digests (``None``: it records none)."""
     made = entry.get("provenance") if isinstance(entry, dict) else None
     return tuple(sorted((stage, keys["code"]) for stage, keys in made.items())) if made else None
@@ -185,7 +185,7 @@ def code_of(entry):
 def effects(data):
     """``{variant: {column label: effect(...) | dict(seeds)}}`` for every variant and every column with a paper value
     (prediction and closed-loop columns). A variant is paired only with headline entries made by the same code
-    (:func:`code_of`; the largest such group of its seeds): the seeds both have, against the headline's over every
+    (:func:`entry_code`; the largest such group of its seeds): the seeds both have, against the headline's over every
     seed of that code."""
     out = {}
     for rows, columns in ((table(data), PREDICTION_COLUMNS), (closed_loop_table(data), CLOSED_LOOP_COLUMNS)):
@@ -201,14 +201,14 @@ def effects(data):
                 value = lambda summaries, k: reduce(dict.__getitem__, column.sensitivity.key, summaries[k])
                 groups = {}
                 for k in mine:
-                    code = code_of(mine[k])
-                    if k in theirs and code_of(theirs[k]) == code:
+                    code = entry_code(mine[k])
+                    if k in theirs and entry_code(theirs[k]) == code:
                         groups.setdefault(code, []).append(k)
                 if not groups:
                     continue
                 code, common = max(groups.items(), key=lambda g: len(g[1]))
                 common = sorted(common, key=int)
-                every = [value(theirs, k) for k in sorted(theirs, key=int) if code_of(theirs[k]) == code]
+                every = [value(theirs, k) for k in sorted(theirs, key=int) if entry_code(theirs[k]) == code]
                 out.setdefault(name, {})[label] = effect(
                     [value(theirs, k) for k in common], [value(mine, k) for k in common], column.paper,
                     every) | dict(seeds=len(common), headline_seeds=len(every))
