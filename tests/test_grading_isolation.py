@@ -85,3 +85,25 @@ def test_no_process_of_a_submission_outlives_its_grading(tmp_path):
     for pid in left:  # do not leave it behind if the test fails
         subprocess.run(["kill", "-9", pid])
     assert not left, f"processes of the submission still run after its grading: {left}"
+
+
+def test_closing_a_kernel_ends_the_processes_it_started(tmp_path):
+    """Without any sandbox too: ``Kernel.close`` kills what the kernel started (a process in a session of
+    its own included) and returns only once none of them runs, so a check right after it is no race."""
+    import os
+    import subprocess
+    import sys
+
+    from kmpc.course.kernel import Kernel, _running
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    with Kernel(tmp_path, env, sockets_dir=tmp_path) as k:
+        r = k.execute("import subprocess\np = subprocess.Popen(['setsid', 'sleep', '4711.5'])\n"
+                      "open('pid', 'w').write(str(p.pid))", timeout=60)
+        assert r["status"] == "ok", r
+        pid = int((tmp_path / "pid").read_text())
+        assert _running(pid)
+    alive = _running(pid)
+    if alive:
+        subprocess.run(["kill", "-9", str(pid)])
+    assert not alive, "the kernel's process still runs after close()"

@@ -7,13 +7,57 @@ SIGINT, a blocking C call), its whole process group is killed.
 from __future__ import annotations
 
 import os
+import pathlib
 import queue
 import shutil
+import signal
 import tempfile
 import time
 
 INTERRUPT_GRACE = 5.0   # seconds a kernel gets to answer an interrupt before it is killed
 START_TIMEOUT = 60.0    # seconds a kernel gets to start
+REAP_TIMEOUT = 10.0     # seconds the processes of a killed kernel get to be gone
+
+
+def _descendants(pid):
+    """The process ids below ``pid`` (Linux ``/proc``; empty elsewhere or once it is gone)."""
+    found, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for children in pathlib.Path(f"/proc/{p}/task").glob("*/children"):
+            try:
+                kids = [int(c) for c in children.read_text().split()]
+            except (OSError, ValueError):
+                continue
+            found += kids
+            todo += kids
+    return found
+
+
+def _running(pid):
+    """Whether process ``pid`` exists and is not a zombie."""
+    try:
+        stat = pathlib.Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[-1].split()[0] != "Z"
+
+
+def _kill(pids):
+    """SIGKILL ``pids`` (at once after they were listed, so that no id can have been reused)."""
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:  # gone already
+            pass
+
+
+def _wait_gone(pids, timeout=REAP_TIMEOUT):
+    """Wait, at most ``timeout`` seconds, until none of ``pids`` runs. The kill of a sandbox's PID
+    namespace is asynchronous: its processes are still there for a moment after the kernel's command ended."""
+    deadline = time.monotonic() + timeout
+    while any(_running(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.02)
 
 
 class KernelDied(RuntimeError):
@@ -99,16 +143,28 @@ class Kernel:
         except queue.Empty:
             pass
 
+    def _processes(self):
+        """The kernel's command and every process below it."""
+        pid = getattr(self.km.provisioner, "pid", None) if self.km.provisioner else None
+        return [pid, *_descendants(pid)] if pid else []
+
     def kill(self):
-        """Kill the kernel's process group at once."""
+        """Kill the kernel's process group at once, and every process it started."""
         self.alive = False
+        pids = self._processes()
+        _kill(pids[1:])
         try:
             self.km.kill_kernel()
         except Exception:  # already gone
             pass
+        _wait_gone(pids)
 
     def close(self):
+        """Stop the kernel and every process it started (one in a session of its own included), and
+        return once none of them runs."""
         self.alive = False
+        pids = self._processes()
+        _kill(pids[1:])
         try:
             self.kc.stop_channels()
         except Exception:
@@ -117,6 +173,7 @@ class Kernel:
             self.km.shutdown_kernel(now=True)
         except Exception:  # already gone
             pass
+        _wait_gone(pids)
         shutil.rmtree(self._sockets, ignore_errors=True)
 
     def __enter__(self):
