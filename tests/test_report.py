@@ -118,23 +118,39 @@ def test_output_root_moves_figures_and_results_but_not_the_cache(monkeypatch, tm
 
 
 def test_the_mismatch_sweep_sets_the_ensembles_gain_beside_the_room_single_models_leave():
-    from kmpc.study.sensitivity_report import mismatch_lines, mismatch_rows
-    entry = lambda room, gain: {"position_room_pct": room, "position_reduction_equal_pct": gain,
-                                "position_reduction_different_pct": gain / 2, "velocity_room_pct": room,
+    from kmpc.study.sensitivity_report import headroom_pct, mismatch_lines, mismatch_rows
+    entry = lambda room, gain: {"position_room_pct": room, "position_nominal_gap_pct": 100.0,
+                                "position_reduction_equal_pct": gain, "position_reduction_different_pct": gain / 2,
+                                "velocity_room_pct": room, "velocity_nominal_gap_pct": 100.0,
                                 "velocity_reduction_equal_pct": gain, "velocity_reduction_different_pct": gain / 2}
     data = {"closed_loop": {"headline": {"quadrotor": {"0": entry(4.0, 0.1), "1": entry(3.0, -0.2)},
                                          "pendulum": {"0": {"equal_ss_reduction_pct": 5.0}}},   # no room recorded
                             "drag-x10": {"quadrotor": {"0": entry(40.0, 10.0)}},
+                            "drag-x3": {"quadrotor": {"1": entry(20.0, 2.0)}},
                             "no-terminal-set": {"quadrotor": {"0": entry(1.0, 1.0)}}}}          # not a mismatch level
     rows = mismatch_rows(data)
-    assert [(r[0], r[1], r[2], r[3]) for r in rows] == [("quadrotor", "headline", "position MSE", 2),
-                                                        ("quadrotor", "headline", "velocity MSE", 2),
-                                                        ("quadrotor", "drag-x10", "position MSE", 1),
-                                                        ("quadrotor", "drag-x10", "velocity MSE", 1)]
-    assert rows[0][4]["position_room_pct"] == [4.0, 3.0]
+    assert [r[:5] for r in rows] == [("quadrotor", "headline", "drag x1", "position MSE", 2),
+                                     ("quadrotor", "headline", "drag x1", "velocity MSE", 2),
+                                     ("quadrotor", "drag-x3", "drag x3", "position MSE", 1),   # by the size of the drag
+                                     ("quadrotor", "drag-x3", "drag x3", "velocity MSE", 1),
+                                     ("quadrotor", "drag-x10", "drag x10", "position MSE", 1),
+                                     ("quadrotor", "drag-x10", "drag x10", "velocity MSE", 1)]
+    assert rows[0][5]["room"] == [4.0, 3.0] and rows[0][5]["equal"] == [0.1, -0.2]
+    # T = 1, N = 2 (gap 100 %), room 40 %: S = 1.4, so true-model MPC lies 0.4 / 1.4 below the singles
+    assert rows[4][5]["headroom"] == [pytest.approx(100 * 0.4 / 1.4)]
+    assert headroom_pct(50.0, None) == 100.0   # true-model MPC settles exactly: all of the singles' error is room
     text = "\n".join(mismatch_lines(data))
-    assert "| quadrotor | drag-x10 | position MSE | 40.0 [40.0 .. 40.0] | 10.0 [10.0 .. 10.0] | 5.0 [5.0 .. 5.0] | 1 |" in text
+    assert ("| quadrotor | drag-x10 | drag x10 | position MSE | 28.6 [28.6 .. 28.6] | 40.0 [40.0 .. 40.0] "
+            "| 10.0 [10.0 .. 10.0] | 5.0 [5.0 .. 5.0] | 1 |") in text
     assert mismatch_lines({"closed_loop": {}}) == []
+
+
+def test_the_mismatch_levels_are_read_from_the_variants():
+    from kmpc.study.sensitivity_report import mismatch_level
+    assert mismatch_level("pendulum", "mass-0.40")[1] == "true mass 0.4 kg"
+    assert mismatch_level("pendulum", "mass-0.80")[0] < mismatch_level("pendulum", "headline")[0] \
+        < mismatch_level("pendulum", "mass-0.40")[0]
+    assert [mismatch_level("quadrotor", n)[0] for n in ("headline", "drag-x3", "drag-x10")] == [1.0, 3.0, 10.0]
 
 
 def test_results_record_the_machine_and_the_report_names_it(monkeypatch, tmp_path):

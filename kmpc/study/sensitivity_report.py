@@ -10,9 +10,10 @@ import json
 
 import numpy as np
 
+from ..systems import make_system
 from .claims import lookup
 from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, chaos_spread, closed_loop_table, effects,
-                       entry_code, table)
+                       entry_code, table, variant_config)
 
 EARLIER = "sensitivity_earlier.json"  # a study of earlier code, kept until its variants are run again on this code
 
@@ -105,29 +106,58 @@ def sensitivity_lines(folder, claims=None):
     return lines + effect_lines(data) + chaos_lines(data, claims) + mismatch_lines(data)
 
 
-# the closed-loop metrics of the mismatch sweep: (what, the room the singles leave, Equal's and Different's
+# the closed-loop metrics of the mismatch sweep: (what, the prefix of its room keys, Equal's and Different's
 # reduction below the singles), keys of the closed-loop summaries (kmpc.study.sensitivity)
 MISMATCH_METRICS = {
-    "pendulum": [("steady-state error", "ss_room_pct", "equal_ss_reduction_pct", "different_ss_reduction_pct")],
-    "quadrotor": [(f"{part} MSE", f"{part}_room_pct", f"{part}_reduction_equal_pct",
-                   f"{part}_reduction_different_pct") for part in ("position", "velocity")],
+    "pendulum": [("steady-state error", "ss", "equal_ss_reduction_pct", "different_ss_reduction_pct")],
+    "quadrotor": [(f"{part} MSE", part, f"{part}_reduction_equal_pct", f"{part}_reduction_different_pct")
+                  for part in ("position", "velocity")],
 }
 
 
+def headroom_pct(room_pct, nominal_gap_pct):
+    """The most an ensemble could gain below the single KNODE-MPCs, were it as good as MPC on the true model: how
+    far true-model MPC's median lies below the singles', in % of the singles'. With T, N, S the medians of
+    true-model, nominal and single KNODE-MPCs, room = (S - T) / (N - T) and gap = N / T - 1 (the stored
+    ``*_room_pct`` and ``*_nominal_gap_pct``), so (S - T) / S = room gap / (1 + room gap); 100 where true-model MPC
+    settles exactly (no gap stored)."""
+    if nominal_gap_pct is None:
+        return 100.0
+    rg = room_pct / 100 * nominal_gap_pct / 100
+    return 100 * rg / (1 + rg)
+
+
+def mismatch_level(system, name):
+    """``(size, label)`` of the plant-model mismatch under variant ``name``: the pendulum's true mass against its
+    nominal one, the quadrotor's unknown drag against the headline's."""
+    base = make_system(system).config
+    plant = variant_config(base, VARIANTS[name]).plant
+    base = base.plant
+    if system == "pendulum":
+        return abs(plant["m_true"] - plant["m_nominal"]), f"true mass {plant['m_true']:g} kg"
+    scale = plant["drag_k1"] / base["drag_k1"]
+    return scale, f"drag x{scale:g}"
+
+
 def mismatch_rows(data):
-    """``[(system, variant, what, seeds, {key: [value per seed]})]`` of the headline and the mismatch variants'
-    closed-loop entries that measure the room (:data:`MISMATCH_METRICS`)."""
+    """``[(system, variant, level, what, seeds, {"headroom", "room", "equal", "different": [value per seed]})]`` of
+    the headline and the mismatch variants' closed-loop entries that measure the room (:data:`MISMATCH_METRICS`),
+    each system's levels from the smallest mismatch to the largest; ``level`` is :func:`mismatch_level`'s label."""
     closed = data.get("closed_loop", {})
     names = ["headline"] + [n for n, v in VARIANTS.items() if v.group == "mismatch"]
     rows = []
     for system, metrics_ in MISMATCH_METRICS.items():
-        for name in [n for n in names if system in VARIANTS[n].systems and system in closed.get(n, {})]:
-            seeds = {k: e for k, e in closed[name][system].items() if metrics_[0][1] in e}
+        names_ = [n for n in names if system in VARIANTS[n].systems and system in closed.get(n, {})]
+        for name in sorted(names_, key=lambda n: mismatch_level(system, n)[0]):
+            seeds = {k: e for k, e in closed[name][system].items() if f"{metrics_[0][1]}_room_pct" in e}
             if not seeds:
                 continue
-            for what, *keys in metrics_:
-                rows.append((system, name, what, len(seeds),
-                             {key: [seeds[k][key] for k in sorted(seeds, key=int)] for key in keys}))
+            for what, kind, equal, different in metrics_:
+                per = [seeds[k] for k in sorted(seeds, key=int)]
+                rows.append((system, name, mismatch_level(system, name)[1], what, len(seeds), dict(
+                    headroom=[headroom_pct(e[f"{kind}_room_pct"], e.get(f"{kind}_nominal_gap_pct")) for e in per],
+                    room=[e[f"{kind}_room_pct"] for e in per], equal=[e[equal] for e in per],
+                    different=[e[different] for e in per])))
     return rows
 
 
@@ -140,14 +170,16 @@ def mismatch_lines(data):
     cell = lambda v: f"{np.median(v):.1f} [{min(v):.1f} .. {max(v):.1f}]"
     lines = ["", "## Where ensembles pay off: the room single models leave", "",
              "The plant-model mismatch swept (`mismatch` variants: the quadrotor's unknown drag times 3 and 10, the "
-             "pendulum's true mass): for each level, the room learning leaves (the share of nominal MPC's excess over "
-             "MPC on the true model that the single KNODE-MPCs, pooled, still leave; medians over each study's runs) "
-             "beside how far each ensemble lies below the single KNODE-MPCs (F3's and F4's metrics); median [range] "
-             "over seeds, in %.", "",
-             "| system | variant | metric | room the single KNODE-MPCs leave | Equal below singles "
-             "| Different below singles | seeds |", "|---|---|---|---|---|---|---|"]
-    for system, name, what, n, values in rows:
-        lines.append(f"| {system} | {name} | {what} | " + " | ".join(cell(v) for v in values.values()) + f" | {n} |")
+             "pendulum's true mass), everything retrained. For each level: the *headroom*, how far MPC on the true "
+             "model lies below the single KNODE-MPCs (pooled), in % of the singles, the most an ensemble could gain "
+             "by being as good as MPC on the true model; the *room*, the share of nominal MPC's excess over "
+             "true-model MPC that the single KNODE-MPCs still leave; and how far each ensemble lies below the single "
+             "KNODE-MPCs (F3's and F4's metrics). Medians over each study's runs; median [range] over seeds, in %.",
+             "", "| system | variant | mismatch | metric | headroom | room | Equal below singles "
+             "| Different below singles | seeds |", "|---|---|---|---|---|---|---|---|---|"]
+    for system, name, level, what, n, values in rows:
+        lines.append(f"| {system} | {name} | {level} | {what} | " + " | ".join(cell(v) for v in values.values())
+                     + f" | {n} |")
     return lines
 
 
