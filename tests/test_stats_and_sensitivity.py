@@ -262,3 +262,15 @@ def test_a_variant_is_paired_only_with_headline_entries_of_its_own_code():
     # headline, about 50, it would be judged otherwise; that one is not used)
     assert e["seeds"] == 4 and e["headline_seeds"] == 4 and e["shift"] == pytest.approx(25.0)
     assert e["band"][1] <= 31.0 and e["verdict"] == "closes the gap"
+
+
+def test_the_room_is_not_a_division_by_zero_when_there_is_nothing_to_learn():
+    from kmpc.study.sensitivity import room
+    from kmpc.study.sensitivity_report import mismatch_rows
+    values = {"true": np.array([1.0, 1.0]), "nominal": np.array([1.0, 1.0]), "KNODE 1": np.array([1.5, 1.5])}
+    out = room(values, ["KNODE 1"], "position")
+    assert out == {"position_room_pct": None, "position_nominal_gap_pct": 0.0}
+    entry = out | {"position_reduction_equal_pct": 1.0, "position_reduction_different_pct": 1.0,
+                   "velocity_room_pct": None, "velocity_reduction_equal_pct": 1.0,
+                   "velocity_reduction_different_pct": 1.0}
+    assert mismatch_rows({"closed_loop": {"drag-x3": {"quadrotor": {"0": entry}}}}) == []   # left out, not a crash

@@ -148,32 +148,26 @@ class Kernel:
         pid = getattr(self.km.provisioner, "pid", None) if self.km.provisioner else None
         return [pid, *_descendants(pid)] if pid else []
 
-    def kill(self):
-        """Kill the kernel's process group at once, and every process it started."""
+    def _end(self, *stops):
+        """Kill every process the kernel started (one in a session of its own included), call ``stops`` (each
+        may find its part gone already), and return once none of the kernel's processes runs."""
         self.alive = False
         pids = self._processes()
         _kill(pids[1:])
-        try:
-            self.km.kill_kernel()
-        except Exception:  # already gone
-            pass
+        for stop in stops:
+            try:
+                stop()
+            except Exception:  # already gone
+                pass
         _wait_gone(pids)
 
+    def kill(self):
+        """Kill the kernel's process group at once, and every process it started."""
+        self._end(self.km.kill_kernel)
+
     def close(self):
-        """Stop the kernel and every process it started (one in a session of its own included), and
-        return once none of them runs."""
-        self.alive = False
-        pids = self._processes()
-        _kill(pids[1:])
-        try:
-            self.kc.stop_channels()
-        except Exception:
-            pass
-        try:
-            self.km.shutdown_kernel(now=True)
-        except Exception:  # already gone
-            pass
-        _wait_gone(pids)
+        """Stop the kernel and every process it started, and return once none of them runs."""
+        self._end(self.kc.stop_channels, lambda: self.km.shutdown_kernel(now=True))
         shutil.rmtree(self._sockets, ignore_errors=True)
 
     def __enter__(self):

@@ -119,12 +119,13 @@ def room(values, singles, kind):
     """The room learning leaves, from ``values = {controller: (n_runs,)}`` of one metric (lower is better):
     ``{kind}_room_pct``, the share of nominal MPC's excess over true-model MPC (medians) that the single
     KNODE-MPCs (pooled) still leave, and ``{kind}_nominal_gap_pct``, nominal MPC's median above true-model MPC's
-    in % of the latter (what there is to learn; None where true-model MPC settles exactly); empty without a nominal and a true-model MPC among the runs."""
+    in % of the latter (what there is to learn; None where true-model MPC settles exactly); the room is None where
+    nominal MPC is as good as true-model MPC (nothing to learn); empty without a nominal and a true-model MPC."""
     if "true" not in values or "nominal" not in values:
         return {}
     true, nominal = float(np.median(values["true"])), float(np.median(values["nominal"]))
     singles_ = float(np.median(metrics.pool(values, singles)))
-    return {f"{kind}_room_pct": 100 * (singles_ - true) / (nominal - true),
+    return {f"{kind}_room_pct": 100 * (singles_ - true) / (nominal - true) if nominal != true else None,
             f"{kind}_nominal_gap_pct": 100 * (nominal / true - 1) if true > 0 else None}
 
 

@@ -130,12 +130,11 @@ def headroom_pct(room_pct, nominal_gap_pct):
 def mismatch_level(system, name):
     """``(size, label)`` of the plant-model mismatch under variant ``name``: the pendulum's true mass against its
     nominal one, the quadrotor's unknown drag against the headline's."""
-    base = make_system(system).config
-    plant = variant_config(base, VARIANTS[name]).plant
-    base = base.plant
+    case = make_system(system).config
+    plant = variant_config(case, VARIANTS[name]).plant
     if system == "pendulum":
         return abs(plant["m_true"] - plant["m_nominal"]), f"true mass {plant['m_true']:g} kg"
-    scale = plant["drag_k1"] / base["drag_k1"]
+    scale = plant["drag_k1"] / case.plant["drag_k1"]
     return scale, f"drag x{scale:g}"
 
 
@@ -147,14 +146,15 @@ def mismatch_rows(data):
     names = ["headline"] + [n for n, v in VARIANTS.items() if v.group == "mismatch"]
     rows = []
     for system, metrics_ in MISMATCH_METRICS.items():
-        names_ = [n for n in names if system in VARIANTS[n].systems and system in closed.get(n, {})]
-        for name in sorted(names_, key=lambda n: mismatch_level(system, n)[0]):
-            seeds = {k: e for k, e in closed[name][system].items() if f"{metrics_[0][1]}_room_pct" in e}
+        levels = {n: mismatch_level(system, n) for n in names
+                  if system in VARIANTS[n].systems and system in closed.get(n, {})}
+        for name in sorted(levels, key=lambda n: levels[n][0]):
+            seeds = {k: e for k, e in closed[name][system].items() if e.get(f"{metrics_[0][1]}_room_pct") is not None}
             if not seeds:
                 continue
+            per = [seeds[k] for k in sorted(seeds, key=int)]
             for what, kind, equal, different in metrics_:
-                per = [seeds[k] for k in sorted(seeds, key=int)]
-                rows.append((system, name, mismatch_level(system, name)[1], what, len(seeds), dict(
+                rows.append((system, name, levels[name][1], what, len(seeds), dict(
                     headroom=[headroom_pct(e[f"{kind}_room_pct"], e.get(f"{kind}_nominal_gap_pct")) for e in per],
                     room=[e[f"{kind}_room_pct"] for e in per], equal=[e[equal] for e in per],
                     different=[e[different] for e in per])))
