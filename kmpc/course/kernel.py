@@ -6,6 +6,7 @@ SIGINT, a blocking C call), its whole process group is killed.
 """
 from __future__ import annotations
 
+import functools
 import os
 import pathlib
 import queue
@@ -150,7 +151,8 @@ class Kernel:
 
     def _end(self, *stops):
         """Kill every process the kernel started (one in a session of its own included), call ``stops`` (each
-        may find its part gone already), and return once none of the kernel's processes runs."""
+        may find its part gone already; they are bound methods, so a wrong name fails here and is not taken
+        for "already gone"), and return once none of the kernel's processes runs."""
         self.alive = False
         pids = self._processes()
         _kill(pids[1:])
@@ -163,11 +165,11 @@ class Kernel:
 
     def kill(self):
         """Kill the kernel's process group at once, and every process it started."""
-        self._end(self.km.kill_kernel)
+        self._end(functools.partial(self.km.shutdown_kernel, now=True))
 
     def close(self):
         """Stop the kernel and every process it started, and return once none of them runs."""
-        self._end(self.kc.stop_channels, lambda: self.km.shutdown_kernel(now=True))
+        self._end(self.kc.stop_channels, functools.partial(self.km.shutdown_kernel, now=True))
         shutil.rmtree(self._sockets, ignore_errors=True)
 
     def __enter__(self):
