@@ -274,3 +274,13 @@ def test_the_room_is_not_a_division_by_zero_when_there_is_nothing_to_learn():
                    "velocity_room_pct": None, "velocity_reduction_equal_pct": 1.0,
                    "velocity_reduction_different_pct": 1.0}
     assert mismatch_rows({"closed_loop": {"drag-x3": {"quadrotor": {"0": entry}}}}) == []   # left out, not a crash
+
+
+def test_a_metric_without_room_in_a_seed_leaves_out_that_metric_only():
+    from kmpc.study.sensitivity_report import mismatch_rows
+    entry = {"position_room_pct": 50.0, "position_nominal_gap_pct": 100.0, "position_reduction_equal_pct": 1.0,
+             "position_reduction_different_pct": 2.0, "velocity_room_pct": None, "velocity_nominal_gap_pct": 0.0,
+             "velocity_reduction_equal_pct": 3.0, "velocity_reduction_different_pct": 4.0}
+    rows = mismatch_rows({"closed_loop": {"drag-x3": {"quadrotor": {"0": entry}}}})
+    assert [(r[1], r[3], r[4]) for r in rows] == [("drag-x3", "position MSE", 1)]
+    assert rows[0][5] == {"headroom": [pytest.approx(100 / 3)], "room": [50.0], "equal": [1.0], "different": [2.0]}

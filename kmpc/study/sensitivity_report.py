@@ -149,12 +149,12 @@ def mismatch_rows(data):
         levels = {n: mismatch_level(system, n) for n in names
                   if system in VARIANTS[n].systems and system in closed.get(n, {})}
         for name in sorted(levels, key=lambda n: levels[n][0]):
-            seeds = {k: e for k, e in closed[name][system].items() if e.get(f"{metrics_[0][1]}_room_pct") is not None}
-            if not seeds:
-                continue
-            per = [seeds[k] for k in sorted(seeds, key=int)]
-            for what, kind, equal, different in metrics_:
-                rows.append((system, name, levels[name][1], what, len(seeds), dict(
+            for what, kind, equal, different in metrics_:   # each metric over the seeds that measure its room
+                per = [e for k, e in sorted(closed[name][system].items(), key=lambda ke: int(ke[0]))
+                       if e.get(f"{kind}_room_pct") is not None]
+                if not per:
+                    continue
+                rows.append((system, name, levels[name][1], what, len(per), dict(
                     headroom=[headroom_pct(e[f"{kind}_room_pct"], e.get(f"{kind}_nominal_gap_pct")) for e in per],
                     room=[e[f"{kind}_room_pct"] for e in per], equal=[e[equal] for e in per],
                     different=[e[different] for e in per])))
