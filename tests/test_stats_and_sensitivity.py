@@ -284,3 +284,33 @@ def test_a_metric_without_room_in_a_seed_leaves_out_that_metric_only():
     rows = mismatch_rows({"closed_loop": {"drag-x3": {"quadrotor": {"0": entry}}}})
     assert [(r[1], r[3], r[4]) for r in rows] == [("drag-x3", "position MSE", 1)]
     assert rows[0][5] == {"headroom": [pytest.approx(100 / 3)], "room": [50.0], "equal": [1.0], "different": [2.0]}
+
+
+def test_a_variants_perturbed_twin_is_the_variant_on_chaos_1s_data():
+    fb, fbc = (variant_config(params.PENDULUM, VARIANTS[n]) for n in ("full-batch", "full-batch-chaos-1"))
+    assert fbc.training == fb.training and fbc.data == variant_config(params.PENDULUM, VARIANTS["chaos-1"]).data
+    ns, nsc = (variant_config(params.PENDULUM, VARIANTS[n]).data for n in ("noisy-states", "noisy-states-chaos-1"))
+    assert 0 < nsc.state_noise - ns.state_noise == pytest.approx(1e-12, rel=1e-3) and replace(nsc, state_noise=0) == replace(ns, state_noise=0)
+    assert all(VARIANTS[n].perturbs == "headline" for n in ("chaos-1", "chaos-5"))
+
+
+def test_perturbed_pairs_set_each_training_beside_its_perturbed_twin_of_the_same_code():
+    from kmpc.study.sensitivity_report import effect_lines, perturbed_lines
+    from kmpc.study.variants import perturbed_pairs
+    label = "F1 Equal below singles, one-step [%]"
+    entry = lambda v, code="a": {"summary_one_step": {"equal_reduction_pct": v, "different_reduction_pct": 1.0,
+                                                      "different_beats_equal_pct": 50.0},
+                                 "provenance": {"ensemble": {"code": code}}}
+    data = {"headline": {"pendulum": {"0": entry(30.0), "1": entry(10.0), "2": entry(12.0)}},
+            "chaos-1": {"pendulum": {"0": entry(45.0)}}, "chaos-2": {"pendulum": {"0": entry(40.0)}},
+            "full-batch": {"pendulum": {"0": entry(8.0), "1": entry(9.0, "b")}},
+            "full-batch-chaos-1": {"pendulum": {"0": entry(8.1), "1": entry(9.0)}}}
+    pairs = perturbed_pairs(data)
+    assert set(pairs) == {"headline", "full-batch"}, "chaos-2 is not chaos-1's twin; noisy-states did not run"
+    assert pairs["headline"][label] == dict(seeds=[0], plain=[30.0], perturbed=[45.0])
+    assert pairs["full-batch"][label] == dict(seeds=[0], plain=[8.0], perturbed=[8.1]), "seed 1: other code"
+    text = "\n".join(perturbed_lines(data))
+    assert f"| full-batch | {label} | 0 | 8.00 | 8.10 | +0.10 |" in text and f"| headline | {label} | 0 | 30.00 | 45.00 | +15.00 |" in text
+    assert "full-batch-chaos-1" not in "\n".join(effect_lines(data)), "a perturbed twin is not a choice to judge"
+    del data["full-batch-chaos-1"]
+    assert perturbed_lines(data) == [], "the headline's alone is the chaos table's"

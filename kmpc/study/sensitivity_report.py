@@ -13,7 +13,7 @@ import numpy as np
 from ..systems import make_system
 from .claims import lookup
 from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, chaos_spread, closed_loop_table, effects,
-                       entry_code, table, variant_config)
+                       entry_code, perturbed_pairs, table, variant_config)
 
 EARLIER = "sensitivity_earlier.json"  # a study of earlier code, kept until its variants are run again on this code
 
@@ -202,12 +202,28 @@ def chaos_lines(data, claims):
                  if len(s["seeds"]) > 1 and np.std(s["seeds"]) > 0 else "-")
         lines.append(f"| {label} | {s['seed']} | {cell(s['chaos'])} | {cell(s['seeds'])} | {ratio} | "
                      f"{len(s['chaos'])} | {len(s['seeds'])} |")
+    return lines + perturbed_lines(data)
+
+
+def perturbed_lines(data):
+    """The same perturbation of the data (chaos-1's 1e-12) under other trainings (:func:`perturbed_pairs`): is
+    each training chaotic, or only the headline's?"""
+    pairs = perturbed_pairs(data)
+    if set(pairs) <= {"headline"}:
+        return []
+    lines = ["", "The same perturbation (chaos-1's: 1e-12 times the same noise draws) under the headline's training and "
+             "two variants' (the `*-chaos-1` variants): each claim unperturbed, perturbed, and the change, in the seeds "
+             "both ran.", "", "| training | claim | seed | unperturbed | perturbed | change |", "|---|---|---|---|---|---|"]
+    for name, columns in pairs.items():
+        for label, p in columns.items():
+            for k, a, b in zip(p["seeds"], p["plain"], p["perturbed"]):
+                lines.append(f"| {name} | {label} | {k} | {a:.2f} | {b:.2f} | {b - a:+.2f} |")
     return lines
 
 
 def effect_lines(data):
     eff = effects(data)
-    eff = {n: e for n, e in eff.items() if VARIANTS[n].group != "chaos"}  # the chaos variants: their own section
+    eff = {n: e for n, e in eff.items() if VARIANTS[n].perturbs is None}  # the perturbed ones: the chaos section
     if not eff:
         return []
     lines = ["", "What each variant does to the claims with a paper value (`kmpc.study.variants.effect`), judged against "

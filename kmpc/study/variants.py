@@ -24,6 +24,7 @@ class Variant:
     changes: dict                 # {config field: {setting: value}}
     systems: tuple = ("pendulum", "quadrotor")
     group: str = "choice"         # 'choice': one of our open choices; 'chaos': the training's own noise; 'mismatch'
+    perturbs: str | None = None   # a 'chaos' variant: the variant whose data it perturbs by 1e-12
 
 
 VARIANTS = {v.name: v for v in [
@@ -54,7 +55,15 @@ VARIANTS = {v.name: v for v in [
     # the training process's own noise: the same data but for a perturbation of 1e-12 (the states' scale is about 1),
     # each level another one; set beside the spread over seeds
     *[Variant(f"chaos-{i}", f"the same seed's data perturbed by {i}e-12: how much of a claim is the training itself",
-              {"data": {"state_noise": i * 1e-12}}, group="chaos") for i in range(1, 6)],
+              {"data": {"state_noise": i * 1e-12}}, group="chaos", perturbs="headline") for i in range(1, 6)],
+    # the same perturbation (chaos-1's: the same noise draws, 1e-12 times them) of two variants' training: is
+    # their training chaotic too? Not part of chaos_spread, which is the headline's
+    Variant("full-batch-chaos-1", "full-batch on its data perturbed by 1e-12 (chaos-1's perturbation): is one step "
+            "per epoch on all samples chaotic too?", {"training": {"full_batch": True}, "data": {"state_noise": 1e-12}},
+            group="variant-chaos", perturbs="full-batch"),
+    Variant("noisy-states-chaos-1", "noisy-states with its noise's sigma 1e-12 larger (chaos-1's perturbation on top "
+            "of its noise): is training on noisy data chaotic too?", {"data": {"state_noise": 1e-3 + 1e-12}},
+            group="variant-chaos", perturbs="noisy-states"),
     # beyond the paper: the room single models leave, by the plant-model mismatch
     Variant("drag-x3", "ensembles pay off when learning leaves room: the quadrotor's unknown drag three times as large",
             {"plant": {"drag_scale": 3.0}}, ("quadrotor",), "mismatch"),
@@ -236,4 +245,26 @@ def chaos_spread(data, claims):
             over = [lookup(d, where) for d in claims.values()] if where is not None and not callable(where) else []
             over = [v for v in over if v is not None] or rows.get("headline", {}).get(label, [])
             out[label] = dict(chaos=values, seeds=list(over), seed=int(k))
+    return out
+
+
+def perturbed_pairs(data):
+    """``{variant: {column label: dict(seeds, plain, perturbed)}}``: each prediction column with a paper value of the
+    variant a ``chaos-1``-style variant perturbs (the headline for ``chaos-1``, its own for the ``variant-chaos``
+    ones), unperturbed and perturbed by the same 1e-12, in each seed both ran by the same code: how far the same
+    tiny change of the data moves each training's claims."""
+    out = {}
+    rows = table(data)
+    for name, v in VARIANTS.items():
+        if v.perturbs is None or name not in rows or v.perturbs not in rows or (v.group == "chaos" and name != "chaos-1"):
+            continue
+        for label, column in PREDICTION_COLUMNS.items():
+            mine, theirs = _summaries(data, name, column), _summaries(data, v.perturbs, column)
+            common = sorted((k for k in mine if k in theirs and entry_code(mine[k]) == entry_code(theirs[k])), key=int)
+            if column.paper is None or not common:
+                continue
+            value = lambda summaries, k: reduce(dict.__getitem__, column.sensitivity.key, summaries[k])
+            out.setdefault(v.perturbs, {})[label] = dict(seeds=[int(k) for k in common],
+                                                         plain=[value(theirs, k) for k in common],
+                                                         perturbed=[value(mine, k) for k in common])
     return out
