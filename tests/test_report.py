@@ -166,9 +166,7 @@ def test_results_record_the_machine_and_the_report_names_it(monkeypatch, tmp_pat
     assert m["cpu"] in lines[2] and "not recorded" in lines[3]
 
 
-def test_an_earlier_codes_study_is_named_apart_and_never_pooled(tmp_path):
-    from kmpc.study.sensitivity_report import EARLIER
+def test_no_sensitivity_study_no_section(tmp_path):
     assert sensitivity_lines(tmp_path) == []
-    (tmp_path / EARLIER).write_text("{}")
-    text = "\n".join(sensitivity_lines(tmp_path))
-    assert EARLIER in text and "never pooled" in text
+    (tmp_path / "sensitivity.json").write_text("{}")
+    assert "## Sensitivity: what the claims depend on" in sensitivity_lines(tmp_path)

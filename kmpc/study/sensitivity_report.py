@@ -15,7 +15,6 @@ from .claims import lookup
 from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, chaos_spread, closed_loop_table, effects,
                        entry_code, perturbed_pairs, table, variant_config)
 
-EARLIER = "sensitivity_earlier.json"  # a study of earlier code, kept until its variants are run again on this code
 
 
 def results_code(results):
@@ -66,12 +65,9 @@ def check_headline(study, claims):
 def sensitivity_lines(folder, claims=None):
     """The report's sensitivity section from ``folder/sensitivity.json`` (nothing if it is absent): the entries made
     by the code of the pooled seeds ``claims``, or, where there are none, the whole study labelled as other code's."""
-    path, earlier = folder / "sensitivity.json", folder / EARLIER
-    note = [f"An earlier study, made by earlier code (before the final NMPC solver, so on other training data), is kept "
-            f"in `figures/{EARLIER}` for the variants not yet run on this code; notebook 08 judges each of its variants "
-            "against that study's own headline. It is never pooled with the numbers here.", ""] if earlier.exists() else []
+    path = folder / "sensitivity.json"
     if not path.exists():
-        return ["", "## Sensitivity: what the claims depend on", ""] + note if note else []
+        return []
     data, claims = json.loads(path.read_text()), claims or {}
     current, excluded = current_study(data, claims)
     if current:
@@ -87,7 +83,7 @@ def sensitivity_lines(folder, claims=None):
     rows, labels = table(data), list(PREDICTION_COLUMNS)
     lines = ["", "## Sensitivity: what the claims depend on", "",
              "Each variant changes one of our choices (`kmpc.study.variants.VARIANTS`); median over the seeds run and the "
-             "range in brackets. Written by `python -m kmpc sensitivity`.", "", made, ""] + note
+             "range in brackets. Written by `python -m kmpc sensitivity`.", "", made, ""]
     if rows:
         lines += ["| variant | what it tests | " + " | ".join(labels) + " | seeds |",
                   "|---|---|" + "---|" * len(labels) + "---|"]
