@@ -294,23 +294,32 @@ def test_a_variants_perturbed_twin_is_the_variant_on_chaos_1s_data():
     assert all(VARIANTS[n].perturbs == "headline" for n in ("chaos-1", "chaos-5"))
 
 
-def test_perturbed_pairs_set_each_training_beside_its_perturbed_twin_of_the_same_code():
-    from kmpc.study.sensitivity_report import effect_lines, perturbed_lines
-    from kmpc.study.variants import perturbed_pairs
+def test_perturbed_pairs_set_each_training_beside_its_perturbed_twin_of_the_same_code(monkeypatch):
+    from kmpc.study import variants as V
+    from kmpc.study.sensitivity_report import chaos_lines, effect_lines, perturbed_lines
     label = "F1 Equal below singles, one-step [%]"
     entry = lambda v, code="a": {"summary_one_step": {"equal_reduction_pct": v, "different_reduction_pct": 1.0,
                                                       "different_beats_equal_pct": 50.0},
                                  "provenance": {"ensemble": {"code": code}}}
-    data = {"headline": {"pendulum": {"0": entry(30.0), "1": entry(10.0), "2": entry(12.0)}},
+    data = {"headline": {"pendulum": {"0": entry(30.0), "2": entry(12.0), "10": entry(10.0)}},
             "chaos-1": {"pendulum": {"0": entry(45.0)}}, "chaos-2": {"pendulum": {"0": entry(40.0)}},
-            "full-batch": {"pendulum": {"0": entry(8.0), "1": entry(9.0, "b")}},
-            "full-batch-chaos-1": {"pendulum": {"0": entry(8.1), "1": entry(9.0)}}}
-    pairs = perturbed_pairs(data)
-    assert set(pairs) == {"headline", "full-batch"}, "chaos-2 is not chaos-1's twin; noisy-states did not run"
+            "full-batch": {"pendulum": {"0": entry(8.0), "1": entry(9.0, "b"), "2": entry(7.0), "10": entry(6.0)}},
+            "full-batch-chaos-1": {"pendulum": {"10": entry(6.5), "0": entry(8.1), "1": entry(9.0), "2": entry(7.0)}},
+            "noisy-states-chaos-1": {"pendulum": {"0": entry(3.0)}}}
+    pairs = V.perturbed_pairs(data)
+    assert set(pairs) == {"headline", "full-batch"}, "chaos-2 is not chaos-1's twin; noisy-states' base did not run"
     assert pairs["headline"][label] == dict(seeds=[0], plain=[30.0], perturbed=[45.0])
-    assert pairs["full-batch"][label] == dict(seeds=[0], plain=[8.0], perturbed=[8.1]), "seed 1: other code"
+    assert pairs["full-batch"][label] == dict(seeds=[0, 2, 10], plain=[8.0, 7.0, 6.0], perturbed=[8.1, 7.0, 6.5]), \
+        "seed 1 is other code's; seeds in numeric order"
     text = "\n".join(perturbed_lines(data))
-    assert f"| full-batch | {label} | 0 | 8.00 | 8.10 | +0.10 |" in text and f"| headline | {label} | 0 | 30.00 | 45.00 | +15.00 |" in text
+    assert f"| full-batch | {label} | 10 | 6.00 | 6.50 | +0.5 |" in text and f"| headline | {label} | 0 | 30.00 | 45.00 | +15 |" in text
     assert "full-batch-chaos-1" not in "\n".join(effect_lines(data)), "a perturbed twin is not a choice to judge"
-    del data["full-batch-chaos-1"]
+    assert "### The same perturbation" in "\n".join(chaos_lines(data, {})), "shown without a complete chaos study too"
+    data["chaos-3"] = data["chaos-4"] = data["chaos-5"] = data["chaos-2"]
+    assert V.chaos_spread(data, {})[label]["chaos"] == [30.0, 45.0, 40.0, 40.0, 40.0, 40.0], "the twins are not chaos-k"
+    monkeypatch.setitem(V.VARIANTS, "full-batch-chaos-2", replace(V.VARIANTS["full-batch-chaos-1"], name="full-batch-chaos-2"))
+    data["full-batch-chaos-2"] = data["full-batch-chaos-1"]
+    with pytest.raises(ValueError, match="two perturbed twins"):
+        V.perturbed_pairs(data)
+    del data["full-batch-chaos-1"], data["full-batch-chaos-2"]
     assert perturbed_lines(data) == [], "the headline's alone is the chaos table's"

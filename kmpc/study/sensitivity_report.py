@@ -184,7 +184,7 @@ def chaos_lines(data, claims):
     perturbed by 1e-12 beside its spread over the seeds (:func:`kmpc.study.variants.chaos_spread`)."""
     spread = chaos_spread(data, claims)
     if not spread:
-        return []
+        return perturbed_lines(data)
     lines = ["", "## How much is chaos", "",
              "One seed retrained on its own data perturbed by 1e-12 .. 5e-12 (the `chaos-*` variants) beside the same seed "
              "unperturbed: the spread of a claim over these retrainings is the training process's own noise; beside it "
@@ -207,13 +207,15 @@ def perturbed_lines(data):
     pairs = perturbed_pairs(data)
     if set(pairs) <= {"headline"}:
         return []
-    lines = ["", "The same perturbation (chaos-1's: 1e-12 times the same noise draws) under the headline's training and "
-             "two variants' (the `*-chaos-1` variants): each claim unperturbed, perturbed, and the change, in the seeds "
-             "both ran.", "", "| training | claim | seed | unperturbed | perturbed | change |", "|---|---|---|---|---|---|"]
+    lines = ["", "### The same perturbation under other trainings", "",
+             "Chaos-1's perturbation (1e-12 times the same noise draws) under each training that has a perturbed twin "
+             "(`chaos-1` for the headline, `<variant>-chaos-1` for a variant): each column unperturbed, perturbed, and "
+             "the change, in the seeds both ran.", "",
+             "| training | column | seed | unperturbed | perturbed | change |", "|---|---|---|---|---|---|"]
     for name, columns in pairs.items():
         for label, p in columns.items():
             for k, a, b in zip(p["seeds"], p["plain"], p["perturbed"]):
-                lines.append(f"| {name} | {label} | {k} | {a:.2f} | {b:.2f} | {b - a:+.2f} |")
+                lines.append(f"| {name} | {label} | {k} | {a:.2f} | {b:.2f} | {b - a:+.3g} |")
     return lines
 
 

@@ -249,19 +249,22 @@ def chaos_spread(data, claims):
 
 
 def perturbed_pairs(data):
-    """``{variant: {column label: dict(seeds, plain, perturbed)}}``: each prediction column with a paper value of the
-    variant a ``chaos-1``-style variant perturbs (the headline for ``chaos-1``, its own for the ``variant-chaos``
-    ones), unperturbed and perturbed by the same 1e-12, in each seed both ran by the same code: how far the same
-    tiny change of the data moves each training's claims."""
-    out = {}
+    """``{variant: {column label: dict(seeds, plain, perturbed)}}``: each prediction column of the variant a
+    ``chaos-1``-style twin perturbs (the headline for ``chaos-1``, its own for the ``variant-chaos`` twins),
+    unperturbed and perturbed by the same 1e-12, in each seed both ran by the same code: how far the same tiny change
+    of the data moves each training's claims. A twin whose base has not run is left out; two twins of one base
+    (other than chaos-2 .. chaos-5, the chaos study's) are an error."""
+    out, twin = {}, {}
     rows = table(data)
     for name, v in VARIANTS.items():
         if v.perturbs is None or name not in rows or v.perturbs not in rows or (v.group == "chaos" and name != "chaos-1"):
             continue
+        if twin.setdefault(v.perturbs, name) != name:
+            raise ValueError(f"{v.perturbs} has two perturbed twins, {twin[v.perturbs]} and {name}: keep one")
         for label, column in PREDICTION_COLUMNS.items():
             mine, theirs = _summaries(data, name, column), _summaries(data, v.perturbs, column)
             common = sorted((k for k in mine if k in theirs and entry_code(mine[k]) == entry_code(theirs[k])), key=int)
-            if column.paper is None or not common:
+            if not common:
                 continue
             value = lambda summaries, k: reduce(dict.__getitem__, column.sensitivity.key, summaries[k])
             out.setdefault(v.perturbs, {})[label] = dict(seeds=[int(k) for k in common],
