@@ -291,7 +291,8 @@ def test_a_variants_perturbed_twin_is_the_variant_on_chaos_1s_data():
     assert fbc.training == fb.training and fbc.data == variant_config(params.PENDULUM, VARIANTS["chaos-1"]).data
     ns, nsc = (variant_config(params.PENDULUM, VARIANTS[n]).data for n in ("noisy-states", "noisy-states-chaos-1"))
     assert 0 < nsc.state_noise - ns.state_noise == pytest.approx(1e-12, rel=1e-3) and replace(nsc, state_noise=0) == replace(ns, state_noise=0)
-    assert all(VARIANTS[n].perturbs == "headline" for n in ("chaos-1", "chaos-5"))
+    assert VARIANTS["chaos-1"].perturbs == "headline" and VARIANTS["chaos-5"].perturbs is None, "chaos-1 is the twin"
+    assert all(VARIANTS[n].group == "chaos" for n in ("chaos-1", "full-batch-chaos-1", "noisy-states-chaos-1"))
 
 
 def test_perturbed_pairs_set_each_training_beside_its_perturbed_twin_of_the_same_code(monkeypatch):

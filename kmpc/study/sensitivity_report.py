@@ -221,7 +221,7 @@ def perturbed_lines(data):
 
 def effect_lines(data):
     eff = effects(data)
-    eff = {n: e for n, e in eff.items() if VARIANTS[n].perturbs is None}  # the perturbed ones: the chaos section
+    eff = {n: e for n, e in eff.items() if VARIANTS[n].group != "chaos"}  # the chaos variants: their own section
     if not eff:
         return []
     lines = ["", "What each variant does to the claims with a paper value (`kmpc.study.variants.effect`), judged against "

@@ -24,8 +24,10 @@ class Variant:
     changes: dict                 # {config field: {setting: value}}
     systems: tuple = ("pendulum", "quadrotor")
     group: str = "choice"         # 'choice': one of our open choices; 'chaos': the training's own noise; 'mismatch'
-    perturbs: str | None = None   # a 'chaos' variant: the variant whose data it perturbs by 1e-12
+    perturbs: str | None = None   # the variant it is on data perturbed by chaos-1's 1e-12 (a 'chaos' variant)
 
+
+CHAOS_LEVELS = [f"chaos-{i}" for i in range(1, 6)]  # the headline's retrainings on perturbed data (chaos_spread)
 
 VARIANTS = {v.name: v for v in [
     Variant("headline", "the paper's text (last epoch, Adam weights); where it is silent ours (mini-batches of 128, "
@@ -54,16 +56,17 @@ VARIANTS = {v.name: v for v in [
             {"mpc": {"gamma_scale": 10.0}}),
     # the training process's own noise: the same data but for a perturbation of 1e-12 (the states' scale is about 1),
     # each level another one; set beside the spread over seeds
-    *[Variant(f"chaos-{i}", f"the same seed's data perturbed by {i}e-12: how much of a claim is the training itself",
-              {"data": {"state_noise": i * 1e-12}}, group="chaos", perturbs="headline") for i in range(1, 6)],
+    *[Variant(name, f"the same seed's data perturbed by {i}e-12: how much of a claim is the training itself",
+              {"data": {"state_noise": i * 1e-12}}, group="chaos", perturbs="headline" if i == 1 else None)
+      for i, name in enumerate(CHAOS_LEVELS, 1)],
     # the same perturbation (chaos-1's: the same noise draws, 1e-12 times them) of two variants' training: is
     # their training chaotic too? Not part of chaos_spread, which is the headline's
     Variant("full-batch-chaos-1", "full-batch on its data perturbed by 1e-12 (chaos-1's perturbation): is one step "
             "per epoch on all samples chaotic too?", {"training": {"full_batch": True}, "data": {"state_noise": 1e-12}},
-            group="variant-chaos", perturbs="full-batch"),
+            group="chaos", perturbs="full-batch"),
     Variant("noisy-states-chaos-1", "noisy-states with its noise's sigma 1e-12 larger (chaos-1's perturbation on top "
             "of its noise): is training on noisy data chaotic too?", {"data": {"state_noise": 1e-3 + 1e-12}},
-            group="variant-chaos", perturbs="noisy-states"),
+            group="chaos", perturbs="noisy-states"),
     # beyond the paper: the room single models leave, by the plant-model mismatch
     Variant("drag-x3", "ensembles pay off when learning leaves room: the quadrotor's unknown drag three times as large",
             {"plant": {"drag_scale": 3.0}}, ("quadrotor",), "mismatch"),
@@ -230,7 +233,7 @@ def chaos_spread(data, claims):
     seeds: the claims' results ``claims`` (``{seed: results}``) where the column is a claim or reported baseline,
     else the headline's entries. Only columns with at least two chaos values."""
     from .claims import lookup
-    chaos = [n for n, v in VARIANTS.items() if v.group == "chaos"]
+    chaos = CHAOS_LEVELS
     out = {}
     for rows, columns in ((table(data), PREDICTION_COLUMNS), (closed_loop_table(data), CLOSED_LOOP_COLUMNS)):
         for label, column in columns.items():
@@ -250,14 +253,14 @@ def chaos_spread(data, claims):
 
 def perturbed_pairs(data):
     """``{variant: {column label: dict(seeds, plain, perturbed)}}``: each prediction column of the variant a
-    ``chaos-1``-style twin perturbs (the headline for ``chaos-1``, its own for the ``variant-chaos`` twins),
+    twin (a variant with ``perturbs``: ``chaos-1`` for the headline, ``<variant>-chaos-1`` for a variant) perturbs,
     unperturbed and perturbed by the same 1e-12, in each seed both ran by the same code: how far the same tiny change
-    of the data moves each training's claims. A twin whose base has not run is left out; two twins of one base
-    (other than chaos-2 .. chaos-5, the chaos study's) are an error."""
+    of the data moves each training's claims. A twin whose base has not run is left out; two twins of one base are an
+    error."""
     out, twin = {}, {}
     rows = table(data)
     for name, v in VARIANTS.items():
-        if v.perturbs is None or name not in rows or v.perturbs not in rows or (v.group == "chaos" and name != "chaos-1"):
+        if v.perturbs is None or name not in rows or v.perturbs not in rows:
             continue
         if twin.setdefault(v.perturbs, name) != name:
             raise ValueError(f"{v.perturbs} has two perturbed twins, {twin[v.perturbs]} and {name}: keep one")
