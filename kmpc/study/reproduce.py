@@ -60,13 +60,18 @@ def main(args):
             raise SystemExit(f"python -m kmpc: {err}") from None
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         prof = get_profile(name, seed)
+        mine = [p for p in notebooks if seed == 0 or not reads_every_seed(p)]
+        if not mine:
+            print(f"seed {seed}: nothing to run ({', '.join(p.name for p in notebooks)} read every seed's results "
+                  "and run with seed 0)")
+            continue
         if not args.only and not args.fresh and made_by_this_code(prof):
             print(f"seed {seed}: its committed results were made by this code and these parameters; skipped "
                   "(--fresh runs it again)")
             continue
         if args.fresh:
             shutil.rmtree(prof.cache_dir, ignore_errors=True)
-        run_seed(prof, notebooks, partial=bool(args.only))
+        run_seed(prof, mine, partial=bool(args.only))
         if prof.name == "paper":  # after each seed, so that the committed report always matches the committed results
             print(f"report: {write_report(figures_dir(ROOT))} (and the README's headline table)")
 
@@ -171,6 +176,14 @@ def kernel_environment(prof, staging):
                 os.environ.pop(k)
             else:
                 os.environ[k] = v
+
+
+def reads_every_seed(path):
+    """Whether the notebook at ``path`` reads the results of every seed (the report's, the sensitivity study's):
+    its metadata say ``"kmpc": {"reads_every_seed": true}``. Such a notebook runs with seed 0, whose outputs are
+    the stored ones; in another seed's run it would only repeat them, and while a study is re-run seed by seed
+    (the pool of one code growing), the checks it makes on the whole study do not hold yet."""
+    return bool(json.loads(path.read_text()).get("metadata", {}).get("kmpc", {}).get("reads_every_seed", False))
 
 
 def prefetch_systems(notebooks):
