@@ -116,26 +116,24 @@ def test_a_paper_seed_sees_the_other_seeds_and_a_partial_run_adds_up(repo):
     assert {"kept", "B", "run_partial"} <= set(results(seed1)), "a partial run starts from the committed results"
 
 
-def test_a_notebook_that_reads_every_seed_runs_with_seed_0_only(repo):
+def test_a_notebook_that_reads_every_seed_runs_with_seed_0_only(monkeypatch, capsys):
     """Notebooks 07 and 08 read every seed's results: seed 0 runs them (its outputs are the stored ones), another
-    seed's run leaves them out, so that their checks on the whole study wait until it is whole."""
-    from kmpc.study.reproduce import NOTEBOOKS, reads_every_seed
-    assert [p.name[:2] for p in NOTEBOOKS if reads_every_seed(p)] == ["07", "08"]
-    write_notebook(repo, "03_study", 'from kmpc.results import record, load\nrecord("study", dict(seed=1))\n'
-                   'assert load().get("B"), "the study runs after the seed\'s own notebooks"')
-    path = repo / "notebooks" / "03_study.ipynb"
-    nb = nbformat.read(path, as_version=4)
-    nb.metadata["kmpc"] = {"reads_every_seed": True}
-    nbformat.write(nb, path)
-    run = kmpc(repo, "reproduce", "--profile", "quick", "--seeds", "2")
-    assert run.returncode == 0, run.stderr
-    assert "study" in results(repo / "build" / "quick") and "B" in results(repo / "build" / "quick")
-    seed1 = repo / "build" / "quick" / "seed1"
-    assert "study" not in results(seed1) and "B" in results(seed1)
-    assert not (seed1 / "notebooks" / "03_study.ipynb").exists() and (seed1 / "notebooks" / "02_record.ipynb").exists()
-    run = kmpc(repo, "reproduce", "--profile", "quick", "--first-seed", "1", "--only", "03")
-    assert run.returncode == 0 and "seed 1: nothing to run (03_study.ipynb read every seed's results" in run.stdout, \
-        run.stdout + run.stderr
+    seed's run leaves them out, so that their checks on the whole study wait until it is whole. (The runs
+    themselves are the other tests'; here ``run_seed`` records what each seed would execute.)"""
+    from kmpc.__main__ import main
+    from kmpc.study import reproduce
+    assert [p.name[:2] for p in reproduce.NOTEBOOKS if reproduce.reads_every_seed(p)] == ["07", "08"]
+    ran = {}
+    monkeypatch.setattr(reproduce, "run_seed", lambda prof, notebooks, partial=False: ran.setdefault(
+        prof.seed, [p.name[:2] for p in notebooks]))
+    monkeypatch.setattr(reproduce, "made_by_this_code", lambda prof: False)
+    monkeypatch.setattr(reproduce, "write_report", lambda folder: "REPORT.md")
+    main(["reproduce", "--profile", "quick", "--seeds", "2"])
+    assert ran == {0: ["01", "02", "03", "04", "05", "06", "07", "08"], 1: ["01", "02", "03", "04", "05", "06"]}
+    ran.clear()
+    main(["reproduce", "--profile", "quick", "--first-seed", "1", "--only", "07", "08"])
+    assert ran == {} and "seed 1: nothing to run (07_report.ipynb, 08_what_the_results_depend_on.ipynb read every " \
+        "seed's results and run with seed 0)" in capsys.readouterr().out
 
 
 def test_a_run_resumes_where_the_results_of_this_code_end_and_never_mixes_in_other_code(repo):
