@@ -127,7 +127,6 @@ def test_a_notebook_that_reads_every_seed_runs_with_seed_0_only(monkeypatch, cap
     monkeypatch.setattr(reproduce, "run_seed", lambda prof, notebooks, partial=False: ran.setdefault(
         prof.seed, [p.name[:2] for p in notebooks]))
     monkeypatch.setattr(reproduce, "made_by_this_code", lambda prof: False)
-    monkeypatch.setattr(reproduce, "write_report", lambda folder: "REPORT.md")
     main(["reproduce", "--profile", "quick", "--seeds", "2"])
     assert ran == {0: ["01", "02", "03", "04", "05", "06", "07", "08"], 1: ["01", "02", "03", "04", "05", "06"]}
     ran.clear()

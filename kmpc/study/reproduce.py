@@ -58,9 +58,10 @@ def main(args):
             scheduler_address()
         except ValueError as err:
             raise SystemExit(f"python -m kmpc: {err}") from None
+    every_seed = [p for p in notebooks if not reads_every_seed(p)]  # what a seed other than 0 runs
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         prof = get_profile(name, seed)
-        mine = [p for p in notebooks if seed == 0 or not reads_every_seed(p)]
+        mine = notebooks if seed == 0 else every_seed
         if not mine:
             print(f"seed {seed}: nothing to run ({', '.join(p.name for p in notebooks)} read every seed's results "
                   "and run with seed 0)")
