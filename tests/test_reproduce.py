@@ -28,6 +28,8 @@ save_figure(fig, "fig_a")"""
 RECORD_A = 'record("A", dict(x=1))'
 RECORD_B = 'from kmpc.results import record\nrecord("B", dict(y=2))'
 REPORT = "from kmpc.study.report import load_results\nassert list(load_results()) == [0, 1]"  # as notebook 07 does
+# as notebook 07 does: the seeds of one setup pooled, the seed being run among them (it records its provenance first)
+POOLS = "from kmpc.study.report import load_results, pooled\nkeep, excluded = pooled(load_results())\nassert list(keep) == [0], excluded"
 # a cell that says it runs (its kernel's pid in the file $CELL_RUNNING), then runs on
 RUNNING = 'import os, pathlib, time\npathlib.Path(os.environ["CELL_RUNNING"]).write_text(str(os.getpid()))\ntime.sleep(120)'
 # on the copy's path: a kernel whose process has started says so ($KERNEL_STARTING) and is slow to become ready
@@ -96,6 +98,13 @@ def test_a_successful_run_replaces_the_committed_outputs_and_says_nothing_else(r
     for path in (out / "seed0" / "notebooks").glob("*.ipynb"):  # no progress bars, no paths, no stderr stored
         outputs = [o for c in nbformat.read(path, as_version=4).cells for o in c.get("outputs", [])]
         assert all(o.get("name") != "stderr" for o in outputs) and "PosixPath" not in json.dumps(outputs), path
+
+
+def test_a_notebook_that_pools_the_seeds_counts_the_seed_it_runs_in(repo):
+    write_notebook(repo, "03_report", POOLS)  # the committed seed 1 records no provenance: it is not pooled
+    run = kmpc(repo, "reproduce", "--profile", "paper")
+    assert run.returncode == 0, run.stderr
+    assert "provenance" in results(repo / "figures")
 
 
 def test_a_paper_seed_sees_the_other_seeds_and_a_partial_run_adds_up(repo):

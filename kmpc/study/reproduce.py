@@ -100,13 +100,14 @@ def run_seed(prof, notebooks, partial=False):
     staging, before = stage(prof, partial)
     t0 = time.time()
     with kernel_environment(prof, staging):
+        # first, so that a notebook that pools the seeds by their setup (the report's) counts this one
+        record("provenance", made_by, prof)
         stages_seconds = prefetch(prof, notebooks, staging)
         times = execute_all(prof, notebooks, staging)
         wall = time.time() - t0
         if seed_provenance(prof) != made_by:
             raise SystemExit(f"the code or parameters changed while seed {prof.seed} ran (its stage keys differ before "
                              f"and after): nothing committed was changed; run it again. Partial outputs: {staging}/")
-        record("provenance", made_by, prof)
         if partial:  # partial runs add up: their notebooks' times are merged with the earlier ones
             times = load(prof).get("run_partial", {}).get("notebook_seconds", {}) | times
             wall = float(sum(times.values()))
