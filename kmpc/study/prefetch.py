@@ -34,6 +34,12 @@ CALLS = dict(prediction=re.compile(r"stages\.(trained_ensemble|ensemble_weights|
              closed_loop=re.compile(r"stages\.closed_loop_runs\("))
 PREDICTION = ("ensemble_weights", "test_trajectories")  # with what they depend on (the data, the ensemble)
 WORKERS = 2
+# Dask's defaults that slow the training (measured, a pendulum training of 20 epochs in a worker: 2.3 times
+# as long as in a local process; each alone 1.1-2.4 times): its nanny sets MALLOC_TRIM_THRESHOLD_=65536 in
+# the workers, which returns freed memory to the system at once (torch frees many small tensors every
+# step), and its workers sample their threads' stacks every 10 ms. Neither changes a number.
+WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                 "distributed.worker.profile.enabled": False}
 
 
 def needed(notebooks):
@@ -92,9 +98,10 @@ def compute_stages(profile, seed, prediction, closed_loop, workers=WORKERS):
     profile ``profile`` and ``seed``, on a local Dask cluster of ``workers`` single-threaded workers (the
     prefetch's job). One thread per system submits its work, in order; the cluster runs both systems' tasks
     side by side, the longest training first."""
+    import dask
     from distributed import Client, LocalCluster
 
-    with environment(ONE_THREAD):  # the workers read it when they start
+    with dask.config.set(WORKER_CONFIG), environment(ONE_THREAD):  # the workers read both when they start
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
     failures = []
     with cluster, Client(cluster) as client:
