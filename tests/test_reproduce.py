@@ -326,16 +326,12 @@ if any("compute_stages" in a for a in sys.orig_argv) and os.environ.get("PREFETC
 """
 
 
-def test_the_stages_the_notebooks_need_are_found_in_their_code():
-    from kmpc.study.prefetch import needed
-    from kmpc.study.reproduce import NOTEBOOKS
+def test_the_notebooks_prediction_stages_are_found_in_their_code():
+    from kmpc.study.reproduce import NOTEBOOKS, prefetch_systems
 
-    some = lambda *numbers: needed([p for p in NOTEBOOKS if p.name[:2] in numbers])
-    assert needed(NOTEBOOKS) == dict(prediction=["pendulum", "quadrotor"], closed_loop=["pendulum", "quadrotor"])
-    assert some("05", "06") == dict(prediction=["quadrotor"], closed_loop=["quadrotor"])
-    assert some("02") == dict(prediction=["pendulum"], closed_loop=[])
-    assert some("04") == dict(prediction=["pendulum"], closed_loop=["pendulum"]), "a closed loop needs the models"
-    assert some("01", "07") == dict(prediction=[], closed_loop=[])
+    assert prefetch_systems(NOTEBOOKS) == ["pendulum", "quadrotor"]
+    assert prefetch_systems([p for p in NOTEBOOKS if p.name[:2] in ("05", "06")]) == ["quadrotor"]
+    assert prefetch_systems([p for p in NOTEBOOKS if p.name[:2] in ("01", "07")]) == []
 
 
 @pytest.mark.parametrize("fails", [False, True])
@@ -355,9 +351,9 @@ def test_an_interrupted_or_failed_prefetch_ends_the_run_and_its_processes(repo, 
         assert proc.returncode != 0 and committed(repo) == before
         if fails:
             assert "RuntimeError: no data" in err, err
-            assert "reproduce failed while computing the stages of pendulum (exit code 3" in err, err
+            assert "reproduce failed while computing the prediction stages of pendulum (exit code 3" in err, err
         else:
-            assert "reproduce interrupted while computing the stages of pendulum" in err, err
+            assert "reproduce interrupted while computing the prediction stages of pendulum" in err, err
         assert gone_within(pid_in(running), 10), "the prefetch outlived the run"
 
 

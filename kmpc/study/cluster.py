@@ -37,7 +37,7 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None):
     scheduler = scheduler_address() if scheduler is None else scheduler
     if scheduler is None:
         out = [None] * len(tasks)
-        with environment(ONE_THREAD), mp.get_context("spawn").Pool(processes) as pool:
+        with _environment(ONE_THREAD), mp.get_context("spawn").Pool(processes) as pool:
             for i, value in progress(pool.imap_unordered(_indexed, [(fn, i, t) for i, t in enumerate(tasks)]),
                                      total=len(tasks), desc=desc):
                 out[i] = value
@@ -58,7 +58,7 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None):
 
 
 @contextmanager
-def environment(values):
+def _environment(values):
     """``os.environ`` with ``values`` set while the workers are spawned (they read it at start), then as it was."""
     before = {k: os.environ.get(k) for k in values}
     os.environ.update(values)

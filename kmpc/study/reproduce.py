@@ -14,8 +14,10 @@ import hashlib
 import json
 import os
 import pathlib
+import re
 import shutil
 import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -27,13 +29,15 @@ from tqdm import tqdm
 from ..profiles import ENV_VAR, OUTPUT_ROOT_VAR, PROFILES, ROOT, SEED_VAR, get_profile
 from ..results import load, record
 from .cluster import SCHEDULER_VAR, scheduler_address
-from .prefetch import prefetch
 from .report import figures_dir, write_report
-from .stopping import STOP_SIGNALS, wait_or_stop
 
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
 STAGING = ROOT / "build" / "staging"
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 WORKER_GRACE = 10.0  # seconds the notebook's worker thread gets to clean up once its kernel is killed
+# a notebook that calls one of these needs its system's prediction stages; ``prefetch`` computes them first
+PREDICTION_CALLS = re.compile(r"stages\.(trained_ensemble|ensemble_weights|prediction_models|prediction_study)\(")
+PREFETCH = ("ensemble_weights", "test_trajectories")  # with what they depend on (the data, the ensemble)
 
 
 def main(args):
@@ -112,7 +116,7 @@ def run_seed(prof, notebooks, partial=False):
             times = load(prof).get("run_partial", {}).get("notebook_seconds", {}) | times
             wall = float(sum(times.values()))
         record("run" if not partial else "run_partial",
-               dict(notebook_seconds=times, stages_seconds=stages_seconds, total_seconds=wall), prof)
+               dict(notebook_seconds=times, prediction_stages_seconds=stages_seconds, total_seconds=wall), prof)
     published = publish(staging, before)
     shutil.rmtree(staging)
     with contextlib.suppress(OSError):  # the staging folder goes when no other run uses it
@@ -182,6 +186,92 @@ def reads_every_seed(path):
     the stored ones; in another seed's run it would only repeat them, and while a study is re-run seed by seed
     (the pool of one code growing), the checks it makes on the whole study do not hold yet."""
     return bool(json.loads(path.read_text()).get("metadata", {}).get("kmpc", {}).get("reads_every_seed", False))
+
+
+def prefetch_systems(notebooks):
+    """The systems (``make_system("...")``) of the notebooks whose code uses their prediction stages."""
+    names = set()
+    for path in notebooks:
+        cells = json.loads(path.read_text())["cells"]
+        code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
+        if PREDICTION_CALLS.search(code):
+            names.update(re.findall(r'make_system\("(\w+)"\)', code))
+    return sorted(names)
+
+
+def prefetch(prof, notebooks, staging):
+    """Compute the prediction stages (:data:`PREFETCH`) of every system the notebooks need, side by side in two
+    processes (each system's training takes one core), into the stage cache the notebooks then read. Not with a
+    Dask scheduler (its workers would fill their own caches). Returns the seconds it took (0: nothing to do).
+
+    It runs in a process group of its own, so that an interrupt ends it (and its workers) as it ends a kernel."""
+    systems = prefetch_systems(notebooks)
+    if not systems or scheduler_address():
+        return 0.0
+    # the longest first (the quadrotor's training), so that the two processes finish near together
+    longest = lambda task: (task[1] != PREFETCH[0], task[0] != "quadrotor")
+    tasks = sorted(((s, stage) for stage in PREFETCH for s in systems), key=longest)
+    code = f"from kmpc.study.reproduce import compute_stages; compute_stages({prof.name!r}, {prof.seed}, {tasks!r})"
+    log = staging / "prefetch.log"
+    t0 = time.time()
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-c", code], stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+
+        def kill():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        stopped = wait_or_stop(lambda: proc.poll() is None, kill)
+    text = log.read_text(errors="replace")
+    log.unlink()
+    if stopped:
+        raise SystemExit(f"reproduce interrupted while computing the prediction stages of {', '.join(systems)}: "
+                         "nothing committed was changed")
+    if proc.returncode != 0:
+        print(text, end="", file=sys.stderr)
+        raise SystemExit(f"reproduce failed while computing the prediction stages of {', '.join(systems)} "
+                         f"(exit code {proc.returncode}, its output above): nothing committed was changed")
+    seconds = time.time() - t0
+    tqdm.write(f"prediction stages of {', '.join(systems)}: {seconds:.0f} s")
+    return seconds
+
+
+def wait_or_stop(running, kill, poll=0.1):
+    """Wait while ``running()``; a SIGINT or SIGTERM meanwhile ends the wait. ``kill()`` runs when the wait was
+    stopped, and also when it ends by an exception (the handlers are restored either way). Returns whether a
+    signal stopped it."""
+    stop = threading.Event()
+    handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in STOP_SIGNALS}
+    done = False
+    try:
+        while running() and not stop.wait(poll):
+            pass
+        done = True
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        if stop.is_set() or not done:
+            kill()
+    return stop.is_set()
+
+
+def compute_stages(profile, seed, tasks):
+    """``tasks``, ``[(system, stage)]`` of :mod:`kmpc.study.stages`, in two local processes (the prefetch's job)."""
+    from .cluster import run_tasks
+
+    run_tasks(_compute_stage, [(profile, seed, system, stage) for system, stage in tasks], processes=2,
+              desc="prediction stages", scheduler=None)
+
+
+def _compute_stage(args):
+    import torch
+
+    from ..systems import make_system
+    from . import stages
+    profile, seed, system, stage = args
+    torch.set_num_threads(1)
+    getattr(stages, stage)(make_system(system), get_profile(profile, seed))
 
 
 def execute_all(prof, notebooks, staging):
