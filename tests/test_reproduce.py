@@ -152,9 +152,18 @@ def test_a_run_resumes_where_the_results_of_this_code_end_and_never_mixes_in_oth
     assert set(made["provenance"]) == {"pendulum", "quadrotor"}
     assert set(made["provenance"]["pendulum"]["closed_loop"]) == {"key", "setup", "code"}
 
+    # results of this code, none of whose stages is in this clone's cache (a fresh clone's): computed here
+    run = kmpc(repo, "reproduce", "--profile", "quick")
+    assert run.returncode == 0 and "made by this code and these parameters, elsewhere" in run.stdout, run.stdout
+    made = json.loads(out.read_text())
+    touch = ("from kmpc.profiles import get_profile\nfrom kmpc.study import stages\nfrom kmpc.systems import SYSTEMS, "
+             "make_system\nfor s in SYSTEMS:\n    for st in stages.STAGES:\n        p = stages.cache_path(make_system(s), "
+             "st, get_profile('quick'))\n        p.parent.mkdir(parents=True, exist_ok=True)\n        p.touch()")
+    subprocess.run([sys.executable, "-c", touch], cwd=repo, env=environment(repo), check=True)
     run = kmpc(repo, "reproduce", "--profile", "quick", "--seeds", "2")
     assert run.returncode == 0, run.stderr
-    assert "seed 0: its committed results were made by this code" in run.stdout
+    assert "seed 0: its committed results were made by this code and these parameters, in this clone; skipped" \
+        in run.stdout, run.stdout
     assert json.loads(out.read_text()) == made, "seed 0 was skipped, its results untouched"
     seed1 = json.loads((repo / "build" / "quick" / "seed1" / "results.json").read_text())
     assert seed1["provenance"]["pendulum"]["data"]["setup"] == made["provenance"]["pendulum"]["data"]["setup"]

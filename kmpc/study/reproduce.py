@@ -67,9 +67,12 @@ def main(args):
                   "and run with seed 0)")
             continue
         if not args.only and not args.fresh and made_by_this_code(prof):
-            print(f"seed {seed}: its committed results were made by this code and these parameters; skipped "
-                  "(--fresh runs it again)")
-            continue
+            if made_here(prof):
+                print(f"seed {seed}: its committed results were made by this code and these parameters, in this "
+                      "clone; skipped (--fresh runs it again)")
+                continue
+            print(f"seed {seed}: its committed results were made by this code and these parameters, elsewhere (none "
+                  "of its stages is in this clone's cache): computing them here")
         if args.fresh:
             shutil.rmtree(prof.cache_dir, ignore_errors=True)
         run_seed(prof, mine, partial=bool(args.only))
@@ -89,6 +92,14 @@ def made_by_this_code(prof):
     """Whether ``prof``'s committed results are a whole run made by the current code and parameters."""
     done = load(prof)
     return "run" in done and done.get("provenance") == seed_provenance(prof)
+
+
+def made_here(prof):
+    """Whether ``prof``'s seed was computed in this clone: every stage of every system is in its stage cache. A run
+    that was interrupted resumes after the seeds it made; on a fresh clone the committed seeds are reproduced."""
+    from ..systems import SYSTEMS, make_system
+    from . import stages
+    return all(stages.cache_path(make_system(s), st, prof).exists() for s in SYSTEMS for st in stages.STAGES)
 
 
 def run_seed(prof, notebooks, partial=False):

@@ -145,10 +145,7 @@ def scaled(n, scale):
 def _cached(profile, system, stage, make, extra=()):
     """``make()``'s value, from ``<cache_dir>/<system>_<stage>.<key>[.<extra>].pkl`` when that exists
     (``extra``: arguments that change the result, e.g. a subset of controllers)."""
-    key = stage_key(system, stage, profile)
-    if extra:
-        key += "." + hashlib.sha256(repr(_canon(extra)).encode()).hexdigest()[:8]
-    path = profile.cache_dir / f"{system.name}_{stage}.{key}.pkl"
+    path = cache_path(system, stage, profile, extra)
     if path.exists():
         try:
             return pickle.loads(path.read_bytes())
@@ -162,6 +159,14 @@ def _cached(profile, system, stage, make, extra=()):
     tmp.write_bytes(pickle.dumps(value))
     os.replace(tmp, path)  # an interrupted write never leaves a half file under the real name
     return value
+
+
+def cache_path(system, stage, profile, extra=()):
+    """Where :func:`_cached` keeps ``stage`` of ``system`` under ``profile`` (``extra``: see there)."""
+    key = stage_key(system, stage, profile)
+    if extra:
+        key += "." + hashlib.sha256(repr(_canon(extra)).encode()).hexdigest()[:8]
+    return profile.cache_dir / f"{system.name}_{stage}.{key}.pkl"
 
 
 def current_cache_keys(profile):
