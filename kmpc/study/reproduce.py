@@ -419,7 +419,7 @@ def add_parser(subparsers):
                    help="first seed (default 0); seeds k >= 1 write to figures/seeds/")
     r.add_argument("--fresh", action="store_true",
                    help="clear the profile's stage cache first (recompute every stage); runs also the seeds whose "
-                        "committed results this code made (else skipped: a run resumes where they end)")
+                        "committed results this code made in this clone (else skipped: a run resumes where they end)")
     r.add_argument("--scheduler", metavar="ADDRESS",
                    help="a Dask scheduler (tcp://HOST:8786): the closed-loop runs go to that cluster (default: 2 local "
                         "processes)")
