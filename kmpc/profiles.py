@@ -1,7 +1,7 @@
 """The one profile switch: how heavy a run is.
 
 The profile is read from the environment variable ``KMPC_PROFILE`` (and its seed from
-``KMPC_SEED``, the output root from ``KMPC_OUTPUT_ROOT``) here and nowhere else.
+``KMPC_SEED``, the output root from ``KMPC_OUTPUT_ROOT``, the study from ``KMPC_STUDY``) here and nowhere else.
 ``quick`` exercises every code path in minutes (CI); ``paper`` uses the paper's settings.
 """
 from __future__ import annotations
@@ -14,7 +14,12 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 ENV_VAR = "KMPC_PROFILE"
 SEED_VAR = "KMPC_SEED"
 OUTPUT_ROOT_VAR = "KMPC_OUTPUT_ROOT"
+STUDY_VAR = "KMPC_STUDY"
 DEFAULT = "quick"
+# the study a run writes to: the published one (figures/, the stored notebooks), or the one being made on new code
+# (figures/next/, same layout, until ``reproduce --promote`` makes it the published one)
+STUDIES = ("published", "next")
+NEXT = pathlib.Path("figures") / "next"  # the next study's folder, relative to the output root
 
 
 def output_root() -> pathlib.Path:
@@ -36,6 +41,7 @@ class Profile:
     data_duration_scale: float = 1.0  # fraction of the paper's 20 s of training data
     sample_scale: float = 1.0   # fraction of the samples of X_f on which Theorem 1's conditions are checked
     seed: int = 0
+    study: str = "published"    # one of STUDIES: where its outputs go (not what they are: no stage key reads it)
 
     def samples(self, n: int) -> int:
         """``n`` samples of the paper profile scaled to this profile (at least 100)."""
@@ -48,17 +54,21 @@ class Profile:
 
     def output_dir(self, root: pathlib.Path) -> pathlib.Path:
         """Where figures and results go under ``root``: ``figures/`` only for ``paper`` (further seeds in
-        ``figures/seeds/seed<k>/``, so that the report can be rebuilt from committed files), else ``build/<name>/``."""
+        ``figures/seeds/seed<k>/``, so that the report can be rebuilt from committed files), else ``build/<name>/``;
+        the next study's in ``figures/next/`` (``paper``) and ``build/next/<name>/``, in the same layout."""
         if self.name == "paper":
-            return root / "figures" if self.seed == 0 else root / "figures" / "seeds" / f"seed{self.seed}"
-        return root / "build" / self.name if self.seed == 0 else root / "build" / self.name / f"seed{self.seed}"
+            base = root / ("figures" if self.study == "published" else NEXT)
+            return base if self.seed == 0 else base / "seeds" / f"seed{self.seed}"
+        base = root / "build" / self.name if self.study == "published" else root / "build" / "next" / self.name
+        return base if self.seed == 0 else base / f"seed{self.seed}"
 
     def notebooks_dir(self, root: pathlib.Path) -> pathlib.Path:
-        """Where ``reproduce`` stores the executed notebooks under ``root``: in place for ``paper`` seed 0, else
-        ``build/<name>/seed<k>/notebooks/``."""
+        """Where ``reproduce`` stores the executed notebooks under ``root``: in place for ``paper`` seed 0 (the next
+        study's in ``figures/next/notebooks/``), else ``build/[next/]<name>/seed<k>/notebooks/``."""
         if self.name == "paper" and self.seed == 0:
-            return root / "notebooks"
-        return root / "build" / self.name / f"seed{self.seed}" / "notebooks"
+            return root / "notebooks" if self.study == "published" else root / NEXT / "notebooks"
+        base = root / "build" if self.study == "published" else root / "build" / "next"
+        return base / self.name / f"seed{self.seed}" / "notebooks"
 
     @property
     def cache_dir(self) -> pathlib.Path:
@@ -75,9 +85,18 @@ PROFILES = {
 }
 
 
+def current_study() -> str:
+    """The study outputs go to: ``$KMPC_STUDY`` if set, else ``published`` (see :data:`STUDIES`)."""
+    study = os.environ.get(STUDY_VAR) or "published"
+    if study not in STUDIES:
+        raise ValueError(f"unknown study {study!r}: {STUDY_VAR} must be one of {', '.join(STUDIES)} (or unset)")
+    return study
+
+
 def get_profile(name: str | None = None, seed: int | None = None) -> Profile:
     """The active profile: ``name`` if given, else ``$KMPC_PROFILE``, else ``quick``; its seed is
-    ``seed`` if given, else ``$KMPC_SEED``, else 0 (data, initialisation and test sets all follow it)."""
+    ``seed`` if given, else ``$KMPC_SEED``, else 0 (data, initialisation and test sets all follow it); its study
+    :func:`current_study`."""
     name = name if name is not None else os.environ.get(ENV_VAR, DEFAULT)
     if name not in PROFILES:
         raise ValueError(f"unknown profile {name!r}: {ENV_VAR} must be one of {sorted(PROFILES)}")
@@ -88,4 +107,4 @@ def get_profile(name: str | None = None, seed: int | None = None) -> Profile:
         raise ValueError(f"{SEED_VAR} must be a non-negative integer, got {raw!r}") from None
     if seed < 0:
         raise ValueError(f"{SEED_VAR} must be a non-negative integer, got {seed}")
-    return replace(PROFILES[name], seed=seed)
+    return replace(PROFILES[name], seed=seed, study=current_study())

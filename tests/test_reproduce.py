@@ -181,6 +181,41 @@ def test_a_run_resumes_where_the_results_of_this_code_end_and_never_mixes_in_oth
     assert now["ensemble"]["code"] != made["provenance"]["pendulum"]["ensemble"]["code"], "its data's code is its own"
 
 
+def test_the_next_study_is_made_beside_the_published_one_and_promoted_only_when_whole(repo):
+    """``--next`` writes a study of its own (figures/next/, its notebooks there too) that reads only its own seeds
+    and leaves the published one as it is; ``--promote`` refuses, changing nothing, until it holds every seed the
+    published study holds, and then moves it in whole."""
+    write_notebook(repo, "03_seen", "from kmpc.study.report import load_results\nfrom kmpc.results import record\n"
+                   "record('seen', dict(seeds=list(load_results())))")
+    before = committed(repo)
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--next")
+    assert run.returncode == 0, run.stderr
+    nxt = repo / "figures" / "next"
+    assert {"A", "B", "run", "provenance"} <= set(results(nxt)) and results(nxt)["seen"] == {"seeds": [0]}, \
+        "the next study's seed 0 sees its own study only"
+    assert (nxt / "fig_a.png").read_bytes().startswith(b"\x89PNG") and (nxt / "notebooks" / "01_figure.ipynb").exists()
+    after = committed(repo)
+    assert {p: b for p, b in after.items() if "next" not in p.parts and "cache" not in p.parts} == \
+        {p: b for p, b in before.items()}, "the published study and the stored notebooks are left as they were"
+
+    refused = kmpc(repo, "reproduce", "--promote")
+    assert refused.returncode != 0 and "not whole yet, nothing was changed" in refused.stderr, refused.stderr
+    assert "seed 1: figures/next/seeds/seed1/results.json" in refused.stderr and committed(repo) == after
+    assert kmpc(repo, "reproduce", "--promote", "--next").returncode != 0, "--promote takes no other option"
+
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--next", "--first-seed", "1")
+    assert run.returncode == 0, run.stderr
+    made = {p.relative_to(nxt): p.read_bytes() for p in nxt.rglob("*") if p.is_file()}
+    assert results(nxt / "seeds" / "seed1")["seen"] == {"seeds": [0, 1]}
+    run = kmpc(repo, "reproduce", "--promote")
+    assert run.returncode == 0 and "promoted the next study" in run.stdout, run.stderr
+    assert not nxt.exists()
+    assert results(repo / "figures") == json.loads(made[pathlib.Path("results.json")]) and "old" not in \
+        results(repo / "figures" / "seeds" / "seed1")
+    assert (repo / "notebooks" / "01_figure.ipynb").read_bytes() == made[pathlib.Path("notebooks/01_figure.ipynb")]
+    assert "Seeds pooled: 0, 1" in (repo / "figures" / "REPORT.md").read_text()
+
+
 def test_a_failing_notebook_changes_nothing_committed(repo):
     write_notebook(repo, "02_record", RECORD_B, 'raise ValueError("boom")')
     before = committed(repo)

@@ -1,7 +1,9 @@
 """``python -m kmpc report``: every claim of the paper beside ours, over seeds, with a verdict.
 
 Reads the committed results (``figures/results.json`` for seed 0, ``figures/seeds/seed<k>/results.json``
-for the others) and writes ``figures/REPORT.md``; ``figures/`` follows the output root (:func:`figures_dir`).
+for the others) and writes ``figures/REPORT.md``; ``figures/`` follows the output root and the study
+(:func:`figures_dir`: the next study's report is ``figures/next/REPORT.md``, and only the published one's headline
+table goes into the README).
 Nothing in the report is typed by hand: the claims and baselines come from :mod:`kmpc.study.claims`, and
 a test checks that the committed file is what :func:`render` makes from the committed results.
 
@@ -14,10 +16,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import replace
 
 import numpy as np
 
-from ..profiles import PROFILES, ROOT, output_root
+from ..profiles import PROFILES, ROOT, current_study, output_root
 from ..results import write_atomic
 from ..stats import binomial_two_sided_p
 from .claims import BASELINES, CLAIMS, lookup
@@ -27,10 +30,12 @@ from .verdicts import summaries
 PAPER_RUNS = 30  # test runs behind each of the paper's shares
 
 
-def figures_dir(root=None):
+def figures_dir(root=None, study=None):
     """The paper profile's ``figures/`` folder under ``root`` (default: the output root, so staged kernels read
-    and write their staging copy)."""
-    return PROFILES["paper"].output_dir(output_root() if root is None else root)
+    and write their staging copy) of ``study`` (default :func:`kmpc.profiles.current_study`; the next study's is
+    ``figures/next/``)."""
+    paper = replace(PROFILES["paper"], study=current_study() if study is None else study)
+    return paper.output_dir(output_root() if root is None else root)
 
 
 def load_results(folder=None):
@@ -244,9 +249,12 @@ def readme_with_table(readme_text, report_text):
 
 
 def write_report(folder=None, readme=README):
-    """Write ``REPORT.md`` in ``folder`` (default :func:`figures_dir`) and the README's headline table from the
-    results there."""
-    folder = figures_dir() if folder is None else folder
+    """Write ``REPORT.md`` in ``folder`` (default :func:`figures_dir`) and, for the published study, the README's
+    headline table from the results there."""
+    if folder is None:
+        folder = figures_dir()
+    if current_study() != "published":  # the README shows the published study's numbers only
+        readme = None
     text = render(load_results(folder), folder)
     path = folder / "REPORT.md"
     write_atomic(path, text)

@@ -5,6 +5,11 @@ An interrupt (Ctrl-C, SIGTERM) at any moment ends the run within seconds: while 
 only raises a flag; the notebook's kernel (its own process group, with the worker processes it started) is
 killed whether it is running, starting, or about to be launched, and the run exits with the committed
 outputs unchanged. Publishing copies each file atomically, with the interrupt held off.
+
+``--next`` runs the same into the next study (``figures/next/``, the same layout, its notebooks in
+``figures/next/notebooks/``), so that a re-run of the whole study on new code is committed seed by seed while the
+published study, its notebooks and the README's table stay as they are; ``--promote`` makes it the published one
+once it is whole (:func:`promote`).
 """
 from __future__ import annotations
 
@@ -22,14 +27,15 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import replace
 
 from jupyter_client.manager import AsyncKernelManager
 from tqdm import tqdm
 
-from ..profiles import ENV_VAR, OUTPUT_ROOT_VAR, PROFILES, ROOT, SEED_VAR, get_profile
+from ..profiles import ENV_VAR, OUTPUT_ROOT_VAR, PROFILES, ROOT, SEED_VAR, STUDY_VAR, get_profile
 from ..results import load, record
 from .cluster import SCHEDULER_VAR, scheduler_address
-from .report import figures_dir, write_report
+from .report import figures_dir, load_results, write_report
 
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
 STAGING = ROOT / "build" / "staging"
@@ -42,7 +48,15 @@ PREFETCH = ("ensemble_weights", "test_trajectories")  # with what they depend on
 
 def main(args):
     """Run the notebooks (``args.only``: those numbers) for ``args.seeds`` seeds from ``args.first_seed``,
-    publishing each seed's outputs (:func:`run_seed`) and, for the paper profile, the report after each."""
+    publishing each seed's outputs (:func:`run_seed`) and, for the paper profile, the report after each
+    (``args.next``: into the next study; ``args.promote``: only :func:`promote`)."""
+    if args.promote:
+        if args.next or args.only or args.fresh or args.scheduler or args.profile not in (None, "paper"):
+            raise SystemExit("--promote takes no other option: it moves the whole next study (figures/next/) into "
+                             "figures/ and notebooks/")
+        return promote()
+    if args.next:
+        os.environ[STUDY_VAR] = "next"
     if args.seeds < 1 or args.first_seed < 0:
         raise SystemExit(f"--seeds must be >= 1 and --first-seed >= 0, got {args.seeds} and {args.first_seed}")
     notebooks = NOTEBOOKS
@@ -77,7 +91,8 @@ def main(args):
             shutil.rmtree(prof.cache_dir, ignore_errors=True)
         run_seed(prof, mine, partial=bool(args.only))
         if prof.name == "paper":  # after each seed, so that the committed report always matches the committed results
-            print(f"report: {write_report(figures_dir(ROOT))} (and the README's headline table)")
+            table = " (and the README's headline table)" if prof.study == "published" else ""
+            print(f"report: {write_report(figures_dir(ROOT))}{table}")
 
 
 def seed_provenance(prof):
@@ -136,15 +151,65 @@ def run_seed(prof, notebooks, partial=False):
           f"{prof.output_dir(ROOT)}")
 
 
+def promote():
+    """Make the next study (``figures/next/``) the published one: when it holds every seed and every sensitivity
+    entry the published study holds, each made by this code (:func:`missing_from_next`), replace ``figures/`` by
+    it, the stored notebooks by its seed 0's, and write the report and the README's table; else exit, naming what
+    is missing, with nothing changed."""
+    from .sensitivity import missing_entries
+
+    nxt, pub = figures_dir(ROOT, "next"), figures_dir(ROOT, "published")
+    if not nxt.exists():
+        raise SystemExit(f"--promote: there is no next study ({nxt.relative_to(ROOT)}/); make it with "
+                         "reproduce --next and sensitivity --next")
+    missing = missing_from_next(pub, nxt) + missing_entries(pub / "sensitivity.json", nxt / "sensitivity.json")
+    if missing:
+        raise SystemExit("--promote: the next study is not whole yet, nothing was changed. Missing or made by other "
+                         "code:\n  " + "\n  ".join(missing))
+    handlers = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}  # a half-moved study would be neither
+    try:
+        for old in pub.iterdir():
+            if old != nxt:
+                shutil.rmtree(old) if old.is_dir() else old.unlink()
+        for new in (nxt / "notebooks").glob("*.ipynb"):
+            os.replace(new, ROOT / "notebooks" / new.name)
+        shutil.rmtree(nxt / "notebooks")
+        for new in nxt.iterdir():
+            os.replace(new, pub / new.name)
+        nxt.rmdir()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    os.environ.pop(STUDY_VAR, None)
+    print(f"promoted the next study into {pub.relative_to(ROOT)}/ and notebooks/; report: "
+          f"{write_report(pub)} (and the README's headline table)")
+
+
+def missing_from_next(pub, nxt):
+    """What the next study in ``nxt`` lacks of the published one in ``pub``: each paper seed the published study
+    holds whose next results were not made whole by this code, and each notebook seed 0 stores."""
+    seeds = sorted(load_results(pub)) or [0]
+    out = []
+    for seed in seeds:
+        prof = replace(get_profile("paper", seed), study="next")
+        if not made_by_this_code(prof):
+            out.append(f"seed {seed}: {prof.output_dir(ROOT).relative_to(ROOT)}/results.json")
+    for path in NOTEBOOKS:
+        if not (nxt / "notebooks" / path.name).exists():
+            out.append(f"the executed notebook {(nxt / 'notebooks' / path.name).relative_to(ROOT)}")
+    return out
+
+
 def stage(prof, partial):
     """A fresh staging folder for ``prof`` with a copy of the committed outputs of every seed of its profile and of
     the paper's (notebook 07 reports on them), and the digests of what it holds before the run."""
     staging = STAGING / f"{prof.name}-seed{prof.seed}"
     shutil.rmtree(staging, ignore_errors=True)
-    for name in sorted({"paper", prof.name}):  # seed 0's folder holds the other seeds' folders
-        if PROFILES[name].output_dir(ROOT).exists():
-            shutil.copytree(PROFILES[name].output_dir(ROOT), PROFILES[name].output_dir(staging),
-                            ignore=shutil.ignore_patterns("cache", "notebooks"))
+    for name in sorted({"paper", prof.name}):  # seed 0's folder holds the other seeds' folders (and the next study's)
+        study = replace(PROFILES[name], study=prof.study)
+        if study.output_dir(ROOT).exists():
+            shutil.copytree(study.output_dir(ROOT), study.output_dir(staging),
+                            ignore=shutil.ignore_patterns("cache", "notebooks", "next"))
     if not partial:  # a full run starts its results afresh; a partial one (--only) adds to the committed ones
         (prof.output_dir(staging) / "results.json").unlink(missing_ok=True)
     return staging, digests(staging)
@@ -177,8 +242,8 @@ def publish(staging, before):
 @contextlib.contextmanager
 def kernel_environment(prof, staging):
     """The environment the kernels inherit: profile, seed, outputs into ``staging``, no progress bars, no display."""
-    values = {ENV_VAR: prof.name, SEED_VAR: str(prof.seed), OUTPUT_ROOT_VAR: str(staging), "KMPC_PROGRESS": "0",
-              "MPLBACKEND": "Agg"}
+    values = {ENV_VAR: prof.name, SEED_VAR: str(prof.seed), STUDY_VAR: prof.study, OUTPUT_ROOT_VAR: str(staging),
+              "KMPC_PROGRESS": "0", "MPLBACKEND": "Agg"}
     saved = {k: os.environ.get(k) for k in values}
     os.environ.update(values)
     try:
@@ -423,4 +488,10 @@ def add_parser(subparsers):
     r.add_argument("--scheduler", metavar="ADDRESS",
                    help="a Dask scheduler (tcp://HOST:8786): the closed-loop runs go to that cluster (default: 2 local "
                         "processes)")
+    r.add_argument("--next", action="store_true",
+                   help="write the next study (figures/next/, the same layout) instead of the published one: a re-run "
+                        "of the whole study on new code, committed seed by seed")
+    r.add_argument("--promote", action="store_true",
+                   help="make the next study the published one (figures/, the stored notebooks, the README's table) "
+                        "once it holds every seed and sensitivity entry of the published one, made by this code")
     r.set_defaults(main=main)

@@ -12,12 +12,13 @@ records the provenance of its stages (:func:`kmpc.study.stages.provenance`).
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import torch
 
 from .. import metrics
-from ..profiles import ROOT, get_profile
+from ..profiles import ROOT, STUDY_VAR, get_profile
 from ..results import clean, write_atomic
 from ..systems import make_system
 from . import stages
@@ -60,6 +61,31 @@ def _stored(path):
 def _done(entry, made):
     """Whether a stored ``entry`` of the study was made by the code, parameters and data of provenance ``made``."""
     return isinstance(entry, dict) and entry.get("provenance") == clean(made)
+
+
+def missing_entries(published, candidate):
+    """Each entry of the sensitivity study at path ``published`` (prediction and closed-loop, by variant, system
+    and seed) that the one at ``candidate`` does not hold made by this code and these parameters, as text."""
+    pub, new = _stored(published), _stored(candidate)
+    out = []
+    for v, per_system in sorted(pub.items()):
+        if v == "closed_loop" or not isinstance(per_system, dict):
+            continue
+        for s, per_seed in sorted(per_system.items()):
+            for k in sorted(per_seed, key=int):
+                if v not in VARIANTS:
+                    out.append(f"sensitivity {v}: not a variant of this code")
+                    break
+                made = stages.provenance(variant_system(s, v), get_profile("paper", int(k)), PREDICTION_STAGES)
+                if not _done(new.get(v, {}).get(s, {}).get(k), made):
+                    out.append(f"sensitivity {v}, {s}, seed {k}")
+    for v, per_system in sorted(pub.get("closed_loop", {}).items()):
+        for s, per_seed in sorted(per_system.items()):
+            for k in sorted(per_seed, key=int):
+                made = closed_loop_provenance(v, s, get_profile("paper", int(k))) if v in VARIANTS else None
+                if made is None or not _done(new.get("closed_loop", {}).get(v, {}).get(s, {}).get(k), made):
+                    out.append(f"sensitivity --closed-loop {v}, {s}, seed {k}")
+    return out
 
 
 def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path=None, fresh=False):
@@ -187,12 +213,16 @@ def add_parser(subparsers):
     v.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://HOST:8786); default 2 local processes")
     v.add_argument("--fresh", action="store_true",
                    help="run also the entries figures/sensitivity.json holds from this code (else kept: a run resumes)")
+    v.add_argument("--next", action="store_true",
+                   help="into the next study (figures/next/sensitivity.json; see reproduce --next)")
     v.set_defaults(main=main)
 
 
 def main(args):
     """Run the named variants' prediction claims (or, with --closed-loop, the closed-loop claims) over seeds,
     merge them into figures/sensitivity.json, rewrite the report."""
+    if args.next:
+        os.environ[STUDY_VAR] = "next"
     if args.variants == ["all"]:
         names = list(VARIANTS) if args.closed_loop else PREDICTION_VARIANTS
     else:
