@@ -10,13 +10,17 @@ from .nmpc import make_nmpc
 from .plant import plant_hold, plant_step  # noqa: F401  (plant_step: kmpc.simulation.plant_step in notebooks)
 from .stability import linearise, model_equilibrium, terminal_ingredients
 
+MAX_WINDOWS = 1024  # reference windows whose targets a controller keeps (a step schedule has a few per command)
+
 
 class TrackingController:
     """NMPC about a reference.
 
     Step commands (``system.reference_is_equilibrium``): per reference point the prediction model's
     nearest equilibrium ``(x_eq, u_eq)`` and the terminal cost ``P`` of Proposition 1 there (cached,
-    so a step reference costs one each); the MPC regulates ``x - x_eq`` and ``u - u_eq``.
+    so a step reference costs one each); the MPC regulates ``x - x_eq`` and ``u - u_eq``. The targets of
+    a whole reference window are kept too (a step schedule repeats its windows: between two commands
+    every window is the same), read-only, so that a solver cannot change what the next step reads.
     Moving references (quadrotor): one set of ingredients at ``system.linearisation_state`` (hover),
     the model linearised there with its learned equilibrium's input; the MPC tracks the reference
     states with ``u_ref = u_eq``.
@@ -27,7 +31,7 @@ class TrackingController:
         self.system, self.model = system, model
         self.config = system.config.mpc if config is None else config
         self.nmpc = make_nmpc(system, model, self.config, method, **nmpc_kwargs)
-        self._cache = {}
+        self._cache, self._targets = {}, {}
 
     @property
     def N(self):
@@ -55,10 +59,16 @@ class TrackingController:
         they are, with the model's hover input as ``u_ref`` and the terminal cost at hover.
         """
         if self.system.reference_is_equilibrium:
-            eqs = [self.ingredients(r) for r in x_ref_window]
-            X_t = np.array([e[0] for e in eqs])
-            U_t = np.array([e[1] for e in eqs[:-1]])
-            P = eqs[-1][2].P
+            key = np.ascontiguousarray(x_ref_window, float).tobytes()
+            if key not in self._targets:
+                eqs = [self.ingredients(r) for r in x_ref_window]
+                targets = (np.array([e[0] for e in eqs]), np.array([e[1] for e in eqs[:-1]]), np.array(eqs[-1][2].P))
+                for a in targets:
+                    a.flags.writeable = False
+                if len(self._targets) >= MAX_WINDOWS:
+                    self._targets.clear()
+                self._targets[key] = targets
+            X_t, U_t, P = self._targets[key]
         else:
             _, u_eq, ing = self.ingredients(x_ref_window[-1])
             X_t, U_t, P = x_ref_window, np.tile(u_eq, (self.N, 1)), ing.P

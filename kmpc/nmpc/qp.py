@@ -201,7 +201,7 @@ class QpStart:
 
 def _solved(qp, sol):
     """Whether the conic ``qp`` solved its last QP, ``sol`` finite."""
-    return qp.stats()["success"] and np.all(np.isfinite(np.asarray(sol["x"])))
+    return qp.stats()["success"] and np.all(np.isfinite(_vector(sol["x"])))
 
 
 class Qrqp:

@@ -39,7 +39,7 @@ import numpy as np
 from .base import Nmpc
 from .codegen import compiled
 from .derivatives import step_function
-from .qp import Convexifier, ProximalGaussNewton, QpStart, StructuredQp, qp_solver_class
+from .qp import Convexifier, ProximalGaussNewton, QpStart, StructuredQp, _vector, qp_solver_class
 from .reference import ReferenceNmpc
 
 C_REUSE = 4        # solves in a row that may stop on the last solve's measured contraction (keeps C current)
@@ -191,8 +191,7 @@ class CompiledNmpc(Nmpc, method="fast"):
             steady = steady and self.stats["qp_failures"] == failures
             if sol is None:
                 return False, "QP failed (every retry)", it, x
-            dw = np.asarray(sol["x"]).ravel()
-            qp_a, qp_x = np.asarray(sol["lam_a"]).ravel(), np.asarray(sol["lam_x"]).ravel()
+            dw, qp_a, qp_x = _vector(sol["x"]), _vector(sol["lam_a"]), _vector(sol["lam_x"])
             nu = max(nu, 2 * float(np.max(np.abs(qp_a))))
             t, d = self._line_search(x, dw, qp_a, p, refs, nu, d, exact, zero)
             x = self._update(x, t, dw, qp_a, qp_x)
