@@ -102,6 +102,31 @@ def test_a_step_ipopt_solves_is_counted_as_a_second_opinion(pendulum, monkeypatc
     assert metrics.solver_summary({"nominal": [out]})["nominal"]["second_opinions"] == out["second_opinion"].size
 
 
+@pytest.mark.parametrize("which", ["nominal", "ensemble"])
+def test_the_second_opinion_solves_the_reference_problem(pendulum, which):
+    """IPOPT's second opinion (the stage-wise problem with its own derivatives) reaches the plan of the reference
+    formulation (Opti, the problem as the paper writes it) on a transient where the torque bound binds, from a
+    cold start and from a shifted plan; a nominal and an ensemble (MLP kernels) model."""
+    from kmpc.nmpc.second_opinion import second_opinion
+    model = PredictionModel("nominal", "nominal") if which == "nominal" else small_ensemble_model(pendulum)
+    ctl = TrackingController(pendulum, model)
+    x_ref = np.tile([0.7, 0.0], (C.N + 1, 1))
+    X_t = np.array([ctl.ingredients(r)[0] for r in x_ref])
+    U_t, P = np.array([ctl.ingredients(r)[1] for r in x_ref[:-1]]), ctl.ingredients(x_ref[-1])[2].P
+    x0 = np.array([-0.2, 0.5])
+    ok_r, _, X_r, U_r, sl_r = ReferenceNmpc(pendulum, model).plan(x0, X_t, U_t, P)
+    assert ok_r and np.any(np.isclose(np.abs(U_r), pendulum.u_max[0])), "the transient must reach the torque bound"
+    so = second_opinion(ctl.nmpc.layout, model, pendulum.mpc_dt, 100)
+    assert so is ctl.nmpc.second, "built once per model and process, with the SQP"
+    cold = np.vstack([x0] + [X_t[k] for k in range(1, C.N + 1)]), U_t.copy()
+    shifted = np.vstack([x0, X_r[2:], X_r[-1]]), np.vstack([U_r[1:], U_r[-1]])
+    for start in (cold, shifted):
+        ok, X, U, sl = so.plan(x0, X_t, U_t, P, *start)
+        assert ok
+        np.testing.assert_allclose(U, U_r, rtol=0, atol=1e-8 * pendulum.u_max[0])
+        np.testing.assert_allclose(X, X_r, rtol=0, atol=1e-8)
+        assert abs(sl - sl_r) < 1e-8
+
 REGRESSION_FINAL_STATE = np.array([0.18044548213482403, 0.05093959797170957])
 
 

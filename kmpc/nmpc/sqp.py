@@ -24,9 +24,10 @@ compiled C function per problem (:class:`kmpc.nmpc.qp.StructuredQp`).
   from the solution, where convexified steps converge linearly), ``QP_MAX_ITER`` active-set and
   ``HPIPM_MAX_ITER`` interior-point iterations per QP, and ``config.time_budget`` seconds of wall time
   if set (off in the studies, so that their numbers do not depend on the machine's load). A step that
-  does not converge within them gets a second opinion from :class:`kmpc.nmpc.ReferenceNmpc` (not
-  over the time budget), else is a failed step (the base class applies the shifted previous plan and
-  counts it). ``config.rti``: one iteration per sample, the real-time iteration of acados (a different
+  does not converge within them gets a second opinion from IPOPT on the same problem (not over the
+  time budget; :mod:`kmpc.nmpc.second_opinion`: the SQP's layout and derivatives, built with the SQP),
+  else is a failed step (the base class applies the shifted previous plan and counts it).
+  ``config.rti``: one iteration per sample, the real-time iteration of acados (a different
   controller: it does not solve to convergence).
 """
 from __future__ import annotations
@@ -40,7 +41,7 @@ from .base import Nmpc
 from .codegen import compiled
 from .derivatives import step_function
 from .qp import Convexifier, ProximalGaussNewton, QpStart, StructuredQp, _vector, qp_solver_class
-from .reference import ReferenceNmpc
+from .second_opinion import second_opinion
 
 C_REUSE = 4        # solves in a row that may stop on the last solve's measured contraction (keeps C current)
 STEADY_STEPS = 3   # a solve that converged within this many steps measured a contraction for the next
@@ -122,7 +123,8 @@ def line_search(layout, w, dw, p, nu, m0, trial, rti):
 class CompiledNmpc(Nmpc, method="fast"):
     """The problem of :class:`kmpc.nmpc.ReferenceNmpc`, solved fast by a full-step SQP on compiled C
     (see the module). ``layout``: the QP's :class:`kmpc.nmpc.qp.StructuredQp`; ``qp``: the QP solver
-    of ``config.solver``; ``sim``: the compiled RK4 step of the model."""
+    of ``config.solver``; ``sim``: the compiled RK4 step of the model; ``second``: IPOPT's second opinion
+    (:class:`kmpc.nmpc.second_opinion.SecondOpinion`)."""
 
     def _build(self):
         solver = qp_solver_class(self.config.solver)  # an unknown name fails before anything is compiled
@@ -131,9 +133,11 @@ class CompiledNmpc(Nmpc, method="fast"):
         self.qp, self.proximal = solver(self.layout), ProximalGaussNewton(self.layout)
         self.convexifier = Convexifier(self.layout) if exact else None
         self.sim = compiled(step_function(self.system, self.model, self.dt), self.model.name)
+        # built now (once per model and process), so that a step that hands over pays no set-up
+        self.second = second_opinion(self.layout, self.model, self.dt, SECOND_OPINION_ITER)
         self.predictor = ContractionPredictor()
         self._pd = None  # the last primal-dual solution (w, mu, lam_a, lam_x)
-        self._converged, self._reference = False, None
+        self._converged = False
         self._steady = False  # the last solve converged within STEADY_STEPS iterations, every QP solved first time
         self.stats.update(qp_failures=0, iterations=[])
 
@@ -245,11 +249,9 @@ class CompiledNmpc(Nmpc, method="fast"):
         return Iterate(x.w + t * dw, mu, lam_a, lam_x, lam_dyn)
 
     def _second_opinion(self, x0, Xr, Ur, P):
-        """The reference formulation (IPOPT, exact Hessian) from the shifted last plan, at most
-        ``SECOND_OPINION_ITER`` iterations: ``(X, U, slack)`` if it solves, else ``None``."""
-        if self._reference is None:
-            self._reference = ReferenceNmpc(self.system, self.model, self.config, self.dt, SECOND_OPINION_ITER)
-        ok, _, X, U, sl = self._reference.plan(x0, Xr, Ur, P, self._warm)
+        """IPOPT on the same problem (:mod:`kmpc.nmpc.second_opinion`, exact derivatives, compiled) from the
+        shifted last plan, at most ``SECOND_OPINION_ITER`` iterations: ``(X, U, slack)`` if it solves, else ``None``."""
+        ok, X, U, sl = self.second.plan(x0, Xr, Ur, P, *self._guess(x0, Xr, Ur))
         return (X, U, sl) if ok and np.all(np.isfinite(U)) else None
 
     def _start(self, x0, Xr, Ur):
