@@ -216,6 +216,18 @@ def test_the_next_study_is_made_beside_the_published_one_and_promoted_only_when_
     assert "Seeds pooled: 0, 1" in (repo / "figures" / "REPORT.md").read_text()
 
 
+def test_a_seed_that_would_complete_a_study_of_other_code_stops_at_once(repo):
+    """A paper seed 0 with a notebook that checks the whole study (07's kind), where the other committed seeds were
+    made by other code: it would fail there after the whole seed, so it stops before anything runs, says why and
+    what to do, and changes nothing."""
+    nb = new_notebook(cells=[new_code_cell("raise AssertionError('must not run')")],
+                      metadata={"kmpc": {"reads_every_seed": True}})
+    nbformat.write(nb, repo / "notebooks" / "03_whole_study.ipynb")
+    before = committed(repo)
+    run = kmpc(repo, "reproduce", "--profile", "paper")
+    assert run.returncode != 0 and "holds seeds made by other code than this checkout's (seeds 1)" in run.stderr
+    assert "reproduce --next" in run.stderr and "Nothing was changed" in run.stderr and committed(repo) == before
+
 def test_a_failing_notebook_changes_nothing_committed(repo):
     write_notebook(repo, "02_record", RECORD_B, 'raise ValueError("boom")')
     before = committed(repo)

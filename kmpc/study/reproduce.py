@@ -87,6 +87,14 @@ def main(args):
                 continue
             print(f"seed {seed}: its committed results were made by this code and these parameters, elsewhere (none "
                   "of its stages is in this clone's cache): computing them here")
+        other = other_code_seeds(prof) if prof.name == "paper" and any(reads_every_seed(p) for p in mine) else []
+        if other:
+            raise SystemExit(
+                f"seed {prof.seed}: the study in {prof.output_dir(ROOT).relative_to(ROOT)}/ holds seeds made by other code "
+                f"than this checkout's (seeds {', '.join(map(str, other))}); notebooks 07 and 08 check the whole study, so "
+                "this seed would fail there. To reproduce that study, check out the commit that made it (git log -1 -- "
+                "figures/results.json); to make this code's study beside it, run reproduce --next (docs/reproduction.md, "
+                "'A change to code'). Nothing was changed.")
         if args.fresh:
             shutil.rmtree(prof.cache_dir, ignore_errors=True)
         run_seed(prof, mine, partial=bool(args.only))
@@ -107,6 +115,14 @@ def made_by_this_code(prof):
     """Whether ``prof``'s committed results are a whole run made by the current code and parameters."""
     done = load(prof)
     return "run" in done and done.get("provenance") == seed_provenance(prof)
+
+
+def other_code_seeds(prof):
+    """The seeds of ``prof``'s study (its profile and study), ``prof.seed`` aside, whose committed results were made
+    by other code or parameters than this checkout's (their stages' setup differs), or record none."""
+    from .report import setup_of
+    mine = setup_of({"provenance": seed_provenance(prof)})
+    return [k for k, d in load_results(figures_dir(ROOT, prof.study)).items() if k != prof.seed and setup_of(d) != mine]
 
 
 def made_here(prof):
