@@ -184,7 +184,7 @@ def test_a_run_resumes_where_the_results_of_this_code_end_and_never_mixes_in_oth
 def test_the_next_study_is_made_beside_the_published_one_and_promoted_only_when_whole(repo):
     """``--next`` writes a study of its own (figures/next/, its notebooks there too) that reads only its own seeds
     and leaves the published one as it is; ``--promote`` refuses, changing nothing, until it holds every seed the
-    published study holds, and then moves it in whole."""
+    published study holds, each whole (partial runs may add up to it), and then moves it in whole."""
     write_notebook(repo, "03_seen", "from kmpc.study.report import load_results\nfrom kmpc.results import record\n"
                    "record('seen', dict(seeds=list(load_results())))")
     before = committed(repo)
@@ -203,7 +203,12 @@ def test_the_next_study_is_made_beside_the_published_one_and_promoted_only_when_
     assert "seed 1: figures/next/seeds/seed1/results.json" in refused.stderr and committed(repo) == after
     assert kmpc(repo, "reproduce", "--promote", "--next").returncode != 0, "--promote takes no other option"
 
-    run = kmpc(repo, "reproduce", "--profile", "paper", "--next", "--first-seed", "1")
+    # seed 1 in two partial runs: the first leaves it incomplete, the two add up to the whole seed
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--next", "--first-seed", "1", "--only", "01")
+    assert run.returncode == 0, run.stderr
+    refused = kmpc(repo, "reproduce", "--promote")
+    assert refused.returncode != 0 and "seed 1: figures/next/seeds/seed1/results.json" in refused.stderr
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--next", "--first-seed", "1", "--only", "02", "03")
     assert run.returncode == 0, run.stderr
     made = {p.relative_to(nxt): p.read_bytes() for p in nxt.rglob("*") if p.is_file()}
     assert results(nxt / "seeds" / "seed1")["seen"] == {"seeds": [0, 1]}

@@ -117,6 +117,16 @@ def made_by_this_code(prof):
     return "run" in done and done.get("provenance") == seed_provenance(prof)
 
 
+def made_whole_by_this_code(prof):
+    """Whether ``prof``'s committed results were made by the current code and parameters, by every notebook its seed
+    runs: in one run, or in partial runs (``--only``) that add up to them."""
+    done = load(prof)
+    if done.get("provenance") != seed_provenance(prof):
+        return False
+    ran = set(done.get("run", done.get("run_partial", {})).get("notebook_seconds", {}))
+    return {p.name for p in NOTEBOOKS if prof.seed == 0 or not reads_every_seed(p)} <= ran
+
+
 def other_code_seeds(prof):
     """The seeds of ``prof``'s study (its profile and study), ``prof.seed`` aside, whose committed results were made
     by other code or parameters than this checkout's (their stages' setup differs), or record none."""
@@ -208,7 +218,7 @@ def missing_from_next(pub, nxt):
     out = []
     for seed in seeds:
         prof = replace(get_profile("paper", seed), study="next")
-        if not made_by_this_code(prof):
+        if not made_whole_by_this_code(prof):
             out.append(f"seed {seed}: {prof.output_dir(ROOT).relative_to(ROOT)}/results.json")
     for path in NOTEBOOKS:
         if not (nxt / "notebooks" / path.name).exists():
