@@ -238,6 +238,30 @@ def test_the_sensitivity_study_resumes_and_reruns_what_other_code_made(tmp_path,
     assert sorted(ran[-1]) == [("headline", "pendulum", 0), ("headline", "quadrotor", 0)]
 
 
+def test_a_next_study_lacks_every_sensitivity_entry_it_does_not_hold_made_by_this_code(tmp_path):
+    """What ``reproduce --promote`` checks of the sensitivity study: each published entry (prediction and closed
+    loop, by variant, system and seed) must be in the next study, made by this code; every other is named."""
+    import json
+
+    from kmpc.study import sensitivity, stages
+    made = stages.provenance(sensitivity.variant_system("pendulum", "headline"), get_profile("paper", 0),
+                             sensitivity.PREDICTION_STAGES)
+    closed = sensitivity.closed_loop_provenance("headline", "pendulum", get_profile("paper", 0))
+    pub = {"headline": {"pendulum": {"0": {"provenance": {}}, "1": {"provenance": {}}}},
+           "closed_loop": {"headline": {"pendulum": {"0": {"provenance": {}}}}}}
+    nxt = {"headline": {"pendulum": {"0": {"provenance": made}, "1": {"provenance": made | {"data": "other"}}}}}
+    (tmp_path / "pub.json").write_text(json.dumps(pub))
+    (tmp_path / "next.json").write_text(json.dumps(nxt))
+    missing = sensitivity.missing_entries(tmp_path / "pub.json", tmp_path / "next.json")
+    assert missing == ["sensitivity headline, pendulum, seed 1", "sensitivity --closed-loop headline, pendulum, seed 0"]
+    nxt["headline"]["pendulum"]["1"]["provenance"] = stages.provenance(
+        sensitivity.variant_system("pendulum", "headline"), get_profile("paper", 1), sensitivity.PREDICTION_STAGES)
+    nxt["closed_loop"] = {"headline": {"pendulum": {"0": {"provenance": closed}}}}
+    (tmp_path / "next.json").write_text(json.dumps(nxt))
+    assert sensitivity.missing_entries(tmp_path / "pub.json", tmp_path / "next.json") == []
+    assert sensitivity.missing_entries(tmp_path / "pub.json", tmp_path / "none.json") != [], "no next file: all missing"
+
+
 def test_a_variant_is_paired_only_with_headline_entries_of_its_own_code():
     """Entries of two codes in one file: each variant's effect is judged against the headline of its own code."""
     from kmpc.study.variants import effects
