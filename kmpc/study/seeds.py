@@ -1,0 +1,117 @@
+"""Which seeds a study holds and what made them, and ``reproduce --promote``: the next study made the published one.
+
+A seed's results record the provenance of its stages (:func:`seed_provenance`); a seed counts as made by this
+code when they equal this checkout's, and as whole when its notebooks ran (in one run, or in partial runs that add
+up). The next study (``figures/next/``, :mod:`kmpc.profiles`) is promoted only when it holds every seed and every
+sensitivity entry the published study holds, each made by this code.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+from dataclasses import replace
+
+from ..profiles import ROOT, STUDY_VAR, get_profile
+from ..results import load
+from .report import figures_dir, load_results, setup_of, write_report
+
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # a run ends on them; moving a study's files holds them off
+
+
+def seed_provenance(prof):
+    """``{system: {stage: {"key", "setup", "code"}}}`` (:func:`kmpc.study.stages.provenance`) of every system under
+    ``prof``: what a seed's results record of the code, parameters and sizes that made them."""
+    from ..systems import SYSTEMS, make_system
+    from . import stages
+    return {s: stages.provenance(make_system(s), prof) for s in SYSTEMS}
+
+
+def made_by_this_code(prof):
+    """Whether ``prof``'s committed results are a whole run made by the current code and parameters."""
+    done = load(prof)
+    return "run" in done and done.get("provenance") == seed_provenance(prof)
+
+
+def made_whole_by_this_code(prof):
+    """Whether ``prof``'s committed results were made by the current code and parameters, by every notebook its seed
+    runs: in one run, or in partial runs (``--only``) that add up to them."""
+    done = load(prof)
+    if done.get("provenance") != seed_provenance(prof):
+        return False
+    ran = set(done.get("run", done.get("run_partial", {})).get("notebook_seconds", {}))
+    return {p.name for p in NOTEBOOKS if prof.seed == 0 or not reads_every_seed(p)} <= ran
+
+
+def other_code_seeds(prof):
+    """The seeds of ``prof``'s study (its profile and study), ``prof.seed`` aside, whose committed results were made
+    by other code or parameters than this checkout's (their stages' setup differs), or record none."""
+    mine = setup_of({"provenance": seed_provenance(prof)})
+    return [k for k, d in load_results(figures_dir(ROOT, prof.study)).items() if k != prof.seed and setup_of(d) != mine]
+
+
+def made_here(prof):
+    """Whether ``prof``'s seed was computed in this clone: every stage of every system is in its stage cache. A run
+    that was interrupted resumes after the seeds it made; on a fresh clone the committed seeds are reproduced."""
+    from ..systems import SYSTEMS, make_system
+    from . import stages
+    return all(stages.cache_path(make_system(s), st, prof).exists() for s in SYSTEMS for st in stages.STAGES)
+
+
+def promote():
+    """Make the next study (``figures/next/``) the published one: when it holds every seed and every sensitivity
+    entry the published study holds, each made by this code (:func:`missing_from_next`), replace ``figures/`` by
+    it, the stored notebooks by its seed 0's, and write the report and the README's table; else exit, naming what
+    is missing, with nothing changed."""
+    from .sensitivity import missing_entries
+
+    nxt, pub = figures_dir(ROOT, "next"), figures_dir(ROOT, "published")
+    if not nxt.exists():
+        raise SystemExit(f"--promote: there is no next study ({nxt.relative_to(ROOT)}/); make it with "
+                         "reproduce --next and sensitivity --next")
+    missing = missing_from_next(pub, nxt) + missing_entries(pub / "sensitivity.json", nxt / "sensitivity.json")
+    if missing:
+        raise SystemExit("--promote: the next study is not whole yet, nothing was changed. Missing or made by other "
+                         "code:\n  " + "\n  ".join(missing))
+    handlers = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}  # a half-moved study would be neither
+    try:
+        for old in pub.iterdir():
+            if old != nxt:
+                shutil.rmtree(old) if old.is_dir() else old.unlink()
+        for new in (nxt / "notebooks").glob("*.ipynb"):
+            os.replace(new, ROOT / "notebooks" / new.name)
+        shutil.rmtree(nxt / "notebooks")
+        for new in nxt.iterdir():
+            os.replace(new, pub / new.name)
+        nxt.rmdir()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    os.environ.pop(STUDY_VAR, None)
+    print(f"promoted the next study into {pub.relative_to(ROOT)}/ and notebooks/; report: "
+          f"{write_report(pub)} (and the README's headline table)")
+
+
+def missing_from_next(pub, nxt):
+    """What the next study in ``nxt`` lacks of the published one in ``pub``: each paper seed the published study
+    holds whose next results were not made whole by this code, and each notebook seed 0 stores."""
+    seeds = sorted(load_results(pub)) or [0]
+    out = []
+    for seed in seeds:
+        prof = replace(get_profile("paper", seed), study="next")
+        if not made_whole_by_this_code(prof):
+            out.append(f"seed {seed}: {prof.output_dir(ROOT).relative_to(ROOT)}/results.json")
+    for path in NOTEBOOKS:
+        if not (nxt / "notebooks" / path.name).exists():
+            out.append(f"the executed notebook {(nxt / 'notebooks' / path.name).relative_to(ROOT)}")
+    return out
+
+
+def reads_every_seed(path):
+    """Whether the notebook at ``path`` reads the results of every seed (the report's, the sensitivity study's):
+    its metadata say ``"kmpc": {"reads_every_seed": true}``. Such a notebook runs with seed 0, whose outputs are
+    the stored ones; in another seed's run it would only repeat them, and while a study is re-run seed by seed
+    (the pool of one code growing), the checks it makes on the whole study do not hold yet."""
+    return bool(json.loads(path.read_text()).get("metadata", {}).get("kmpc", {}).get("reads_every_seed", False))
