@@ -210,8 +210,13 @@ def test_the_next_study_is_made_beside_the_published_one_and_promoted_only_when_
     assert refused.returncode != 0 and "seed 1: figures/next/seeds/seed1/results.json" in refused.stderr
     run = kmpc(repo, "reproduce", "--profile", "paper", "--next", "--first-seed", "1", "--only", "02", "03")
     assert run.returncode == 0, run.stderr
-    made = {p.relative_to(nxt): p.read_bytes() for p in nxt.rglob("*") if p.is_file()}
     assert results(nxt / "seeds" / "seed1")["seen"] == {"seeds": [0, 1]}
+    (repo / "figures" / "bench_x.json").write_text("{}")  # a file of the published study that no seed writes
+    refused = kmpc(repo, "reproduce", "--promote")
+    assert refused.returncode != 0 and "figures/next/bench_x.json (the published study holds figures/bench_x.json)" \
+        in refused.stderr, refused.stderr
+    (nxt / "bench_x.json").write_text('{"next": 1}')
+    made = {p.relative_to(nxt): p.read_bytes() for p in nxt.rglob("*") if p.is_file()}
     run = kmpc(repo, "reproduce", "--promote")
     assert run.returncode == 0 and "promoted the next study" in run.stdout, run.stderr
     assert not nxt.exists()
@@ -219,6 +224,7 @@ def test_the_next_study_is_made_beside_the_published_one_and_promoted_only_when_
         results(repo / "figures" / "seeds" / "seed1")
     assert (repo / "notebooks" / "01_figure.ipynb").read_bytes() == made[pathlib.Path("notebooks/01_figure.ipynb")]
     assert "Seeds pooled: 0, 1" in (repo / "figures" / "REPORT.md").read_text()
+    assert (repo / "figures" / "bench_x.json").read_text() == '{"next": 1}'
 
 
 def test_a_seed_that_would_complete_a_study_of_other_code_stops_at_once(repo):

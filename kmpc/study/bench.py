@@ -12,11 +12,12 @@ never asserted in tests.
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
 
-from ..profiles import ENV_VAR, PROFILES, get_profile
+from ..profiles import ENV_VAR, PROFILES, STUDY_VAR, get_profile
 from ..results import clean, versions, write_atomic
 from ..simulation import controller, plant_hold, reference_window
 from ..systems import SYSTEMS, make_system
@@ -77,6 +78,8 @@ def add_parser(subparsers):
                    f"({bench_pipeline.PLANT_CALLS}); training: timed Adam steps ({bench_pipeline.TRAINING_STEPS})")
     b.add_argument("--epochs", type=int, default=bench_pipeline.TRAINING_EPOCHS, help="(training) epochs timed")
     b.add_argument("--profile", choices=sorted(PROFILES), help=f"default ${ENV_VAR}, else quick")
+    b.add_argument("--next", action="store_true", help="(nmpc) write into the next study (figures/next/; see "
+                                                        "reproduce --next)")
     b.set_defaults(main=main)
 
 
@@ -84,6 +87,8 @@ def main(args):
     if args.part != "nmpc":
         return bench_pipeline.main(args)
     steps = 200 if args.steps is None else args.steps
+    if args.next:
+        os.environ[STUDY_VAR] = "next"
     prof = get_profile(args.profile)
     out = run(args.system, steps, prof)
     ref = out[REFERENCE]["median_ms"]

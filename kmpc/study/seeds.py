@@ -96,7 +96,8 @@ def promote():
 
 def missing_from_next(pub, nxt):
     """What the next study in ``nxt`` lacks of the published one in ``pub``: each paper seed the published study
-    holds whose next results were not made whole by this code, and each notebook seed 0 stores."""
+    holds whose next results were not made whole by this code, each notebook seed 0 stores, and every other file
+    of the published study (its figures, ``python -m kmpc bench --next``'s files)."""
     seeds = sorted(load_results(pub)) or [0]
     out = []
     for seed in seeds:
@@ -106,6 +107,10 @@ def missing_from_next(pub, nxt):
     for path in NOTEBOOKS:
         if not (nxt / "notebooks" / path.name).exists():
             out.append(f"the executed notebook {(nxt / 'notebooks' / path.name).relative_to(ROOT)}")
+    for path in sorted(pub.rglob("*")):  # every other file the published study holds (figures, the benchmarks)
+        rel = path.relative_to(pub)
+        if path.is_file() and rel.parts[0] != nxt.name and rel.name != "results.json" and not (nxt / rel).exists():
+            out.append(f"{(nxt / rel).relative_to(ROOT)} (the published study holds {pub.name}/{rel})")
     return out
 
 
