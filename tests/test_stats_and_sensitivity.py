@@ -212,13 +212,24 @@ def test_the_sensitivity_study_resumes_and_reruns_what_other_code_made(tmp_path,
     from kmpc.study import sensitivity, stages
     ran = []
 
-    def fake_run_tasks(f, tasks, processes, desc, scheduler):
+    def fake_run_tasks(f, tasks, processes, desc, scheduler, each):
         ran.append([t[:2] + (t[3],) for t in tasks])
         for v, s, p, k in tasks:
             made = stages.provenance(sensitivity.variant_system(s, v), get_profile(p, k), sensitivity.PREDICTION_STAGES)
-            yield v, s, k, dict(summary_one_step={}, provenance=made)
+            each((v, s, k, dict(summary_one_step={}, provenance=made)))
+            if interrupt_after and len(ran[-1]) and (v, s, k) == interrupt_after:
+                raise KeyboardInterrupt
     monkeypatch.setattr(sensitivity, "run_tasks", fake_run_tasks)
     path = tmp_path / "sensitivity.json"
+    # an interrupted run keeps each entry that ended before the interrupt, and the next run resumes after it
+    interrupt_after = ("headline", "pendulum", 0)
+    with pytest.raises(KeyboardInterrupt):
+        sensitivity.run(["headline"], [0, 1], "quick", path=path)
+    assert list(json.loads(path.read_text())["headline"]["pendulum"]) == ["0"]
+    interrupt_after = None
+    sensitivity.run(["headline"], [0, 1], "quick", path=path)
+    assert ("headline", "pendulum", 0) not in ran[-1] and len(ran[-1]) == 3
+    path.unlink()
     sensitivity.run(["headline", "four-circles"], [0, 1], "quick", path=path)
     assert sorted(ran[-1]) == sorted([("headline", "pendulum", 0), ("headline", "pendulum", 1),
                                       ("headline", "quadrotor", 0), ("headline", "quadrotor", 1),

@@ -27,8 +27,11 @@ def scheduler_address():
     return address or None
 
 
-def run_tasks(fn, tasks, processes=2, desc="", scheduler=None):
+def run_tasks(fn, tasks, processes=2, desc="", scheduler=None, each=None):
     """``[fn(t) for t in tasks]`` in any order of completion, returned in the order of ``tasks``.
+
+    ``each``: called with each value as soon as its task ends (e.g. to store it), so that what is done
+    survives a later task's failure or an interrupt.
 
     ``scheduler``: a Dask scheduler address or a ``distributed.Client`` (default: ``$KMPC_SCHEDULER``,
     else ``processes`` local spawned processes; fork can deadlock on BLAS/torch threads).
@@ -41,6 +44,8 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None):
             for i, value in progress(pool.imap_unordered(_indexed, [(fn, i, t) for i, t in enumerate(tasks)]),
                                      total=len(tasks), desc=desc):
                 out[i] = value
+                if each is not None:
+                    each(value)
         return out
     from distributed import Client, as_completed
 
@@ -50,7 +55,9 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None):
         index = {f.key: i for i, f in enumerate(futures)}
         out = [None] * len(tasks)
         for fut in progress(as_completed(futures), total=len(tasks), desc=desc + " (dask)"):
-            out[index[fut.key]] = fut.result()
+            out[index[fut.key]] = value = fut.result()
+            if each is not None:
+                each(value)
         return out
     finally:
         if client is not scheduler:

@@ -105,12 +105,14 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
             print(f"sensitivity: {v}, {s}, seed {k}: stored, made by this code; kept (--fresh runs it again)")
         else:
             tasks.append((v, s, profile_name, k))
-    results = list(run_tasks(_task, tasks, processes, "sensitivity", scheduler)) if tasks else []
 
-    def add(data):
-        for name, system_name, seed, summary in results:
-            data.setdefault(name, {}).setdefault(system_name, {})[str(seed)] = clean(summary)
-    return _merge(path, add)
+    def store(result):  # each entry as its task ends: an interrupted run keeps what it finished
+        name, system_name, seed, summary = result
+        _merge(path, lambda data: data.setdefault(name, {}).setdefault(system_name, {}).__setitem__(
+            str(seed), clean(summary)))
+    if tasks:
+        run_tasks(_task, tasks, processes, "sensitivity", scheduler, each=store)
+    return _merge(path, lambda data: None)
 
 
 def closed_loop_summary(system, runs):
