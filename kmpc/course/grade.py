@@ -143,9 +143,6 @@ def _grade_in(kernel, ex, work, deadline, row, source):
         except KernelStopped as err:
             row["status"] = "not graded" if row["status"] == "ok" else row["status"]
             return zero_results(ex, f"the grader did not run: {err}")
-    row["points"] = float(sum(t["points"] for t in row["tests"]))
-    row["seconds"] = round(time.time() - t0, 1)
-    return row
 
 
 def _run_cells(cells, work, timeout, t0, row, start):
