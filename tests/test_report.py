@@ -80,7 +80,13 @@ def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is
                                                   "different_beats_equal_pct": 50.0},
                              "provenance": {"data": {"key": "k0", "setup": code, "code": code}}}
     (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value, "a")}}}))
-    assert "Made by the code of the claims above" in "\n".join(sensitivity_lines(tmp_path, results))
+    text = "\n".join(sensitivity_lines(tmp_path, results))
+    assert "Made by the code of the claims above" in text and "headline row holds seeds" not in text
+    # a headline row over other seeds than the claims' (a study made seed by seed) says so, beside the two tables
+    (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value, "a"),
+                                                                                     "1": entry(2.0, "a")}}}))
+    assert "Its headline row holds seeds 0, 1, the claims above seeds 0: where the seeds differ, so may the " \
+        "medians." in "\n".join(sensitivity_lines(tmp_path, results))
     (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value + 1, "a")}}}))
     with pytest.raises(ValueError, match="differs from the claims' results of the same stages"):
         sensitivity_lines(tmp_path, results)

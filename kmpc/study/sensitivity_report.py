@@ -62,6 +62,17 @@ def check_headline(study, claims):
                                      f"claims' results of the same stages ({a}): the study or the results are stale")
 
 
+def _seeds_apart(study, claims):
+    """A sentence when the headline row's seeds are not the pooled seeds of the claims (e.g. while a study is made
+    seed by seed), so that a reader who sets the two tables side by side knows why their medians differ."""
+    head = sorted({int(k) for seeds in study.get("headline", {}).values() for k in seeds})
+    pooled = sorted(claims)
+    if not head or head == pooled:
+        return ""
+    return (f" Its headline row holds seeds {', '.join(map(str, head))}, the claims above seeds "
+            f"{', '.join(map(str, pooled))}: where the seeds differ, so may the medians.")
+
+
 def sensitivity_lines(folder, claims=None):
     """The report's sensitivity section from ``folder/sensitivity.json`` (nothing if it is absent): the entries made
     by the code of the pooled seeds ``claims``, or, where there are none, the whole study labelled as other code's."""
@@ -75,7 +86,7 @@ def sensitivity_lines(folder, claims=None):
         data = current
         made = ("Made by the code of the claims above (its entries' provenance); its headline row is the claims' by "
                 "construction (the same stages)." + (f" {excluded} entries made by other code are left out."
-                                                      if excluded else ""))
+                                                      if excluded else "") + _seeds_apart(current, claims))
     else:
         made = ("**Made by other code than the claims above** (its entries record no provenance, or other code's): "
                 "shown as that study found it and never pooled with the claims; its headline row is that code's and "
