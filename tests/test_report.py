@@ -93,6 +93,19 @@ def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is
     (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value + 1, "b")}}}))
     assert "Made by other code than the claims above" in "\n".join(sensitivity_lines(tmp_path, results))
 
+    # the closed-loop headline too: F4's value of a seed must be the claims' own
+    results[0]["F4_cl_quad"] = {"position_reduction_equal_pct": 1.5}
+    results[0]["provenance"]["quadrotor"] = {"data": {"key": "q0", "setup": "a", "code": "a"}}
+    from kmpc.study.claims import CLOSED_LOOP_COLUMNS
+    keys = {q.sensitivity.key[-1]: 0.0 for q in CLOSED_LOOP_COLUMNS.values() if q.sensitivity.system == "quadrotor"}
+    closed = lambda v: {"closed_loop": {"headline": {"quadrotor": {"0": keys | {
+        "position_reduction_equal_pct": v, "provenance": {"data": {"key": "q0", "setup": "a", "code": "a"}}}}}}}
+    (tmp_path / "sensitivity.json").write_text(json.dumps(closed(1.5)))
+    assert "Made by the code of the claims above" in "\n".join(sensitivity_lines(tmp_path, results))
+    (tmp_path / "sensitivity.json").write_text(json.dumps(closed(2.5)))
+    with pytest.raises(ValueError, match=r"headline \(F4 Equal below KNODE-MPC, position MSE \[%\], seed 0: 2.5\)"):
+        sensitivity_lines(tmp_path, results)
+
 
 def test_every_claim_and_baseline_is_defined_once_and_read_from_the_results():
     assert len({q.id for q in REGISTRY}) == len(REGISTRY) == len(CLAIMS) + len(BASELINES)

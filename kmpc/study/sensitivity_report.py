@@ -47,12 +47,14 @@ def _cells(row, labels):  # median [min .. max] over seeds, "-" where a claim wa
 
 def check_headline(study, claims):
     """The sensitivity study's headline is the claims' by construction (the same stages): raise if any seed both have
-    disagrees in a prediction column that is also a claim or a reported baseline."""
-    for label, q in PREDICTION_COLUMNS.items():
-        where = getattr(q, "ours", None) or getattr(q, "report", None)
+    disagrees in a column (prediction or closed loop) that is also a claim or a reported baseline."""
+    columns = [(q, study) for q in PREDICTION_COLUMNS.values()] + \
+        [(q, study.get("closed_loop", {})) for q in CLOSED_LOOP_COLUMNS.values()]
+    for q, block in columns:
+        label, where = q.sensitivity.label, getattr(q, "ours", None) or getattr(q, "report", None)
         if where is None:
             continue
-        head = study.get("headline", {}).get(q.sensitivity.system, {})
+        head = block.get("headline", {}).get(q.sensitivity.system, {})
         for seed, entry in head.items():
             if int(seed) in claims:
                 a = lookup(claims[int(seed)], where)
