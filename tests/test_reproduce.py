@@ -133,7 +133,7 @@ def test_a_notebook_that_reads_every_seed_runs_with_seed_0_only(monkeypatch, cap
     from kmpc.study import reproduce
     assert [p.name[:2] for p in reproduce.NOTEBOOKS if reproduce.reads_every_seed(p)] == ["07", "08"]
     ran = {}
-    monkeypatch.setattr(reproduce, "run_seed", lambda prof, notebooks, partial=False: ran.setdefault(
+    monkeypatch.setattr(reproduce, "run_seed", lambda prof, notebooks, partial=False, cell_timeout=None: ran.setdefault(
         prof.seed, [p.name[:2] for p in notebooks]))
     monkeypatch.setattr(reproduce, "made_by_this_code", lambda prof: False)
     main(["reproduce", "--profile", "quick", "--seeds", "2"])
@@ -249,6 +249,19 @@ def test_a_failing_notebook_changes_nothing_committed(repo):
     assert "reproduce failed in 02_record.ipynb, cell 3 of 3" in run.stderr and "ValueError: boom" in run.stderr
     assert f"partial outputs are in {staging}/" in run.stderr
     assert "B" in results(staging / "build" / "quick"), "the partial outputs are kept in staging"
+
+
+def test_a_cell_that_never_ends_stops_the_run_at_its_time_limit_and_changes_nothing(repo):
+    write_notebook(repo, "02_record", RECORD_B, "import time\ntime.sleep(600)", "print('never reached')")
+    before = committed(repo)
+    t0 = time.time()
+    run = kmpc(repo, "reproduce", "--profile", "quick", "--cell-timeout", "5")
+    assert run.returncode != 0 and time.time() - t0 < 200, "the run stops at the cell's limit, not after the cell"
+    assert "reproduce stopped in 02_record.ipynb, cell 3 of 4 (import time): it ran longer than the time limit of " \
+        "a cell, 5 s (--cell-timeout SECONDS sets another)" in run.stderr, run.stderr
+    assert "nothing committed was changed" in run.stderr and committed(repo) == before
+    bad = kmpc(repo, "reproduce", "--profile", "quick", "--cell-timeout", "0")
+    assert bad.returncode != 0 and "--cell-timeout must be a positive number of seconds, got 0.0" in bad.stderr
 
 
 def start(repo, **extra):

@@ -41,6 +41,8 @@ from .seeds import (NOTEBOOKS, STOP_SIGNALS, made_by_this_code, made_here, other
 
 STAGING = ROOT / "build" / "staging"
 WORKER_GRACE = 10.0  # seconds the notebook's worker thread gets to clean up once its kernel is killed
+CELL_TIMEOUT = 7200.0  # seconds a cell may run: a cell that never ends stops the run (measured: a whole notebook
+                       # of the paper profile, 02 on a fresh clone beside other work, took 924 s)
 # a notebook that calls one of these needs its system's prediction stages; ``prefetch`` computes them first
 PREDICTION_CALLS = re.compile(r"stages\.(trained_ensemble|ensemble_weights|prediction_models|prediction_study)\(")
 PREFETCH = ("ensemble_weights", "test_trajectories")  # with what they depend on (the data, the ensemble)
@@ -57,6 +59,8 @@ def main(args):
         return promote()
     if args.next:
         os.environ[STUDY_VAR] = "next"
+    if args.cell_timeout is not None and not args.cell_timeout > 0:
+        raise SystemExit(f"--cell-timeout must be a positive number of seconds, got {args.cell_timeout}")
     if args.seeds < 1 or args.first_seed < 0:
         raise SystemExit(f"--seeds must be >= 1 and --first-seed >= 0, got {args.seeds} and {args.first_seed}")
     notebooks = NOTEBOOKS
@@ -97,13 +101,13 @@ def main(args):
                 "'A change to code'). Nothing was changed.")
         if args.fresh:
             shutil.rmtree(prof.cache_dir, ignore_errors=True)
-        run_seed(prof, mine, partial=bool(args.only))
+        run_seed(prof, mine, partial=bool(args.only), cell_timeout=args.cell_timeout)
         if prof.name == "paper":  # after each seed, so that the committed report always matches the committed results
             table = " (and the README's headline table)" if prof.study == "published" else ""
             print(f"report: {write_report(figures_dir(ROOT))}{table}")
 
 
-def run_seed(prof, notebooks, partial=False):
+def run_seed(prof, notebooks, partial=False, cell_timeout=None):
     """Run ``notebooks`` for one profile and seed in a staging folder and publish what they wrote; on a failure or an
     interrupt exit with a message, leaving every committed file as it was and the partial outputs in staging.
     The results record the stages' provenance (:func:`seed_provenance`); a partial run adds only to results made by
@@ -119,7 +123,7 @@ def run_seed(prof, notebooks, partial=False):
         # first, so that a notebook that pools the seeds by their setup (the report's) counts this one
         record("provenance", made_by, prof)
         stages_seconds = prefetch(prof, notebooks, staging)
-        times = execute_all(prof, notebooks, staging)
+        times = execute_all(prof, notebooks, staging, cell_timeout)
         wall = time.time() - t0
         if seed_provenance(prof) != made_by:
             raise SystemExit(f"the code or parameters changed while seed {prof.seed} ran (its stage keys differ before "
@@ -279,9 +283,10 @@ def _compute_stage(args):
     getattr(stages, stage)(make_system(system), get_profile(profile, seed))
 
 
-def execute_all(prof, notebooks, staging):
-    """Execute ``notebooks`` in order, saving each into ``staging``; ``{notebook: seconds}``."""
-    from nbclient.exceptions import CellExecutionError, DeadKernelError  # nbclient and nbformat take a second to load
+def execute_all(prof, notebooks, staging, cell_timeout=None):
+    """Execute ``notebooks`` in order, saving each into ``staging``; ``{notebook: seconds}``. A cell that runs
+    longer than ``cell_timeout`` seconds (default :data:`CELL_TIMEOUT`) stops the run, as a failing cell does."""
+    from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError  # nbclient loads slowly
 
     times = {}
     with tempfile.TemporaryDirectory(prefix="kmpc-kernel-") as sockets:
@@ -289,19 +294,22 @@ def execute_all(prof, notebooks, staging):
             dest = prof.notebooks_dir(staging) / path.name
             t0 = time.time()
             try:
-                execute(path, dest, os.path.join(sockets, path.stem[:2]))
-            except (CellExecutionError, DeadKernelError, KeyboardInterrupt) as err:
-                raise SystemExit(failure_message(err, path, dest, staging)) from None
+                execute(path, dest, os.path.join(sockets, path.stem[:2]), cell_timeout or CELL_TIMEOUT)
+            except (CellExecutionError, CellTimeoutError, DeadKernelError, KeyboardInterrupt) as err:
+                raise SystemExit(failure_message(err, path, dest, staging, cell_timeout or CELL_TIMEOUT)) from None
             times[path.name] = time.time() - t0
             tqdm.write(f"{path.name}: {times[path.name]:.0f} s")
     return times
 
 
-def failure_message(err, notebook, dest, staging):
+def failure_message(err, notebook, dest, staging, limit=None):
     """What stopped the run, in which notebook and cell, that nothing committed changed, and where the outputs are."""
-    from nbclient.exceptions import CellExecutionError
+    from nbclient.exceptions import CellExecutionError, CellTimeoutError
 
-    if isinstance(err, CellExecutionError):  # nbclient's text: the cell's source and traceback
+    if isinstance(err, CellTimeoutError):
+        what = (f"\nreproduce stopped in {notebook.name}, {running_cell(dest)}: it ran longer than the time limit "
+                f"of a cell, {limit:.0f} s (--cell-timeout SECONDS sets another)")
+    elif isinstance(err, CellExecutionError):  # nbclient's text: the cell's source and traceback
         what = f"{err}\nreproduce failed in {notebook.name}, {failed_cell(dest)}: {err.ename}: {err.evalue}"
     elif isinstance(err, KeyboardInterrupt):
         what = f"\nreproduce interrupted in {notebook.name}"
@@ -335,7 +343,7 @@ class KillableKernel(AsyncKernelManager):
                     os.killpg(pgid, signal.SIGKILL)
 
 
-def execute(src, dest, sockets):
+def execute(src, dest, sockets, cell_timeout=None):
     """Run the notebook ``src`` in a kernel of this interpreter, in its folder, and save it with its outputs as
     ``dest`` (also when a cell fails, to show where). IPC, not TCP: no warning about unencrypted TCP per kernel.
 
@@ -347,7 +355,7 @@ def execute(src, dest, sockets):
     nb = nbformat.read(src, as_version=4)
     km = KillableKernel(kernel_name="python3", kernel_spec_manager=current_interpreter_specs(), transport="ipc",
                         ip=sockets)
-    client = NotebookClient(nb, km=km, timeout=None, resources={"metadata": {"path": str(src.parent)}})
+    client = NotebookClient(nb, km=km, timeout=cell_timeout, resources={"metadata": {"path": str(src.parent)}})
     failure = []
     log = open(sockets + ".kernel.log", "wb")  # the kernel process's own output: shown when the notebook fails
 
@@ -375,6 +383,19 @@ def execute(src, dest, sockets):
     if failure:
         print(pathlib.Path(log.name).read_text(errors="replace"), end="", file=sys.stderr)
         raise failure[0]
+
+
+def running_cell(notebook):
+    """The cell of the saved ``notebook`` that was running when it stopped: the one whose execution began (nbclient's
+    timing metadata) and got no reply."""
+    import nbformat
+
+    cells = nbformat.read(notebook, as_version=4).cells
+    for i, cell in enumerate(cells, 1):
+        timing = cell.get("metadata", {}).get("execution", {})
+        if "iopub.execute_input" in timing and "shell.execute_reply" not in timing:
+            return f"cell {i} of {len(cells)} ({cell.source.splitlines()[0]})"
+    return "a cell"
 
 
 def failed_cell(notebook):
@@ -417,6 +438,8 @@ def add_parser(subparsers):
     r.add_argument("--scheduler", metavar="ADDRESS",
                    help="a Dask scheduler (tcp://HOST:8786): the closed-loop runs go to that cluster (default: 2 local "
                         "processes)")
+    r.add_argument("--cell-timeout", type=float, metavar="SECONDS",
+                   help=f"the most a notebook cell may run before the run stops (default {CELL_TIMEOUT:.0f} s)")
     r.add_argument("--next", action="store_true",
                    help="write the next study (figures/next/, the same layout) instead of the published one: a re-run "
                         "of the whole study on new code, committed seed by seed")
