@@ -133,7 +133,7 @@ def test_a_notebook_that_reads_every_seed_runs_with_seed_0_only(monkeypatch, cap
     from kmpc.study import reproduce
     assert [p.name[:2] for p in reproduce.NOTEBOOKS if reproduce.reads_every_seed(p)] == ["07", "08"]
     ran = {}
-    monkeypatch.setattr(reproduce, "run_seed", lambda prof, notebooks, partial=False, cell_timeout=None: ran.setdefault(
+    monkeypatch.setattr(reproduce, "run_seed", lambda prof, notebooks, **options: ran.setdefault(
         prof.seed, [p.name[:2] for p in notebooks]))
     monkeypatch.setattr(reproduce, "made_by_this_code", lambda prof: False)
     main(["reproduce", "--profile", "quick", "--seeds", "2"])

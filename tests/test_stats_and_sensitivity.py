@@ -217,7 +217,7 @@ def test_the_sensitivity_study_resumes_and_reruns_what_other_code_made(tmp_path,
         for v, s, p, k in tasks:
             made = stages.provenance(sensitivity.variant_system(s, v), get_profile(p, k), sensitivity.PREDICTION_STAGES)
             each((v, s, k, dict(summary_one_step={}, provenance=made)))
-            if interrupt_after and len(ran[-1]) and (v, s, k) == interrupt_after:
+            if (v, s, k) == interrupt_after:
                 raise KeyboardInterrupt
     monkeypatch.setattr(sensitivity, "run_tasks", fake_run_tasks)
     path = tmp_path / "sensitivity.json"

@@ -59,7 +59,7 @@ def main(args):
         return promote()
     if args.next:
         os.environ[STUDY_VAR] = "next"
-    if args.cell_timeout is not None and not args.cell_timeout > 0:
+    if not args.cell_timeout > 0:
         raise SystemExit(f"--cell-timeout must be a positive number of seconds, got {args.cell_timeout}")
     if args.seeds < 1 or args.first_seed < 0:
         raise SystemExit(f"--seeds must be >= 1 and --first-seed >= 0, got {args.seeds} and {args.first_seed}")
@@ -107,7 +107,7 @@ def main(args):
             print(f"report: {write_report(figures_dir(ROOT))}{table}")
 
 
-def run_seed(prof, notebooks, partial=False, cell_timeout=None):
+def run_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
     """Run ``notebooks`` for one profile and seed in a staging folder and publish what they wrote; on a failure or an
     interrupt exit with a message, leaving every committed file as it was and the partial outputs in staging.
     The results record the stages' provenance (:func:`seed_provenance`); a partial run adds only to results made by
@@ -283,9 +283,9 @@ def _compute_stage(args):
     getattr(stages, stage)(make_system(system), get_profile(profile, seed))
 
 
-def execute_all(prof, notebooks, staging, cell_timeout=None):
+def execute_all(prof, notebooks, staging, cell_timeout=CELL_TIMEOUT):
     """Execute ``notebooks`` in order, saving each into ``staging``; ``{notebook: seconds}``. A cell that runs
-    longer than ``cell_timeout`` seconds (default :data:`CELL_TIMEOUT`) stops the run, as a failing cell does."""
+    longer than ``cell_timeout`` seconds stops the run, as a failing cell does."""
     from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError  # nbclient loads slowly
 
     times = {}
@@ -294,9 +294,9 @@ def execute_all(prof, notebooks, staging, cell_timeout=None):
             dest = prof.notebooks_dir(staging) / path.name
             t0 = time.time()
             try:
-                execute(path, dest, os.path.join(sockets, path.stem[:2]), cell_timeout or CELL_TIMEOUT)
+                execute(path, dest, os.path.join(sockets, path.stem[:2]), cell_timeout)
             except (CellExecutionError, CellTimeoutError, DeadKernelError, KeyboardInterrupt) as err:
-                raise SystemExit(failure_message(err, path, dest, staging, cell_timeout or CELL_TIMEOUT)) from None
+                raise SystemExit(failure_message(err, path, dest, staging, cell_timeout)) from None
             times[path.name] = time.time() - t0
             tqdm.write(f"{path.name}: {times[path.name]:.0f} s")
     return times
@@ -343,7 +343,7 @@ class KillableKernel(AsyncKernelManager):
                     os.killpg(pgid, signal.SIGKILL)
 
 
-def execute(src, dest, sockets, cell_timeout=None):
+def execute(src, dest, sockets, cell_timeout=CELL_TIMEOUT):
     """Run the notebook ``src`` in a kernel of this interpreter, in its folder, and save it with its outputs as
     ``dest`` (also when a cell fails, to show where). IPC, not TCP: no warning about unencrypted TCP per kernel.
 
@@ -385,28 +385,30 @@ def execute(src, dest, sockets, cell_timeout=None):
         raise failure[0]
 
 
-def running_cell(notebook):
-    """The cell of the saved ``notebook`` that was running when it stopped: the one whose execution began (nbclient's
-    timing metadata) and got no reply."""
+def _first_cell(notebook, where):
+    """The first cell of the saved ``notebook`` for which ``where(cell)`` holds: its number (from 1, markdown cells
+    included) and first line."""
     import nbformat
 
     cells = nbformat.read(notebook, as_version=4).cells
     for i, cell in enumerate(cells, 1):
-        timing = cell.get("metadata", {}).get("execution", {})
-        if "iopub.execute_input" in timing and "shell.execute_reply" not in timing:
+        if where(cell):
             return f"cell {i} of {len(cells)} ({cell.source.splitlines()[0]})"
     return "a cell"
+
+
+def running_cell(notebook):
+    """The cell that was running when ``notebook`` stopped: its execution began (nbclient's timing metadata), no
+    reply came."""
+    def running(cell):
+        timing = cell.get("metadata", {}).get("execution", {})
+        return "iopub.execute_input" in timing and "shell.execute_reply" not in timing
+    return _first_cell(notebook, running)
 
 
 def failed_cell(notebook):
-    """Which cell of the executed ``notebook`` raised: its number (from 1, markdown cells included) and first line."""
-    import nbformat
-
-    cells = nbformat.read(notebook, as_version=4).cells
-    for i, cell in enumerate(cells, 1):
-        if any(o.get("output_type") == "error" for o in cell.get("outputs", [])):
-            return f"cell {i} of {len(cells)} ({cell.source.splitlines()[0]})"
-    return "a cell"
+    """Which cell of the executed ``notebook`` raised."""
+    return _first_cell(notebook, lambda cell: any(o.get("output_type") == "error" for o in cell.get("outputs", [])))
 
 
 def current_interpreter_specs():
@@ -438,7 +440,7 @@ def add_parser(subparsers):
     r.add_argument("--scheduler", metavar="ADDRESS",
                    help="a Dask scheduler (tcp://HOST:8786): the closed-loop runs go to that cluster (default: 2 local "
                         "processes)")
-    r.add_argument("--cell-timeout", type=float, metavar="SECONDS",
+    r.add_argument("--cell-timeout", type=float, default=CELL_TIMEOUT, metavar="SECONDS",
                    help=f"the most a notebook cell may run before the run stops (default {CELL_TIMEOUT:.0f} s)")
     r.add_argument("--next", action="store_true",
                    help="write the next study (figures/next/, the same layout) instead of the published one: a re-run "

@@ -35,17 +35,21 @@ def made_by_this_code(prof):
     return "run" in done and done.get("provenance") == seed_provenance(prof)
 
 
+def seed_notebooks(prof, names=None):
+    """The notebooks (names) of ``names`` (default: every notebook) that ``prof``'s seed runs: those that read every
+    seed run with seed 0 only."""
+    runs = {p.name for p in NOTEBOOKS if prof.seed == 0 or not reads_every_seed(p)}
+    return runs if names is None else runs & set(names)
+
+
 def made_whole_by_this_code(prof, notebooks=None):
     """Whether ``prof``'s committed results were made by the current code and parameters, by every notebook of
-    ``notebooks`` (names; default every notebook its seed runs): in one run, or in partial runs (``--only``) that add
-    up to them."""
+    :func:`seed_notebooks` ``(prof, notebooks)``: in one run, or in partial runs (``--only``) that add up to them."""
     done = load(prof)
     if done.get("provenance") != seed_provenance(prof):
         return False
     ran = set(done.get("run", done.get("run_partial", {})).get("notebook_seconds", {}))
-    if notebooks is None:
-        notebooks = {p.name for p in NOTEBOOKS if prof.seed == 0 or not reads_every_seed(p)}
-    return set(notebooks) <= ran
+    return seed_notebooks(prof, notebooks) <= ran
 
 
 def other_code_seeds(prof):
@@ -99,17 +103,15 @@ def promote():
 
 def missing_from_next(pub, nxt):
     """What the next study in ``nxt`` lacks of the published one in ``pub``: each paper seed the published study
-    holds whose next results were not made by this code with the notebooks the published seed ran, each notebook seed 0 stores, and every other file
-    of the published study (its figures, ``python -m kmpc bench --next``'s files)."""
+    holds whose next results were not made by this code with the notebooks the published seed ran, each notebook
+    seed 0 stores, and every other file of the published study (its figures, ``python -m kmpc bench --next``'s)."""
     published = load_results(pub) or {0: {}}
     out = []
     for seed, d in sorted(published.items()):  # the notebooks the published seed ran (seeds 5-9: the prediction's)
         ran = d.get("run", d.get("run_partial", {})).get("notebook_seconds")
-        if ran and seed != 0:  # notebooks that read every seed run with seed 0 only
-            ran = [n for n in ran if not any(p.name == n and reads_every_seed(p) for p in NOTEBOOKS)]
         prof = replace(get_profile("paper", seed), study="next")
         if not made_whole_by_this_code(prof, ran):
-            which = f" (by notebooks {', '.join(sorted(n[:2] for n in ran))})" if ran else ""
+            which = f" (by notebooks {', '.join(sorted(n[:2] for n in seed_notebooks(prof, ran)))})" if ran else ""
             out.append(f"seed {seed}: {prof.output_dir(ROOT).relative_to(ROOT)}/results.json{which}")
     for path in NOTEBOOKS:
         if not (nxt / "notebooks" / path.name).exists():

@@ -108,11 +108,13 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
 
     def store(result):  # each entry as its task ends: an interrupted run keeps what it finished
         name, system_name, seed, summary = result
-        _merge(path, lambda data: data.setdefault(name, {}).setdefault(system_name, {}).__setitem__(
-            str(seed), clean(summary)))
+
+        def add(data):
+            data.setdefault(name, {}).setdefault(system_name, {})[str(seed)] = clean(summary)
+        _merge(path, add)
     if tasks:
         run_tasks(_task, tasks, processes, "sensitivity", scheduler, each=store)
-    return _merge(path, lambda data: None)
+    return _stored(path)
 
 
 def closed_loop_summary(system, runs):
