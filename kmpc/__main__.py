@@ -1,26 +1,34 @@
 """Command line: ``python -m kmpc reproduce|report|sensitivity|bench|clean|assign|grade``.
 
 Each command is a module with ``add_parser(subparsers)`` (its options, ``set_defaults(main=main)``) and
-``main(args)``; this module only builds the parser, checks the environment and dispatches.
+``main(args)``; this module only builds the parser, checks the environment and dispatches. A command's module is
+imported only when it is run (or when the command is not known, to list them all): ``grade`` and ``assign`` start
+without loading torch, CasADi and python-control.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
-from .course import assign, grade
 from .profiles import get_profile
-from .study import bench, report, reproduce, sensitivity, stages
 
-COMMANDS = (reproduce, report, sensitivity, bench, stages, assign, grade)
+# each command and the module that defines it
+COMMANDS = {"reproduce": "kmpc.study.reproduce", "report": "kmpc.study.report", "sensitivity": "kmpc.study.sensitivity",
+            "bench": "kmpc.study.bench", "clean": "kmpc.study.stages", "assign": "kmpc.course.assign",
+            "grade": "kmpc.course.grade"}
 
 
-def parser():
+def parser(argv=None):
+    """The parser of the command named first in ``argv`` alone, or of every command (no argv, or no known command
+    named)."""
+    named = next((a for a in (argv or ()) if not a.startswith("-")), None)
     ap = argparse.ArgumentParser(prog="python -m kmpc", description="The reproduction's and the course's commands "
                                  "(python -m kmpc COMMAND --help for each).")
     sub = ap.add_subparsers(dest="command", required=True)
-    for command in COMMANDS:
-        command.add_parser(sub)
+    for name, module in COMMANDS.items():
+        if named not in COMMANDS or name == named:
+            importlib.import_module(module).add_parser(sub)
     return ap
 
 
@@ -33,7 +41,8 @@ def check_environment():
 
 
 def main(argv=None):
-    args = parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser(argv).parse_args(argv)
     check_environment()
     try:
         return args.main(args)

@@ -68,6 +68,21 @@ def test_a_notebook_run_from_another_directory_finds_the_repository(tmp_path):
     assert Path(out.stdout.strip()) == ROOT / "figures"
 
 
+def test_an_unknown_command_lists_every_command_and_a_known_one_loads_only_its_own_module(tmp_path):
+    from kmpc.__main__ import COMMANDS
+    env = {k: v for k, v in os.environ.items() if k not in ("KMPC_PROFILE", "KMPC_SEED")}
+    run = lambda *args: subprocess.run([sys.executable, *args], cwd=tmp_path, env=env, capture_output=True, text=True)
+    out = run("-m", "kmpc", "bogus")
+    assert out.returncode == 2 and all(name in out.stderr for name in COMMANDS), out.stderr
+    out = run("-m", "kmpc", "--help")
+    assert out.returncode == 0 and all(name in out.stdout for name in COMMANDS), out.stdout
+    # the course's commands (a class of forty runs them) start without the numerical packages
+    heavy = "import sys; print(sorted(m for m in ('torch', 'casadi', 'control') if m in sys.modules))"
+    for argv in (["grade", "submissions"], ["assign"]):
+        out = run("-c", f"from kmpc.__main__ import parser; parser({argv!r}).parse_args({argv!r}); {heavy}")
+        assert out.returncode == 0 and out.stdout.strip() == "[]", (argv, out.stdout, out.stderr)
+
+
 def test_bad_mpc_settings(pendulum):
     from dataclasses import replace
     nominal = PredictionModel("nominal", "nominal")

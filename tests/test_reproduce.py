@@ -366,9 +366,11 @@ def test_a_kernel_killed_before_its_launch_is_never_launched():
                                      ["bench", "--profile", "quick"], ["clean", "--profile", "quick"]])
 def test_an_unknown_profile_or_seed_is_a_one_line_error_for_every_command(monkeypatch, command):
     """Before any work: the exit carries the one line Python prints instead of a traceback."""
+    import importlib
+
     from kmpc.__main__ import COMMANDS, main
-    for module in COMMANDS:
-        monkeypatch.setattr(module, "main", lambda args: pytest.fail("the command ran with a bad environment"))
+    for module in COMMANDS.values():
+        monkeypatch.setattr(importlib.import_module(module), "main", lambda args: pytest.fail("the command ran with a bad environment"))
     monkeypatch.setenv("KMPC_PROFILE", "bogus")
     with pytest.raises(SystemExit) as exit_:
         main(command)

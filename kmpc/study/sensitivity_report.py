@@ -10,7 +10,6 @@ import json
 
 import numpy as np
 
-from ..systems import make_system
 from .claims import lookup
 from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, chaos_spread, closed_loop_table, effects,
                        entry_code, perturbed_pairs, table, variant_config)
@@ -139,6 +138,7 @@ def headroom_pct(room_pct, nominal_gap_pct):
 def mismatch_level(system, name):
     """``(size, label)`` of the plant-model mismatch under variant ``name``: the pendulum's true mass against its
     nominal one, the quadrotor's unknown drag against the headline's."""
+    from ..systems import make_system  # torch and CasADi: only where a table needs a case study
     case = make_system(system).config
     plant = variant_config(case, VARIANTS[name]).plant
     if system == "pendulum":
