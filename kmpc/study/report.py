@@ -171,7 +171,9 @@ def run_lines(results):
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s, d in results.items():
         run = d.get("run") or d.get("run_partial") or {}
-        wall = f"{run['total_seconds'] / 60:.1f} min" if "total_seconds" in run else "not recorded"
+        # a seed whose run records its provenance but not yet its time is the one running (a notebook's own view)
+        wall = f"{run['total_seconds'] / 60:.1f} min" if "total_seconds" in run else \
+            "in progress (this run)" if not run and "provenance" in d else "not recorded"
         if "note" in run:
             wall += f" ({run['note']})"
         nbs = ", ".join(k[:2] for k in run.get("notebook_seconds", {})) or "-"
