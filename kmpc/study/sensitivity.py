@@ -40,7 +40,7 @@ def _task(args):
     name, system_name, profile_name, seed = args
     torch.set_num_threads(1)
     system, prof = variant_system(system_name, name), get_profile(profile_name, seed)
-    study = stages.prediction_study(system, prof)
+    study = stages.prediction_study(system, prof, processes=1)  # the tasks fill the cores already
     return name, system_name, seed, {k: study[k] for k in ("summary_one_step", "summary_n_step")} | dict(
         provenance=stages.provenance(system, prof, PREDICTION_STAGES))
 

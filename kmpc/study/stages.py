@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import inspect
+import multiprocessing as mp
 import os
 import pathlib
 import pickle
@@ -346,18 +347,26 @@ def closed_loop_runs(system, names=None, profile=None, processes=2, scheduler=No
     return _cached(prof, system, "closed_loop", make, extra=() if everything else tuple(names))
 
 
-def prediction_study(system, profile=None):
+def prediction_study(system, profile=None, processes=2):
     """F1/F2: one-step and horizon MSE of every model on every test trajectory, and the paper's statistics.
 
     Returns ``{'one_step': {model: (n_test,)}, 'n_step': {...}, 'summary_one_step': {...}, 'summary_n_step': {...}}``.
     The "average model" is the mean of the individual models' MSEs on each trajectory (as in the paper).
-    The horizon is the config's (no controller is built here).
+    The horizon is the config's (no controller is built here). The models are independent tasks
+    (:func:`kmpc.study.cluster.run_tasks`): ``processes`` local worker processes, or the Dask cluster of
+    ``$KMPC_SCHEDULER``; with ``processes=1``, and inside a worker process, in this one. The numbers are the same
+    either way.
     """
     prof = profile or get_profile()
     tests = test_trajectories(system, prof)
     models = prediction_models(system, prof)
     names = single_names(models) + ["EnKNODE Equal", "EnKNODE Different", "nominal"]
-    mse = {n: np.array([prediction_mse(system, models[n], tr, system.config.mpc.N) for tr in tests]) for n in names}
+    tasks = [(system.name, system.config, models[n], tests) for n in names]
+    if processes > 1 and not mp.current_process().daemon:  # a worker's processes may not start their own
+        per_model = run_tasks(_prediction_mse, tasks, processes, f"{system.name} prediction MSE")
+    else:
+        per_model = [_prediction_mse(t, system) for t in tasks]
+    mse = dict(zip(names, per_model))
     out = dict(one_step={n: v[:, 0] for n, v in mse.items()}, n_step={n: v[:, 1] for n, v in mse.items()})
     for kind in ("one_step", "n_step"):
         m = out[kind]
@@ -371,6 +380,14 @@ def prediction_study(system, profile=None):
             different_beats_equal_pct=100 * np.mean(di < eq),
             equal_beats_average_pct=100 * np.mean(eq < ind.mean(0)), different_beats_average_pct=100 * np.mean(di < ind.mean(0)))
     return out
+
+
+def _prediction_mse(args, system=None):
+    """One model's :func:`kmpc.metrics.prediction_mse` on every test trajectory: ``(n_test, 2)``, one-step and
+    horizon. ``system``: the case study of ``args`` where it is at hand (in a worker it is made from its config)."""
+    system_name, config, model, tests = args
+    system = system or make_system(system_name, config)
+    return np.array([prediction_mse(system, model, tr, system.config.mpc.N) for tr in tests])
 
 
 # ---------------- the command: python -m kmpc clean ----------------
