@@ -1,4 +1,4 @@
-"""``python -m kmpc bench --part plant|training`` (kmpc.study.bench_pipeline) at tiny sizes: what it reports
+"""``python -m kmpc bench --part plant|training|prediction`` (kmpc.study.bench_pipeline) at tiny sizes: what it reports
 holds (agreement of the plants, bitwise equality of the RK4 routes) and it is written; times are not asserted."""
 import json
 
@@ -14,6 +14,7 @@ PLANT_KEYS = {"samples", "calls_timed", "scipy_us", "compiled_us", "ratio", "ran
 TRAINING_KEYS = {"samples", "batch_size", "widths", "step_ms_one_step", "step_ms_odeint", "step_ratio",
                  "bitwise_equal", "epoch_s", "epoch_s_keep_best", "keep_best_ratio", "paper_epochs", "paper_s",
                  "paper_s_keep_best"}
+PREDICTION_KEYS = {"tests", "models", "one_process_s", "two_processes_s", "ratio", "bitwise_equal"}
 
 
 def test_the_compiled_plant_agrees_with_scipy():
@@ -37,7 +38,8 @@ def test_both_rk4_routes_give_the_same_step_bitwise():
 
 @pytest.mark.parametrize("part, argv, keys, sizes", [
     ("plant", ["--steps", "5"], PLANT_KEYS, {"random_calls": 5}),
-    ("training", ["--steps", "2", "--epochs", "1"], TRAINING_KEYS, {"steps": 2, "epochs": 1})])
+    ("training", ["--steps", "2", "--epochs", "1"], TRAINING_KEYS, {"steps": 2, "epochs": 1}),
+    ("prediction", [], PREDICTION_KEYS, {"profile": "quick", "seed": 0})])
 def test_the_command_writes_its_json(tmp_path, monkeypatch, capsys, part, argv, keys, sizes):
     monkeypatch.setenv("KMPC_OUTPUT_ROOT", str(tmp_path))
     main(["bench", "--part", part, "--profile", "quick", *argv])
@@ -47,6 +49,8 @@ def test_the_command_writes_its_json(tmp_path, monkeypatch, capsys, part, argv, 
     assert {k: d[k] for k in sizes} == sizes and "torch" in d["versions"] and "scipy" in d["versions"]
     assert set(d["results"]) == {"pendulum", "quadrotor"}
     assert all(set(r) == keys for r in d["results"].values())
+    if part == "prediction":  # the models' MSEs in two worker processes: the numbers of this process, bitwise
+        assert all(r["bitwise_equal"] is True and r["tests"] == 4 for r in d["results"].values()), d["results"]
     printed = capsys.readouterr().out
     assert "pendulum" in printed and "quadrotor" in printed and str(path) in printed
 

@@ -1,5 +1,4 @@
-"""Closed-loop runs on a Dask cluster give the same numbers as on local processes, the prediction study in two processes
-the same as in one; local workers run one BLAS thread."""
+"""Closed-loop runs on a Dask cluster give the same numbers as on local processes; local workers run one BLAS thread."""
 import os
 
 import numpy as np
@@ -27,17 +26,6 @@ def test_a_local_dask_cluster_and_the_local_pool_agree():
     assert [(n, i) for n, i, _ in local] == [(n, i) for n, i, _ in remote]
     for (_, _, a), (_, _, b) in zip(local, remote):
         assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["u"], b["u"])
-
-
-def test_the_prediction_study_is_the_same_in_two_processes_as_in_this_one():
-    from kmpc.profiles import get_profile
-    pendulum, prof = make_system("pendulum"), get_profile("quick")
-    here = stages.prediction_study(pendulum, prof, processes=1)
-    pool = stages.prediction_study(pendulum, prof, processes=2)
-    for kind in ("one_step", "n_step"):
-        assert list(pool[kind]) == list(here[kind])
-        assert all(np.array_equal(pool[kind][n], here[kind][n]) for n in here[kind]), kind
-    assert pool["summary_one_step"] == here["summary_one_step"] and pool["summary_n_step"] == here["summary_n_step"]
 
 
 def test_a_bad_scheduler_address_is_a_clear_error(monkeypatch):

@@ -1,9 +1,11 @@
-"""``python -m kmpc bench --part plant|training``: two speed-ups, each against the route it replaced, in one run.
+"""``python -m kmpc bench --part plant|training|prediction``: speed-ups, each against the route it replaced, in one run.
 
 ``plant``: the compiled true plant :func:`kmpc.plant.plant_hold` (``kernels/rk45.c``) against scipy's ``solve_ivp``
 (:func:`kmpc.plant.plant_hold_scipy`), per call and in agreement. ``training``: an Adam step by the written-out RK4
 (:func:`kmpc.knode.one_step`) against torchdiffeq's ``odeint``, and an epoch of :func:`kmpc.knode.train` without and
-with ``keep_best_epoch`` (its full-set evaluation). Times are only compared within a run, never asserted in tests.
+with ``keep_best_epoch`` (its full-set evaluation). ``prediction``: the prediction study of notebooks 02 and 05
+(:func:`kmpc.study.stages.prediction_study`, on the profile's cached stages of seed 0) in this process against two worker
+processes, and whether the two agree bitwise. Times are only compared within a run, never asserted in tests.
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import replace
 from timeit import repeat
 
@@ -23,6 +26,7 @@ from ..plant import plant_hold, plant_hold_scipy
 from ..profiles import PROFILES, ROOT, get_profile
 from ..results import clean, versions, write_atomic
 from ..systems import make_system
+from . import stages
 from .stages import scaled
 
 SAMPLES = {"pendulum": 1, "quadrotor": 10}  # samples per plant call: one sample, one MPC step
@@ -144,6 +148,26 @@ def run_training(steps=TRAINING_STEPS, epochs=TRAINING_EPOCHS):
     return out
 
 
+def run_prediction(profile):
+    """Per system: the prediction study in this process and in two worker processes (one BLAS thread each), on
+    ``profile``'s stages of its seed (computed first where not cached), and whether the two agree bitwise."""
+    out = {}
+    for name in ("pendulum", "quadrotor"):
+        system = make_system(name)
+        stages.prediction_models(system, profile), stages.test_trajectories(system, profile)  # cached first
+        seconds, studies = {}, {}
+        for processes in (1, 2):
+            t0 = time.perf_counter()
+            studies[processes] = stages.prediction_study(system, profile, processes=processes)
+            seconds[processes] = time.perf_counter() - t0
+        one, two = studies[1], studies[2]
+        same = all(np.array_equal(one[k][n], two[k][n]) for k in ("one_step", "n_step") for n in one[k]) and \
+            all(one[k] == two[k] for k in ("summary_one_step", "summary_n_step"))
+        out[name] = dict(tests=len(one["one_step"]["nominal"]), models=len(one["one_step"]), one_process_s=seconds[1],
+                         two_processes_s=seconds[2], ratio=seconds[1] / seconds[2], bitwise_equal=same)
+    return out
+
+
 # the printed tables: (header, key, format) per column, one row per system
 COLUMNS = dict(
     plant=(("samples", "samples", "d"), ("scipy us", "scipy_us", ".1f"), ("compiled us", "compiled_us", ".2f"),
@@ -152,11 +176,13 @@ COLUMNS = dict(
               ("ratio", "step_ratio", ".3f"), ("bitwise", "bitwise_equal", ""), ("epoch s", "epoch_s", ".3f"),
               ("keep_best epoch s", "epoch_s_keep_best", ".3f"), ("ratio", "keep_best_ratio", ".2f"),
               ("paper epochs", "paper_epochs", "d"), ("paper s", "paper_s", ".0f"),
-              ("keep_best paper s", "paper_s_keep_best", ".0f")))
+              ("keep_best paper s", "paper_s_keep_best", ".0f")),
+    prediction=(("tests", "tests", "d"), ("models", "models", "d"), ("1 process s", "one_process_s", ".1f"),
+                ("2 processes s", "two_processes_s", ".1f"), ("ratio", "ratio", ".2f"), ("bitwise", "bitwise_equal", "")))
 
 
 def main(args):
-    """Run ``args.part`` (``plant`` or ``training``), print its table and write ``bench_<part>.json``."""
+    """Run ``args.part`` (``plant``, ``training`` or ``prediction``), print its table and write ``bench_<part>.json``."""
     prof = get_profile(args.profile)
     if min(1 if args.steps is None else args.steps, args.epochs) < 1:
         raise SystemExit("python -m kmpc bench: --steps and --epochs must be at least 1")
@@ -165,6 +191,11 @@ def main(args):
         out = run_plant(sizes["random_calls"])
         print(f"true plant, scipy's solve_ivp RK45 against the compiled rk45.c, one run: time per call at a "
               f"closed loop's calls, agreement over {sizes['random_calls']} random calls")
+    elif args.part == "prediction":
+        sizes = dict(profile=prof.name, seed=prof.seed)
+        out = run_prediction(prof)
+        print(f"the prediction study ({prof.name} profile, seed {prof.seed}'s stages), one run: in this process "
+              "against two worker processes")
     else:
         sizes = dict(steps=TRAINING_STEPS if args.steps is None else args.steps, epochs=args.epochs)
         out = run_training(**sizes)
