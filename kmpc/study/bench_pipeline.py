@@ -154,7 +154,8 @@ def run_prediction(profile):
     out = {}
     for name in ("pendulum", "quadrotor"):
         system = make_system(name)
-        stages.prediction_models(system, profile), stages.test_trajectories(system, profile)  # cached first
+        stages.prediction_models(system, profile)  # the stages first (cached), so that only the study is timed
+        stages.test_trajectories(system, profile)
         seconds, studies = {}, {}
         for processes in (1, 2):
             t0 = time.perf_counter()

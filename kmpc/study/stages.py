@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import inspect
-import multiprocessing as mp
 import os
 import pathlib
 import pickle
@@ -354,7 +353,7 @@ def prediction_study(system, profile=None, processes=2):
     The "average model" is the mean of the individual models' MSEs on each trajectory (as in the paper).
     The horizon is the config's (no controller is built here). The models are independent tasks
     (:func:`kmpc.study.cluster.run_tasks`): ``processes`` local worker processes, or the Dask cluster of
-    ``$KMPC_SCHEDULER``; with ``processes=1``, and inside a worker process, in this one. The numbers are the same
+    ``$KMPC_SCHEDULER``; with ``processes=1`` (as inside a worker process), in this one. The numbers are the same
     either way.
     """
     prof = profile or get_profile()
@@ -362,10 +361,8 @@ def prediction_study(system, profile=None, processes=2):
     models = prediction_models(system, prof)
     names = single_names(models) + ["EnKNODE Equal", "EnKNODE Different", "nominal"]
     tasks = [(system.name, system.config, models[n], tests) for n in names]
-    if processes > 1 and not mp.current_process().daemon:  # a worker's processes may not start their own
-        per_model = run_tasks(_prediction_mse, tasks, processes, f"{system.name} prediction MSE")
-    else:
-        per_model = [_prediction_mse(t, system) for t in tasks]
+    per_model = (run_tasks(_prediction_mse, tasks, processes, f"{system.name} prediction MSE") if processes > 1
+                 else [_prediction_mse(t) for t in tasks])
     mse = dict(zip(names, per_model))
     out = dict(one_step={n: v[:, 0] for n, v in mse.items()}, n_step={n: v[:, 1] for n, v in mse.items()})
     for kind in ("one_step", "n_step"):
@@ -382,11 +379,11 @@ def prediction_study(system, profile=None, processes=2):
     return out
 
 
-def _prediction_mse(args, system=None):
+def _prediction_mse(args):
     """One model's :func:`kmpc.metrics.prediction_mse` on every test trajectory: ``(n_test, 2)``, one-step and
-    horizon. ``system``: the case study of ``args`` where it is at hand (in a worker it is made from its config)."""
+    horizon."""
     system_name, config, model, tests = args
-    system = system or make_system(system_name, config)
+    system = make_system(system_name, config)
     return np.array([prediction_mse(system, model, tr, system.config.mpc.N) for tr in tests])
 
 
