@@ -120,3 +120,39 @@ def test_the_simulating_stages_follow_the_plants_code():
     for stage in ("data", "test", "closed_loop"):
         files = {p.relative_to(PACKAGE).as_posix() for m in STAGES[stage].modules for p in _source_files(m)}
         assert {"plant.py", "kernels/rk45.c", "simulation.py", "nmpc/kernels/mlp.c"} <= files, stage
+
+
+LOADED = """
+import json, pathlib
+from kmpc.profiles import get_profile
+from kmpc.study import stages
+from kmpc.systems import make_system
+prof, pen = get_profile("quick"), make_system("pendulum")
+keys = lambda: {st: stages.stage_key(pen, st, prof) for st in stages.STAGES}
+before, out = keys(), {}
+def step(name, path, old, new):
+    text = path.read_text()
+    assert old in text, old
+    path.write_text(text.replace(old, new, 1))
+    out[name] = dict(moved=[st for st, k in keys().items() if k != before[st]], changed=stages.code_changed())
+src = pathlib.Path(stages.__file__)
+step("lines above every function", src, "from __future__", "# a\\n# b\\n# c\\nfrom __future__")
+step("rng", src, "def rng(profile, stage, *more):\\n", "def rng(profile, stage, *more):  # edited\\n")
+step("plant", stages.PACKAGE / "plant.py", "", "# edited\\n")
+out["keys"] = before
+print(json.dumps(out))
+"""
+
+
+def test_a_running_process_keys_the_code_it_loaded_and_names_an_edit_since(tmp_path):
+    """A long command (a sensitivity study, a seed) keeps keying and recording the code it loaded while the files
+    are edited, and ``code_changed`` names the stages whose code on disk is no longer that code: lines inserted
+    above the stage functions move nothing (``inspect.getsource`` alone would read shifted lines)."""
+    shutil.copytree(ROOT / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    r, _ = run(tmp_path, LOADED)
+    assert r["lines above every function"] == dict(moved=[], changed=[])
+    assert r["rng"] == dict(moved=[], changed=["data", "test"])
+    assert r["plant"] == dict(moved=[], changed=["data", "test", "closed_loop"])
+    # a new process keys the edited code: the stages that run the plant or rng, and those downstream of them
+    fresh, _ = run(tmp_path, LOADED.split("before, out")[0] + "print(json.dumps(keys()))")
+    assert sorted(fresh) == sorted(ALL) and all(fresh[st] != r["keys"][st] for st in ALL)

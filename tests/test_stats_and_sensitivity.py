@@ -359,3 +359,30 @@ def test_perturbed_pairs_set_each_training_beside_its_perturbed_twin_of_the_same
         V.perturbed_pairs(data)
     del data["full-batch-chaos-1"], data["full-batch-chaos-2"]
     assert perturbed_lines(data) == [], "the headline's alone is the chaos table's"
+
+
+def test_a_sensitivity_command_stores_nothing_more_once_its_code_changes_on_disk(tmp_path, monkeypatch):
+    """An entry's record names the code its command loaded: once that code is edited on disk, the command stops
+    before storing the next entry and says so, keeping the entries stored before."""
+    import json
+
+    from kmpc.study import sensitivity, stages
+    changed = []
+    monkeypatch.setattr(stages, "code_changed", lambda: list(changed))
+
+    def fake_run_tasks(f, tasks, processes, desc, scheduler, each):
+        for i, (v, s, p, k) in enumerate(tasks):
+            if i == 1:
+                changed.append("data")  # an edit while the second task ran
+            each((v, s, k, dict(summary_one_step={}, provenance={})))
+    monkeypatch.setattr(sensitivity, "run_tasks", fake_run_tasks)
+    path = tmp_path / "sensitivity.json"
+    with pytest.raises(SystemExit, match="the code of stages data changed on disk while this command ran"):
+        sensitivity.run(["headline"], [0, 1], "quick", path=path)
+    assert json.loads(path.read_text())["headline"] == {"pendulum": {"0": {"summary_one_step": {}, "provenance": {}}}}
+    # the closed loop: checked after its runs, before the entry is stored
+    monkeypatch.setattr(stages, "closed_loop_runs", lambda *a, **k: [])
+    monkeypatch.setattr(sensitivity, "closed_loop_summary", lambda system, runs: {})
+    with pytest.raises(SystemExit, match="nothing more is stored"):
+        sensitivity.run_closed_loop(["headline"], [0], ("pendulum",), "quick", path=path)
+    assert "closed_loop" not in json.loads(path.read_text())

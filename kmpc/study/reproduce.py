@@ -125,9 +125,13 @@ def run_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
         stages_seconds = prefetch(prof, notebooks, staging)
         times = execute_all(prof, notebooks, staging, cell_timeout)
         wall = time.time() - t0
-        if seed_provenance(prof) != made_by:
-            raise SystemExit(f"the code or parameters changed while seed {prof.seed} ran (its stage keys differ before "
-                             f"and after): nothing committed was changed; run it again. Partial outputs: {staging}/")
+        from . import stages  # loaded by seed_provenance above: the code this run started with
+        changed = stages.code_changed()
+        if changed or seed_provenance(prof) != made_by:
+            what = f"the code of stages {', '.join(changed)} on disk is not the code it started with" if changed \
+                else "its stage keys differ before and after"
+            raise SystemExit(f"the code or parameters changed while seed {prof.seed} ran ({what}): nothing committed "
+                             f"was changed; run it again. Partial outputs: {staging}/")
         if partial:  # partial runs add up: their notebooks' times are merged with the earlier ones
             times = load(prof).get("run_partial", {}).get("notebook_seconds", {}) | times
             wall = float(sum(times.values()))

@@ -45,6 +45,16 @@ def _task(args):
         provenance=stages.provenance(system, prof, PREDICTION_STAGES))
 
 
+def check_code_unchanged():
+    """Stop before storing an entry if kmpc's code on disk is no longer the code this command started with (an edit
+    while it ran): the entry's record would name code that did not make it, or not all of it."""
+    changed = stages.code_changed()
+    if changed:
+        raise SystemExit(f"sensitivity: the code of stages {', '.join(changed)} changed on disk while this command ran. "
+                         "The entries stored so far were made by the code it started with, and record it; nothing more "
+                         "is stored. Run the command again: it keeps those and makes the rest with the new code")
+
+
 def _merge(path, add):
     """Read ``path`` now (another study may have written it), ``add(data)``, write it whole."""
     data = json.loads(path.read_text()) if path.exists() else {}
@@ -108,6 +118,7 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
 
     def store(result):  # each entry as its task ends: an interrupted run keeps what it finished
         name, system_name, seed, summary = result
+        check_code_unchanged()
 
         def add(data):
             data.setdefault(name, {}).setdefault(system_name, {})[str(seed)] = clean(summary)
@@ -192,6 +203,7 @@ def run_closed_loop(variants, seeds, systems=SYSTEMS, profile_name="paper", proc
                 runs = stages.closed_loop_runs(system, profile=prof, processes=processes, scheduler=scheduler,
                                                models=models)
                 summary = clean(closed_loop_summary(system, runs) | dict(provenance=made))
+                check_code_unchanged()
 
                 def add(data):
                     per_seed = data.setdefault("closed_loop", {}).setdefault(name, {}).setdefault(system_name, {})

@@ -13,6 +13,7 @@ points to.
 """
 from __future__ import annotations
 
+import ast
 import hashlib
 import inspect
 import os
@@ -93,15 +94,46 @@ def _source_files(name):
     return sorted(p for p in folder.rglob("*") if p.is_file() and "__pycache__" not in p.parts)
 
 
-def _source_digest(spec):
+# the digest of each stage's code as this process loaded it: taken when this module is imported (at its end), so
+# that a long run records and keys what it runs even if the files are edited meanwhile (inspect.getsource reads the
+# file as it is now, at the line numbers it was loaded with)
+_LOADED = {}
+
+
+def _source_digest(spec, now=False):
+    """The digest of ``spec``'s code as this process loaded it, or with ``now`` as the files on disk are now."""
+    if not now and spec in _LOADED:
+        return _LOADED[spec]
     h = hashlib.sha256()
     for m in spec.modules:
         for path in _source_files(m):
             h.update(path.relative_to(PACKAGE).as_posix().encode())
             h.update(path.read_bytes())
+    on_disk = _sources_on_disk() if now else None
     for f in spec.functions:
-        h.update(inspect.getsource(globals()[f]).encode())
+        h.update((on_disk.get(f, "") if now else inspect.getsource(globals()[f])).encode())
+    if not now:
+        _LOADED[spec] = h.hexdigest()
     return h.hexdigest()
+
+
+def _sources_on_disk():
+    """This module's functions as its file is now, each as ``inspect.getsource`` gives it for the code loaded ({} if
+    the file does not parse: then every stage counts as changed)."""
+    text = pathlib.Path(__file__).read_text()
+    lines = text.splitlines(keepends=True)
+    try:
+        tree = ast.parse(text)
+    except SyntaxError:
+        return {}
+    return {n.name: "".join(lines[min([n.lineno] + [d.lineno for d in n.decorator_list]) - 1:n.end_lineno])
+            for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+
+
+def code_changed():
+    """The stages whose code on disk differs from the code this process loaded: an edit since it started. A run
+    that finds any stores nothing more (its records would name code it did not run)."""
+    return [name for name, spec in STAGES.items() if _source_digest(spec, now=True) != _source_digest(spec)]
 
 
 def stage_key(system, stage, profile, part="key"):
@@ -413,3 +445,7 @@ def main(args):
     for p in removed:
         print(f"{verb} {p}")
     print(f"{verb} {len(removed)} stale cache entries ({name}, seeds {', '.join(map(str, seeds))})")
+
+
+for _spec in STAGES.values():  # the code as loaded (see _LOADED)
+    _source_digest(_spec)
