@@ -445,3 +445,25 @@ def test_a_run_during_which_the_code_changes_publishes_nothing(repo):
     run = kmpc(repo, "reproduce", "--profile", "quick")
     assert run.returncode != 0 and "the code or parameters changed while seed 0 ran" in run.stderr, run.stderr
     assert committed(repo) == before
+
+
+def test_the_next_study_is_not_asked_for_a_seeds_figure_of_a_notebook_that_seed_no_longer_runs(tmp_path, monkeypatch):
+    """Notebook 08 reads every seed and runs with seed 0 only: its figures in another seed's folder of the published
+    study (from when every seed ran it) are not missing from the next study; a figure of 04 there is."""
+    from kmpc.study import seeds
+    assert seeds.figures_saved(seeds.ROOT / "notebooks" / "08_what_the_results_depend_on.ipynb") == {"mismatch.png",
+                                                                                                "sensitivity.png"}
+    pub, nxt = tmp_path / "figures", tmp_path / "figures" / "next"
+    for d in (pub / "seeds" / "seed1", nxt / "seeds" / "seed1", nxt / "notebooks"):
+        d.mkdir(parents=True)
+    for name in ("cl_plots.png", "sensitivity.png", "mismatch.png"):
+        (pub / "seeds" / "seed1" / name).write_bytes(b"png")
+    for p in seeds.NOTEBOOKS:
+        (nxt / "notebooks" / p.name).write_text("{}")
+    monkeypatch.setattr(seeds, "ROOT", tmp_path)
+    monkeypatch.setattr(seeds, "load_results", lambda d: {})
+    monkeypatch.setattr(seeds, "made_whole_by_this_code", lambda prof, ran: True)
+    assert seeds.missing_from_next(pub, nxt) == [
+        "figures/next/seeds/seed1/cl_plots.png (the published study holds figures/seeds/seed1/cl_plots.png)"]
+    (nxt / "seeds" / "seed1" / "cl_plots.png").write_bytes(b"png")
+    assert seeds.missing_from_next(pub, nxt) == []

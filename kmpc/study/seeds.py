@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 from dataclasses import replace
@@ -116,11 +117,24 @@ def missing_from_next(pub, nxt):
     for path in NOTEBOOKS:
         if not (nxt / "notebooks" / path.name).exists():
             out.append(f"the executed notebook {(nxt / 'notebooks' / path.name).relative_to(ROOT)}")
-    for path in sorted(pub.rglob("*")):  # every other file the published study holds (figures, the benchmarks)
+    # every other file the published study holds (figures, the benchmarks), but a seed's figure that only a notebook
+    # this seed no longer runs writes (one that reads every seed, run with seed 0 only: its figure is seed 0's)
+    dropped = {f for p in NOTEBOOKS if reads_every_seed(p) for f in figures_saved(p)} - \
+        {f for p in NOTEBOOKS if not reads_every_seed(p) for f in figures_saved(p)}
+    for path in sorted(pub.rglob("*")):
         rel = path.relative_to(pub)
+        if rel.parts[0] == "seeds" and rel.name in dropped:
+            continue
         if path.is_file() and rel.parts[0] != nxt.name and rel.name != "results.json" and not (nxt / rel).exists():
             out.append(f"{(nxt / rel).relative_to(ROOT)} (the published study holds {pub.name}/{rel})")
     return out
+
+
+def figures_saved(path):
+    """The figure files (``<id>.png``) the notebook at ``path`` writes with ``save_figure(fig, "<id>")``."""
+    cells = json.loads(path.read_text())["cells"]
+    return {f"{m}.png" for c in cells if c["cell_type"] == "code"
+            for m in re.findall(r"save_figure\(\s*\w+\s*,\s*[\"']([\w-]+)[\"']", "".join(c["source"]))}
 
 
 def reads_every_seed(path):
