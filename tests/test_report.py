@@ -186,8 +186,11 @@ def test_results_record_the_machine_and_the_report_names_it(monkeypatch, tmp_pat
     # seen from a notebook of a seed's run (07): its provenance is recorded first, its time at the end
     record("provenance", {"pendulum": {}}, prof)
     assert "| in progress (this run) |" in run_lines({3: load(prof)})[2]
-    record("run", dict(notebook_seconds={"01_a.ipynb": 6.0}, total_seconds=60.0), prof)
-    assert "| 1.0 min | 01 |" in run_lines({3: load(prof)})[2]
+    record("run_partial", dict(notebook_seconds={"01_a.ipynb": 6.0}, prediction_stages_seconds=0.0,
+                               total_seconds=6.0), prof)
+    assert "| 0.1 min (its notebooks, summed over partial runs) | 0 s | 01 |" in run_lines({3: load(prof)})[2]
+    record("run", dict(notebook_seconds={"01_a.ipynb": 6.0}, prediction_stages_seconds=50.0, total_seconds=60.0), prof)
+    assert "| 1.0 min | 50 s | 01 |" in run_lines({3: load(prof)})[2]
 
 
 def test_no_sensitivity_study_no_section(tmp_path):

@@ -167,21 +167,27 @@ def solver_lines(results):
 
 
 def run_lines(results):
-    lines = ["| seed | made by (setup) | profile | wall time | notebooks | CPU | casadi | torch | control | numpy | python |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| seed | made by (setup) | profile | wall time | of it, prediction stages | notebooks | CPU | casadi | torch | "
+             "control | numpy | python |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s, d in results.items():
         run = d.get("run") or d.get("run_partial") or {}
         # a seed whose run records its provenance but not yet its time is the one running (a notebook's own view)
         wall = f"{run['total_seconds'] / 60:.1f} min" if "total_seconds" in run else \
             "in progress (this run)" if not run and "provenance" in d else "not recorded"
+        if "total_seconds" in run and "run" not in d:
+            wall += " (its notebooks, summed over partial runs)"
         if "note" in run:
             wall += f" ({run['note']})"
+        stages_s = f"{run['prediction_stages_seconds']:.0f} s" if "prediction_stages_seconds" in run else "-"
         nbs = ", ".join(k[:2] for k in run.get("notebook_seconds", {})) or "-"
         v, m = d.get("versions", {}), d.get("machine")
         cpu = f"{m['cpu']} ({', '.join(m['simd']) or 'no AVX'})" if m else "not recorded"
-        lines.append(f"| {s} | `{made_by({s: d})}` | {d.get('profile')} | {wall} | {nbs} | {cpu} | {v.get('casadi')} | {v.get('torch')} | "
-                     f"{v.get('control')} | {v.get('numpy')} | {v.get('python')} |")
-    return lines
+        lines.append(f"| {s} | `{made_by({s: d})}` | {d.get('profile')} | {wall} | {stages_s} | {nbs} | {cpu} | "
+                     f"{v.get('casadi')} | {v.get('torch')} | {v.get('control')} | {v.get('numpy')} | {v.get('python')} |")
+    return lines + ["", "A whole run's wall time includes its prediction stages (data, ensembles, weights and test sets of "
+                        "both systems, made side by side before the notebooks). A partial run (`--only`) records only its "
+                        "notebooks' times. Stages found in the cache (made by the sensitivity study, or by an earlier run "
+                        "of the same code) take about 0 s: such a time is a warm run's, not a seed's cost."]
 
 
 RULES = ("Verdicts (`kmpc.study.verdicts`), with I our 95 % interval, Z no effect (0 % for a reduction, 50 % for a share "
