@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import ast
 import hashlib
-import inspect
 import os
 import pathlib
 import pickle
@@ -95,8 +94,7 @@ def _source_files(name):
 
 
 # the digest of each stage's code as this process loaded it: taken when this module is imported (at its end), so
-# that a long run records and keys what it runs even if the files are edited meanwhile (inspect.getsource reads the
-# file as it is now, at the line numbers it was loaded with)
+# that a long run records and keys what it runs even if the files are edited meanwhile
 _LOADED = {}
 
 
@@ -109,17 +107,17 @@ def _source_digest(spec, now=False):
         for path in _source_files(m):
             h.update(path.relative_to(PACKAGE).as_posix().encode())
             h.update(path.read_bytes())
-    on_disk = _sources_on_disk() if now else None
+    functions = _function_sources()
     for f in spec.functions:
-        h.update((on_disk.get(f, "") if now else inspect.getsource(globals()[f])).encode())
+        h.update(functions.get(f, "").encode())
     if not now:
         _LOADED[spec] = h.hexdigest()
     return h.hexdigest()
 
 
-def _sources_on_disk():
-    """This module's functions as its file is now, each as ``inspect.getsource`` gives it for the code loaded ({} if
-    the file does not parse: then every stage counts as changed)."""
+def _function_sources():
+    """This module's functions as its file is now, each from its first decorator to its last line (the text
+    ``inspect.getsource`` gives; {} if the file does not parse: then every stage counts as changed)."""
     text = pathlib.Path(__file__).read_text()
     lines = text.splitlines(keepends=True)
     try:
