@@ -245,3 +245,22 @@ def test_a_qp_solver_registered_in_the_seam_is_the_one_used(pendulum, monkeypatc
     assert CountingQrqp.calls == sum(b.nmpc.stats["iterations"]) > 0
     with pytest.raises(ValueError, match=r"unknown QP solver 'osqp': use one of \['counting', 'hpipm', 'qrqp'\]"):
         CompiledNmpc(pendulum, model, replace(C, solver="osqp"))
+
+
+def test_theorem_1_cases_in_two_processes_are_bitwise_those_of_one_loop(pendulum):
+    """Notebooks 03 and 06 run their cases through ``terminal_cases``: side by side in worker processes, the
+    same numbers as one after the other (a learned model among them), and nonsense is refused."""
+    from kmpc.study.terminal_sets import terminal_cases
+    cases = [(small_ensemble_model(pendulum), np.array([0.2, 0.0])),
+             (PredictionModel("true", "true"), np.array([0.5, 0.0]))]
+    one = terminal_cases(pendulum, cases, n_check=2000, n_gamma=500, iters=12, processes=1)
+    two = terminal_cases(pendulum, cases, n_check=2000, n_gamma=500, iters=12, processes=2)
+    for a, b in zip(one, two):
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])          # the equilibrium
+        assert np.array_equal(a[2].K, b[2].K) and np.array_equal(a[2].P, b[2].P)  # the ingredients
+        assert a[3] == b[3] and a[4] == b[4] and a[5] == b[5]                      # (a)-(e), both gammas
+    assert one[1][3]["e"] and one[1][4] > 0 and one[1][5] <= one[1][4]
+    with pytest.raises(ValueError, match="2 states"):
+        terminal_cases(pendulum, [(cases[1][0], np.zeros(3))], n_check=10, n_gamma=10)
+    with pytest.raises(ValueError, match="n_check must be a positive whole number"):
+        terminal_cases(pendulum, cases, n_check=0, n_gamma=10)
