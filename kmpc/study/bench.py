@@ -1,7 +1,7 @@
 """``python -m kmpc bench``: speed, measured before and after a change, in one run. ``--part nmpc`` (here):
 per-step NMPC solve time of the paper-style formulation against ours; ``--part plant``, ``--part training`` and
-``--part prediction`` (:mod:`kmpc.study.bench_pipeline`): the compiled true plant against scipy's, the training step,
-and the prediction study in one process against two.
+``--part prediction``, ``--part theorem1`` (:mod:`kmpc.study.bench_pipeline`): the compiled true plant against scipy's,
+the training step, and the prediction study and notebook 03's Theorem 1 check in one process against two.
 
 Both solve the same problem at the same sequence of states (taken from a closed loop driven by
 the reference formulation); each warm-starts from its own previous solution. Each formulation goes
@@ -71,10 +71,11 @@ def run(system_name="pendulum", steps=200, profile=None):
 def add_parser(subparsers):
     b = subparsers.add_parser("bench", help="speed, measured before and after: NMPC solve times (paper-style "
                               "formulation against ours), the compiled true plant, the training step")
-    b.add_argument("--part", default="nmpc", choices=("nmpc", "plant", "training", "prediction"),
+    b.add_argument("--part", default="nmpc", choices=("nmpc", "plant", "training", "prediction", "theorem1"),
                    help="nmpc (default): NMPC solve times; plant: compiled RK45 against scipy's; training: "
                         "the written-out RK4 step against odeint's, and an epoch of train; prediction: the "
-                        "prediction study in one process against two")
+                        "prediction study in one process against two; theorem1: notebook 03's Theorem 1 "
+                        "check in one process against two")
     b.add_argument("--system", default="pendulum", choices=sorted(SYSTEMS), help="(nmpc) the system")
     b.add_argument("--steps", type=int, help="nmpc: MPC steps (200); plant: random calls per system "
                    f"({bench_pipeline.PLANT_CALLS}); training: timed Adam steps ({bench_pipeline.TRAINING_STEPS})")

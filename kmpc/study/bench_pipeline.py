@@ -1,11 +1,13 @@
-"""``python -m kmpc bench --part plant|training|prediction``: speed-ups, each against the route it replaced, in one run.
+"""``python -m kmpc bench --part plant|training|prediction|theorem1``: speed-ups, each against the route it replaced, in one run.
 
 ``plant``: the compiled true plant :func:`kmpc.plant.plant_hold` (``kernels/rk45.c``) against scipy's ``solve_ivp``
 (:func:`kmpc.plant.plant_hold_scipy`), per call and in agreement. ``training``: an Adam step by the written-out RK4
 (:func:`kmpc.knode.one_step`) against torchdiffeq's ``odeint``, and an epoch of :func:`kmpc.knode.train` without and
 with ``keep_best_epoch`` (its full-set evaluation). ``prediction``: the prediction study of notebooks 02 and 05
 (:func:`kmpc.study.stages.prediction_study`, on the profile's cached stages of seed 0) in this process against two worker
-processes, and whether the two agree bitwise. Times are only compared within a run, never asserted in tests.
+processes, and whether the two agree bitwise. ``theorem1``: notebook 03's eight cases of Theorem 1's check
+(:func:`kmpc.study.terminal_sets.terminal_cases`, on the same stages) the same two ways. Times are only compared
+within a run, never asserted in tests.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ from ..results import clean, versions, write_atomic
 from ..systems import make_system
 from . import stages
 from .stages import scaled
+from .terminal_sets import terminal_cases
 
 SAMPLES = {"pendulum": 1, "quadrotor": 10}  # samples per plant call: one sample, one MPC step
 PLANT_CALLS, TRAINING_STEPS, TRAINING_EPOCHS = 500, 150, 10  # the defaults
@@ -169,6 +172,25 @@ def run_prediction(profile):
     return out
 
 
+def run_theorem1(profile):
+    """Notebook 03's Theorem 1 cases (four models, two references) one after the other in this process against two
+    worker processes (one BLAS thread each), on ``profile``'s stages of its seed, and whether the two agree bitwise."""
+    system = make_system("pendulum")
+    models = stages.prediction_models(system, profile)  # the stages first (cached), so that only the check is timed
+    cases = [(models[name], np.array([theta_r, 0.0])) for name in ("EnKNODE Different", "EnKNODE Equal", "nominal", "true")
+             for theta_r in (0.0, 0.5)]
+    seconds, rows = {}, {}
+    for processes in (1, 2):
+        t0 = time.perf_counter()
+        rows[processes] = terminal_cases(system, cases, profile.samples(20000), profile.samples(4000),
+                                         processes=processes)
+        seconds[processes] = time.perf_counter() - t0
+    same = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and np.array_equal(a[2].K, b[2].K)
+               and np.array_equal(a[2].P, b[2].P) and a[3:] == b[3:] for a, b in zip(rows[1], rows[2]))
+    return {system.name: dict(cases=len(cases), one_process_s=seconds[1], two_processes_s=seconds[2],
+                              ratio=seconds[1] / seconds[2], bitwise_equal=same)}
+
+
 # the printed tables: (header, key, format) per column, one row per system
 COLUMNS = dict(
     plant=(("samples", "samples", "d"), ("scipy us", "scipy_us", ".1f"), ("compiled us", "compiled_us", ".2f"),
@@ -179,11 +201,13 @@ COLUMNS = dict(
               ("paper epochs", "paper_epochs", "d"), ("paper s", "paper_s", ".0f"),
               ("keep_best paper s", "paper_s_keep_best", ".0f")),
     prediction=(("tests", "tests", "d"), ("models", "models", "d"), ("1 process s", "one_process_s", ".1f"),
-                ("2 processes s", "two_processes_s", ".1f"), ("ratio", "ratio", ".2f"), ("bitwise", "bitwise_equal", "")))
+                ("2 processes s", "two_processes_s", ".1f"), ("ratio", "ratio", ".2f"), ("bitwise", "bitwise_equal", "")),
+    theorem1=(("cases", "cases", "d"), ("1 process s", "one_process_s", ".1f"), ("2 processes s", "two_processes_s", ".1f"),
+              ("ratio", "ratio", ".2f"), ("bitwise", "bitwise_equal", "")))
 
 
 def main(args):
-    """Run ``args.part`` (``plant``, ``training`` or ``prediction``), print its table and write ``bench_<part>.json``."""
+    """Run ``args.part`` (``plant``, ``training``, ``prediction`` or ``theorem1``), print its table and write ``bench_<part>.json``."""
     prof = get_profile(args.profile)
     if min(1 if args.steps is None else args.steps, args.epochs) < 1:
         raise SystemExit("python -m kmpc bench: --steps and --epochs must be at least 1")
@@ -197,6 +221,11 @@ def main(args):
         out = run_prediction(prof)
         print(f"the prediction study ({prof.name} profile, seed {prof.seed}'s stages), one run: in this process "
               "against two worker processes")
+    elif args.part == "theorem1":
+        sizes = dict(profile=prof.name, seed=prof.seed)
+        out = run_theorem1(prof)
+        print(f"Theorem 1's check of notebook 03 ({prof.name} profile, seed {prof.seed}'s stages), one run: in this "
+              "process against two worker processes")
     else:
         sizes = dict(steps=TRAINING_STEPS if args.steps is None else args.steps, epochs=args.epochs)
         out = run_training(**sizes)
