@@ -255,10 +255,12 @@ def test_a_cell_that_never_ends_stops_the_run_at_its_time_limit_and_changes_noth
     write_notebook(repo, "02_record", RECORD_B, "import time\ntime.sleep(600)", "print('never reached')")
     before = committed(repo)
     t0 = time.time()
-    run = kmpc(repo, "reproduce", "--profile", "quick", "--cell-timeout", "5")
+    # the limit leaves the first cell, which runs as the kernel has just started, time on a loaded machine (measured:
+    # over 5 s once in CI)
+    run = kmpc(repo, "reproduce", "--profile", "quick", "--cell-timeout", "15")
     assert run.returncode != 0 and time.time() - t0 < 200, "the run stops at the cell's limit, not after the cell"
     assert "reproduce stopped in 02_record.ipynb, cell 3 of 4 (import time): it ran longer than the time limit of " \
-        "a cell, 5 s (--cell-timeout SECONDS sets another)" in run.stderr, run.stderr
+        "a cell, 15 s (--cell-timeout SECONDS sets another)" in run.stderr, run.stderr
     assert "nothing committed was changed" in run.stderr and committed(repo) == before
     bad = kmpc(repo, "reproduce", "--profile", "quick", "--cell-timeout", "0")
     assert bad.returncode != 0 and "--cell-timeout must be a positive number of seconds, got 0.0" in bad.stderr
