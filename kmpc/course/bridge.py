@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import pathlib
 import signal
 import threading
@@ -72,11 +71,6 @@ class _Namespace:
         return self.get(name, MISSING) is not MISSING
 
     seed = 0              # of the grader's hidden inputs (a fresh one per grading run)
-    notebook_source = ""  # the code cells the submission ran ("" in a notebook's own check)
-
-    def source(self, function):
-        """The text of a :class:`RemoteFunction`'s definition, or None where it cannot be read."""
-        return self._value(self._exchange({"op": "source", "handle": function.handle}))
 
     def call(self, handle, args):
         return self._value(self._exchange({"op": "call", "handle": handle, "args": remote.encode(list(args))}))
@@ -106,19 +100,30 @@ class LocalNamespace(_Namespace):
         return time_limit(seconds)
 
 
+REPLY_MIME = "application/x-kmpc-reply"  # how the kernel hands its answer back: an output of this type
+
+# the kernel side of a request: answered by kmpc.course.remote in its own namespace, handed back as an output
+_PUBLISH = f"""
+def publish(request, namespace):
+    import json
+    from IPython.display import publish_display_data
+    text = json.dumps(answer(json.loads(request), namespace))
+    publish_display_data({{{REPLY_MIME!r}: text}})
+"""
+
+
 class KernelNamespace(_Namespace):
     """The namespace of the notebook that ran in ``kernel`` (a :class:`kmpc.course.kernel.Kernel`);
-    requests and replies go through files in ``exchange`` (a folder the kernel can write); no call
-    runs past ``deadline`` (epoch seconds). ``seed`` draws the grader's hidden inputs;
-    ``notebook_source`` is the code the submission ran."""
+    each request is code the kernel runs, its reply an output of type :data:`REPLY_MIME` (no file is
+    shared); no call runs past ``deadline`` (epoch seconds). ``seed`` draws the grader's hidden inputs."""
 
-    def __init__(self, kernel, exchange, deadline, seed=0, notebook_source=""):
+    def __init__(self, kernel, deadline, seed=0):
         self.kernel, self.deadline, self.test_deadline = kernel, deadline, deadline
-        self.seed, self.notebook_source = seed, notebook_source
-        self.reply = pathlib.Path(exchange) / "kmpc-reply.json"
+        self.seed = seed
         source = pathlib.Path(remote.__file__).read_text(encoding="utf-8")
         r = kernel.execute(f"__kmpc_remote__ = {{'__name__': 'kmpc_remote'}}\n"
-                           f"exec(compile({source!r}, {remote.REMOTE_FILE!r}, 'exec'), __kmpc_remote__)",
+                           f"exec(compile({source!r}, {remote.REMOTE_FILE!r}, 'exec'), __kmpc_remote__)\n"
+                           f"exec({_PUBLISH!r}, __kmpc_remote__)",
                            max(1.0, deadline - time.time()))
         if r["status"] != "ok":
             raise KernelStopped(f"the grader could not reach the kernel ({r['ename']}: {r['evalue'][:200]})")
@@ -135,19 +140,23 @@ class KernelNamespace(_Namespace):
         left = self.test_deadline - time.time()
         if left <= 0:
             raise GradingTimeout("the time for this test ran out")
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.reply)
-        code = f"__kmpc_remote__['serve']({json.dumps(req)!r}, {str(self.reply)!r}, globals())"
-        r = self.kernel.execute(code, left)
+        code = f"__kmpc_remote__['publish']({json.dumps(req)!r}, globals())"
+        r = self.kernel.execute(code, left, capture=REPLY_MIME)
         if r["status"] in ("interrupted", "killed"):
             raise GradingTimeout(f"your code took longer than the {left:.0f} s left for this test")
         if r["status"] == "died":
             raise KernelStopped("the kernel stopped while the grader called your code")
         if r["status"] == "error":
             raise RemoteError(r["ename"], r["evalue"], None)
+        text = r.get("captured")
+        if not isinstance(text, str):
+            raise KernelStopped("the kernel gave no answer to the grader's request")
+        if len(text) > remote.MAX_REPLY_BYTES:
+            raise KernelStopped("the kernel's answer is too large")
         try:
-            if self.reply.stat().st_size > remote.MAX_REPLY_BYTES:
-                raise KernelStopped("the kernel's answer is too large")
-            return json.loads(self.reply.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as err:
+            reply = json.loads(text)
+        except ValueError as err:
             raise KernelStopped(f"the kernel gave no readable answer ({type(err).__name__})") from err
+        if not isinstance(reply, dict):
+            raise KernelStopped("the kernel gave no readable answer")
+        return reply

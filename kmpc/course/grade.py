@@ -6,13 +6,15 @@ process and writes the reports of :mod:`kmpc.course.report`.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing as mp
 import os
 import pathlib
 import re
 import secrets
-import sys
+import shutil
+import stat
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -21,7 +23,8 @@ from ..profiles import ROOT
 from . import problems, report, sandbox
 from .bridge import KernelNamespace, KernelStopped
 from .grader import max_points, run_tests, zero_results
-from .kernel import Kernel
+from .kernel import INTERRUPT_GRACE, REAP_TIMEOUT, START_TIMEOUT, Kernel
+from .withhold import withheld_package
 
 
 
@@ -43,58 +46,52 @@ def _graded_source(cell):
     return CHECK_CALL.sub("", cell["source"]).strip()
 
 
-OVERRUN = 60          # seconds a submission may run past its time-out: the re-run and the grading
-GRADING_RESERVE = 20  # of those, the seconds kept for the grading when the notebook runs again
+OVERRUN = 60          # seconds a submission may run past its time-out: the re-runs and the grading
+RERUN_SHARE = 0.5     # of those, the share the notebook's re-runs may use (after a cell had to be killed)
+# seconds an execution may take past its own limit: the interrupt's grace, the kill and the reaping
+SLACK = INTERRUPT_GRACE + REAP_TIMEOUT
 
 
 KEPT_ENV = ("PATH", "LANG", "LC_ALL", "LC_CTYPE", "VIRTUAL_ENV", "KMPC_PROFILE", "KMPC_SEED")
 
 
-def _kernel_env(home, data_dir):
-    """The kernel's environment: the interpreter's and the profile's variables, a fresh HOME and TMPDIR,
-    the grader's stage data (``data_dir``)."""
+def _kernel_env(home, package, data):
+    """The kernel's environment: the interpreter's and the profile's variables, its own HOME and TMPDIR,
+    the package copy first on the path (``package``), the grader's stage data (``data``)."""
     env = {k: os.environ[k] for k in KEPT_ENV if k in os.environ}
-    if data_dir:
-        env[problems.COURSE_DATA_VAR] = str(data_dir)
-    for d in ("home", "tmp"):
-        (home.parent / d).mkdir(exist_ok=True)
-    return dict(env, HOME=str(home), TMPDIR=str(home.parent / "tmp"), MPLCONFIGDIR=str(home / ".matplotlib"),
-                KMPC_PROGRESS="0", MPLBACKEND="Agg")
+    if data:
+        env[problems.COURSE_DATA_VAR] = str(data)
+    return dict(env, HOME=str(home), TMPDIR=str(home / "tmp") if not str(home).startswith(sandbox.KERNEL_HOME)
+                else "/tmp", MPLCONFIGDIR=str(home / ".matplotlib"), PYTHONPATH=str(package),
+                PYTHONNOUSERSITE="1", KMPC_PROGRESS="0", MPLBACKEND="Agg")
 
 
-def _interpreter_outside(root):
-    """The interpreter's installation folders (a virtual environment and its base) outside ``root``."""
-    out = []
-    for p in {pathlib.Path(sys.prefix).resolve(), pathlib.Path(sys.base_prefix).resolve()}:
-        if not p.is_relative_to(root) and p not in out:
-            out.append(p)
-    return sorted(out)
+def _remove(folder):
+    """Remove ``folder`` and everything in it, whatever a kernel left there (never raises)."""
+    for _ in range(3):
+        shutil.rmtree(folder, ignore_errors=True)
+        if not os.path.lexists(folder):
+            return
+        time.sleep(0.2)
 
 
-def _sandbox(context, own):
-    """The kernel's sandbox: the repository and the grader's data read-only; the temporary folders
-    empty but for the submission's own (``own``) and the data; the exercises' folder, ``build/`` and
-    the submissions hidden, but for a private layer over the compiled models' cache."""
-    hide = [ROOT / "exercises", ROOT / "build"] + [pathlib.Path(context[k]).resolve() for k in ("submissions_dir",)
-                                                   if context.get(k)]
-    data = [pathlib.Path(context["data_dir"])] if context.get("data_dir") else []
-    read_only = [ROOT, *_interpreter_outside(ROOT)] + data
-    caches = [d for d in [ROOT / "build" / "casadi"] if d.is_dir()]
-    # the repository and the interpreter stay in sight where they live under a temporary folder
-    in_tmp = [d for d in [ROOT, *_interpreter_outside(ROOT)] if any(d.is_relative_to(t) for t in sandbox.SHARED_TMP)]
-    keep = [own, *in_tmp] + data
-    return sandbox.wrapper(read_only=read_only, hide=[d for d in hide if d.is_dir()], caches=caches,
-                           scratch=own / "layers", keep=keep)
+def _compiled_models():
+    """The compiled models this process holds (``build/casadi/*.so``): a kernel may load them (read-only),
+    so that it need not compile them again."""
+    folder = ROOT / "build" / "casadi"
+    return sorted(folder.glob("*.so")) if folder.is_dir() else []
 
 
-def execute_submission(path, timeout=600, context=None, content=None):
+def execute_submission(path, timeout=600, context=None, content=None, slot=0):
     """Run one submitted notebook in a fresh ``python3`` kernel and grade what it left in its namespace.
 
-    The student's calls of its local ``check`` are left out; the checks run in this process on what the kernel
-    answers (plain data: see :mod:`kmpc.course.bridge`). Every cell runs even after an error, within what is left of ``timeout`` seconds, so a notebook that fails part-way
-    still scores the tests that pass. A cell that does not stop at the time-out is killed with its
-    kernel, and the notebook runs again without it. The whole takes at most ``timeout + OVERRUN``
-    seconds. Returns a result dict.
+    The kernel runs in the sandbox (:mod:`kmpc.course.sandbox`) unless ``context['trusted']``, and imports
+    the package with the exercise's steps withheld (``context['packages'][exercise]``). The student's
+    calls of its local ``check`` are left out; the checks run in this process on what the kernel answers
+    (plain data: see :mod:`kmpc.course.bridge`). Every cell runs even after an error, within what is left
+    of ``timeout`` seconds, so a notebook that fails part-way still scores the tests that pass. A cell that
+    does not stop at the time-out is killed with its kernel, and the notebook runs again without it. The
+    whole takes at most ``timeout + OVERRUN`` seconds. Returns a result dict.
     """
     import nbformat
 
@@ -105,40 +102,66 @@ def execute_submission(path, timeout=600, context=None, content=None):
     context = context or {}
     try:
         content = path.read_bytes() if content is None else content
+        row["sha256"] = hashlib.sha256(content).hexdigest()
         nb = nbformat.reads(content.decode("utf-8"), as_version=4)
     except Exception as err:  # not a notebook at all
-        row.update(status="unreadable", errors=[f"cannot read the notebook: {type(err).__name__}: {err}"])
+        row.update(status="unreadable", errors=[f"cannot read the notebook: {type(err).__name__}: {str(err)[:200]}"])
         return row
     ex, most = exercise_of(nb, path), max_points()
     if ex is None or ex not in most:
-        row.update(status="unknown exercise", errors=[f"no exercise (E1 to E{len(most)}) named in "
+        row.update(status="unknown exercise", errors=[f"no exercise ({', '.join(most)}) named in "
                                                       "the notebook's metadata or file name"])
         return row
     row.update(exercise=ex, max_points=most[ex], student_id=nb.metadata.get("kmpc", {}).get("student"),
                seed=secrets.randbelow(2 ** 31))  # the hidden inputs' seed, kept to reproduce the grade
-    with tempfile.TemporaryDirectory(prefix="kmpc-grade-") as tmp:
-        work = pathlib.Path(tmp) / "work"
-        work.mkdir()
-        (work / path.name).write_bytes(content)
-        start = dict(env=_kernel_env(pathlib.Path(tmp) / "home", context.get("data_dir")),
-                     wrap=_sandbox(context, pathlib.Path(tmp)), sockets_dir=tmp)
+    private = pathlib.Path(tempfile.mkdtemp(prefix="kmpc-grade-"))  # 0700: the grader's alone
+    box = None
+    try:
+        package = pathlib.Path(context["packages"][ex]) if context.get("packages") else ROOT
+        data = context.get("data_dir")
+        sockets = private / "sockets"
+        sockets.mkdir()
+        if context.get("trusted"):  # no sandbox: the kernel works in a folder of this process's
+            home = private / "home"
+            work = home / "work"
+            work.mkdir(parents=True)
+            (work / path.name).write_bytes(content)
+            env = _kernel_env(home, package, data)
+        else:
+            copy = private / "notebook" / path.name
+            copy.parent.mkdir()
+            copy.write_bytes(content)
+            os.chmod(copy.parent, 0o755)
+            os.chmod(copy, 0o644)
+            box = sandbox.Sandbox(sockets=sockets, package=package, data=data, uid=sandbox.uid_for(slot),
+                                  notebook=copy, compiled=_compiled_models())
+            box.prepare()
+            work = private  # the host folder the kernel's command starts in; inside, its own work folder
+            env = _kernel_env(pathlib.PurePosixPath(sandbox.KERNEL_HOME), sandbox.PACKAGE_MOUNT,
+                              data and sandbox.DATA_MOUNT)
+        start = dict(env=env, sandbox=box, sockets_dir=sockets, log=private / "kernel.log")
         cells = [(i, _graded_source(c)) for i, c in enumerate(nb.cells) if c.cell_type == "code"]
         cells = [(i, src) for i, src in cells if src]
         kernel = _run_cells(cells, work, timeout, t0, row, start)
-        row["tests"] = _grade_in(kernel, ex, work, t0 + timeout + OVERRUN, row, "\n\n".join(src for _, src in cells))
+        row["tests"] = _grade_in(kernel, ex, t0 + timeout + OVERRUN - SLACK, row)
+    finally:
+        if box is not None:
+            box.release()
+        _remove(private)
     row["points"] = float(sum(t["points"] for t in row["tests"]))
     row["seconds"] = round(time.time() - t0, 1)
     return row
 
 
-def _grade_in(kernel, ex, work, deadline, row, source):
-    """The test rows of ``ex`` on the namespace the notebook left in ``kernel`` (checked in this process)."""
+def _grade_in(kernel, ex, deadline, row):
+    """The test rows of ``ex`` on the namespace the notebook left in ``kernel`` (checked in this process);
+    no call into the kernel runs past ``deadline``."""
     if kernel is None:
         row["status"] = "not graded" if row["status"] == "ok" else row["status"]
         return zero_results(ex, "the grader did not run (the kernel stopped or timed out)")
     with kernel:
         try:
-            ns = KernelNamespace(kernel, work, deadline, seed=row["seed"], notebook_source=source)
+            ns = KernelNamespace(kernel, deadline, seed=row["seed"])
             return run_tests(ex, ns)
         except KernelStopped as err:
             row["status"] = "not graded" if row["status"] == "ok" else row["status"]
@@ -147,30 +170,40 @@ def _grade_in(kernel, ex, work, deadline, row, source):
 
 def _run_cells(cells, work, timeout, t0, row, start):
     """Execute ``cells`` (``(index, source)`` pairs) in a fresh kernel in folder ``work`` until
-    ``t0 + timeout``; a cell that had to be killed (or killed its kernel) is left out and the notebook
-    runs again in a new kernel until ``t0 + timeout + OVERRUN - GRADING_RESERVE``. Notes in ``row``
-    each cell's error, time-out or skip; returns the live kernel (or None if none starts)."""
-    skipped, notes, deadline = [], {}, t0 + timeout
+    ``t0 + timeout``. A cell that had to be killed (or killed its kernel) is left out and the notebook
+    runs again in a new kernel, until ``t0 + timeout + RERUN_SHARE * OVERRUN``: in a re-run, a cell that
+    ran before may take twice its time and five seconds more, and a cell not yet timed at most half of
+    the time left after those, so that a second (or third) hanging cell leaves time for the others.
+    Notes in ``row`` each cell's error, time-out or skip; returns the live kernel (or None if none starts)."""
+    skipped, notes, took = [], {}, {}
+    end, rerun = t0 + timeout, False
     while True:
         try:
-            kernel = Kernel(work, **start)
+            kernel = Kernel(work, **start, start_timeout=min(START_TIMEOUT, max(1.0, end - time.time())))
         except Exception as err:  # the kernel could not start
             row["errors"].append(f"the kernel stopped: {type(err).__name__}: {str(err)[:300]}")
             row["status"] = "kernel died"
             return None
         notes = {i: note for i, note in notes.items() if i in skipped}
         again = False
-        for i, source in cells:
+        for n, (i, source) in enumerate(cells):
             if i in skipped:
                 continue
-            left = deadline - time.time()
+            left = end - time.time()
+            if rerun:
+                known = sum(2 * took[j] + 5 for j, _ in cells[n + 1:] if j in took and j not in skipped)
+                cap = 2 * took[i] + 5 if i in took else 0.5 * (left - known)
+                left = min(left, max(1.0, cap))
             if left <= 1:
                 notes[i] = ("time-out", f"cell {i} not run: the time-out of {timeout} s ran out")
                 continue
+            t_cell = time.time()
             r = kernel.execute(source, left)
+            if r["status"] in ("ok", "error"):
+                took[i] = time.time() - t_cell
             if r["status"] in ("killed", "died"):
-                why = ("did not stop at the time-out of {t} s and was killed" if r["status"] == "killed"
-                       else "stopped the kernel").format(t=timeout)
+                why = ("did not stop when interrupted and was killed" if r["status"] == "killed"
+                       else "stopped the kernel")
                 notes[i] = ("time-out" if r["status"] == "killed" else "error",
                             f"cell {i} {why}; it was skipped and the notebook ran again without it")
                 skipped.append(i)
@@ -183,7 +216,7 @@ def _run_cells(cells, work, timeout, t0, row, start):
         if not again:
             break
         kernel.close()
-        deadline = t0 + timeout + OVERRUN - GRADING_RESERVE
+        end, rerun = t0 + timeout + RERUN_SHARE * OVERRUN, True
     for i in sorted(notes):
         status, text = notes[i]
         row["errors"].append(text)
@@ -193,43 +226,148 @@ def _run_cells(cells, work, timeout, t0, row, start):
 
 
 def submissions(folder):
-    """Every notebook under ``folder`` (recursively), checkpoints left out, in a stable order."""
+    """``(notebooks, refused)``: every regular ``*.ipynb`` file under ``folder`` (recursively, no link
+    followed, checkpoints left out) in a stable order, and ``[(path, why)]`` for each one that is a
+    symbolic link, lies in a linked folder or is not a regular file (a FIFO, a device)."""
     folder = pathlib.Path(folder)
-    return sorted(p for p in folder.rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
+    found, refused = [], []
+    for root, dirs, files in os.walk(folder, followlinks=False):
+        dirs[:] = sorted(d for d in dirs if d != ".ipynb_checkpoints")
+        for d in list(dirs):
+            p = pathlib.Path(root) / d
+            if p.is_symlink():
+                dirs.remove(d)
+                refused.append((p, "a symbolic link to a folder: hand in the notebook file itself"))
+        for name in sorted(files):
+            p = pathlib.Path(root) / name
+            if not name.endswith(".ipynb"):
+                continue
+            mode = os.lstat(p).st_mode
+            if stat.S_ISLNK(mode):
+                refused.append((p, "a symbolic link, not a notebook: hand in the notebook file itself"))
+            elif not stat.S_ISREG(mode):
+                refused.append((p, "not a regular file: hand in the notebook file itself"))
+            else:
+                found.append(p)
+    return sorted(found), sorted(refused)
 
 
-def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None):
+def _read(path):
+    """The bytes of the regular file ``path``, read without following a link (None if it is not one)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return None
+        with os.fdopen(fd, "rb") as fh:
+            fd = None
+            return fh.read(MAX_NOTEBOOK_BYTES + 1)
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+MAX_NOTEBOOK_BYTES = 64 * 2 ** 20
+
+
+def _refused_row(path, why):
+    return dict(file=str(path), exercise=None, points=0.0, max_points=0.0, seconds=0.0, status="refused",
+                tests=[], errors=[f"not graded: {why}"])
+
+
+def _safe_execute(args):
+    """:func:`execute_submission`, whose own failure costs only this submission's row."""
+    path, timeout, context, content, slot = args
+    try:
+        return execute_submission(path, timeout, context, content, slot)
+    except Exception as err:  # a fault of the grader's, reported in the row instead of ending the run
+        return dict(file=str(path), exercise=None, points=0.0, max_points=0.0, seconds=0.0, status="grader error",
+                    tests=[], errors=[f"the grader failed on this notebook: {type(err).__name__}: {str(err)[:300]}"])
+
+
+def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None, trusted=False):
     """Execute and grade every notebook under ``submissions_dir`` (or, with ``only``, those under the
     given paths, kept with the other rows of an earlier run); write the reports of
     :mod:`kmpc.course.report` in ``out_dir`` (default ``submissions_dir``) and return the rows, one
     dict per file: ``file, student, exercise, points, max_points, status, seconds, tests (per test:
-    title, points, max_points, message), errors``. ``jobs > 1`` runs notebooks side by side."""
+    title, points, max_points, message), errors``. ``jobs > 1`` runs notebooks side by side. Each
+    kernel runs in the sandbox; where it cannot run this refuses, unless ``trusted`` (then kernels run as
+    this user, seeing what it sees: for work you trust only)."""
     os.environ.setdefault("KMPC_PROGRESS", "0")  # the grader's own references train quietly too
+    if not trusted and not sandbox.available():
+        raise SystemExit(f"cannot grade untrusted work here: the sandbox cannot run ({sandbox.problem()}). "
+                         "Install bubblewrap, or grade work you trust with --trusted (its kernels then run as "
+                         "you, and can read and write what you can: exercises/README.md, Isolation).")
     out_dir = pathlib.Path(out_dir or submissions_dir)
-    paths = submissions(submissions_dir)
+    paths, refused = submissions(submissions_dir)
     if only:
         chosen = [pathlib.Path(o).resolve() for o in only]
-        paths = [p for p in paths if any(p.resolve() == c or c in p.resolve().parents for c in chosen)]
-    if not paths:
+        pick = lambda p: any(p.parent.resolve() / p.name == c or c in p.parent.resolve().parents
+                             or p.parent.resolve() == c for c in chosen)
+        paths, refused = [p for p in paths if pick(p)], [(p, w) for p, w in refused if pick(p)]
+    if not paths and not refused:
         raise SystemExit(f"no notebooks under {' '.join(map(str, only or [submissions_dir]))}")
-    contents = [p.read_bytes() for p in paths]  # every notebook as handed in, before any of them runs
-    with tempfile.TemporaryDirectory(prefix="kmpc-data-") as data_dir:
-        if any("E6" in p.name or b'"E6"' in c for p, c in zip(paths, contents)):
+    contents = [_read(p) for p in paths]  # every notebook as handed in, before any of them runs
+    refused += [(p, "changed into something other than a regular file while it was read")
+                for p, c in zip(paths, contents) if c is None]
+    refused += [(p, f"larger than {MAX_NOTEBOOK_BYTES // 2 ** 20} MB") for p, c in zip(paths, contents)
+                if c is not None and len(c) > MAX_NOTEBOOK_BYTES]
+    kept = [(p, c) for p, c in zip(paths, contents) if c is not None and len(c) <= MAX_NOTEBOOK_BYTES]
+    run = pathlib.Path(tempfile.mkdtemp(prefix="kmpc-run-"))
+    try:
+        context = dict(trusted=trusted, packages=_packages(kept, run))
+        if any(_mentions(p, c, "E6") for p, c in kept):
+            data_dir = run / "data"
+            data_dir.mkdir()
             prepare_data(data_dir)
-        context = dict(submissions_dir=str(submissions_dir), data_dir=data_dir)
-        if jobs > 1:
+            context["data_dir"] = str(data_dir)
+        _readable(run)
+        tasks = [(p, timeout, context, c, k) for k, (p, c) in enumerate(kept)]
+        if jobs > 1 and len(tasks) > 1:
             with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
-                rows = list(pool.map(execute_submission, paths, [timeout] * len(paths), [context] * len(paths),
-                                     contents))
+                rows = list(pool.map(_safe_execute, tasks))
         else:
-            rows = [execute_submission(p, timeout, context, c) for p, c in zip(paths, contents)]
-    for r in rows:
-        r["student"] = report.student_of(r["file"], submissions_dir, r.pop("student_id", None))
+            rows = [_safe_execute(t) for t in tasks]
+    finally:
+        _remove(run)
+    rows += [_refused_row(p, why) for p, why in refused]
+    report.assign_students(rows, submissions_dir)
     if only:
         rows = _merge(_earlier(out_dir), rows)
     report.apply_reviews(rows, out_dir)
     report.write_reports(rows, out_dir)
     return rows
+
+
+def _mentions(path, content, ex):
+    return ex in pathlib.Path(path).name or f'"{ex}"'.encode() in content
+
+
+def _packages(kept, run):
+    """``{exercise: folder}``: for each exercise handed in, a copy of the package with its steps withheld."""
+    import nbformat
+
+    found = set()
+    for p, c in kept:
+        try:
+            found.add(exercise_of(nbformat.reads(c.decode("utf-8"), as_version=4), p))
+        except Exception:
+            continue
+    out = {}
+    for ex in sorted(e for e in found if e in max_points()):
+        out[ex] = str(withheld_package([ex], run / f"package-{ex}"))
+    return out
+
+
+def _readable(folder):
+    """Everything under ``folder`` readable (not writable) by every user: a kernel under its own id reads it."""
+    for root, dirs, files in os.walk(folder):
+        os.chmod(root, 0o755)
+        for f in files:
+            os.chmod(os.path.join(root, f), 0o644)
+    os.chmod(folder, 0o755)
 
 
 def _earlier(out_dir):
@@ -262,7 +400,7 @@ def prepare_data(folder):
 
 
 def add_parser(subparsers):
-    """The command ``grade FOLDER [--timeout S] [--jobs J] [--out DIR]``."""
+    """The command ``grade FOLDER [--timeout S] [--jobs J] [--out DIR] [--only PATH ...] [--trusted] [--review]``."""
     p = subparsers.add_parser("grade", help="execute and grade every notebook in a folder",
                               description="Execute every submitted notebook under FOLDER in a fresh kernel, "
                                           "grade it and write grades.md and grades.csv.")
@@ -272,6 +410,9 @@ def add_parser(subparsers):
     p.add_argument("--out", default=None, help="folder for the reports (default: FOLDER)")
     p.add_argument("--only", nargs="+", default=None, metavar="PATH",
                    help="re-grade only these notebooks or students' folders; the other rows are kept")
+    p.add_argument("--trusted", action="store_true",
+                   help="grade without the sandbox, where bubblewrap cannot run: kernels run as you and see what "
+                        "you see (for work you trust only)")
     p.add_argument("--review", nargs="?", const="", default=None, metavar="SHEET",
                    help="run nothing: apply the points filled in the review sheet (default OUT/reviews.csv)")
     p.set_defaults(main=main)
@@ -282,7 +423,7 @@ def main(args):
     if args.review is not None:
         rows = review(args.out or args.folder, args.review or None)
     else:
-        rows = grade(args.folder, args.timeout, args.jobs, args.out, args.only)
+        rows = grade(args.folder, args.timeout, args.jobs, args.out, args.only, trusted=args.trusted)
     for r in rows:
         print(f"{r['file']}: {r['exercise']} {r['points']:g} / {r['max_points']:g} ({r['status']}, {r['seconds']:g} s)")
     out = pathlib.Path(args.out or args.folder)

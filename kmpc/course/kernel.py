@@ -18,6 +18,7 @@ import time
 INTERRUPT_GRACE = 5.0   # seconds a kernel gets to answer an interrupt before it is killed
 START_TIMEOUT = 60.0    # seconds a kernel gets to start
 REAP_TIMEOUT = 10.0     # seconds the processes of a killed kernel get to be gone
+IDLE_WAIT = 5.0         # seconds the published outputs of a finished execution get to arrive
 
 
 def _descendants(pid):
@@ -65,46 +66,104 @@ class KernelDied(RuntimeError):
     pass
 
 
-def _manager(wrap):
-    """A KernelManager class whose kernel command is passed through ``wrap`` (e.g. into a sandbox)."""
+def _tail(log, n=400):
+    """The last ``n`` characters of the file ``log`` (empty if there is none)."""
+    try:
+        with open(log, "rb") as fh:
+            fh.seek(max(0, os.fstat(fh.fileno()).st_size - n))
+            return " ".join(fh.read().decode("utf-8", "replace").split())
+    except (OSError, TypeError):
+        return ""
+
+
+def _kernel_processes(pid):
+    """The processes below ``pid`` that run the IPython kernel itself (not a sandbox's own helpers)."""
+    out = []
+    for p in _descendants(pid):
+        try:
+            argv = pathlib.Path(f"/proc/{p}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if any(a.endswith(b"ipykernel_launcher") or a == b"ipykernel" for a in argv):
+            out.append(p)
+    return out
+
+
+def _manager(sandbox):
+    """A KernelManager class whose kernel starts in ``sandbox`` (a :class:`kmpc.course.sandbox.Sandbox`)."""
     from jupyter_client import KernelManager
 
-    if wrap is None:
+    if sandbox is None:
         return KernelManager
 
-    class Wrapped(KernelManager):
+    class Sandboxed(KernelManager):
         def format_kernel_cmd(self, extra_arguments=None):
-            return wrap(super().format_kernel_cmd(extra_arguments))
-    return Wrapped
+            return sandbox.command(super().format_kernel_cmd(extra_arguments))
+
+        def write_connection_file(self, **kwargs):
+            super().write_connection_file(**kwargs)
+            if sandbox.as_root_uid is not None:  # the kernel, under its own user id, reads it
+                os.chown(self.connection_file, sandbox.as_root_uid, sandbox.as_root_uid)
+
+        def interrupt_kernel(self):
+            """SIGINT to the kernel itself: the sandbox's own processes (bwrap, its init) are left alone."""
+            pid = getattr(self.provisioner, "pid", None) if self.provisioner else None
+            for p in _kernel_processes(pid) if pid else []:
+                try:
+                    os.kill(p, signal.SIGINT)
+                except OSError:
+                    pass
+    return Sandboxed
 
 
 class Kernel:
-    """A fresh ``python3`` kernel in folder ``cwd`` with environment ``env``; ``wrap(cmd)`` is the
-    command that starts it (default: ``cmd`` itself); its sockets go in a new folder in ``sockets_dir``."""
+    """A fresh ``python3`` kernel in folder ``cwd`` with environment ``env``, in ``sandbox`` (a
+    :class:`kmpc.course.sandbox.Sandbox`, its sockets in the sandbox's folder for them) or, without one,
+    as this process's user with its sockets in a new folder in ``sockets_dir``."""
 
-    def __init__(self, cwd, env, wrap=None, sockets_dir=None):
-        # local sockets: no TCP port, works without a network
-        self._sockets = tempfile.mkdtemp(prefix="kmpc-sock-", dir=sockets_dir)
-        self.km = _manager(wrap)(kernel_name="python3", transport="ipc", ip=os.path.join(self._sockets, "k"))
+    def __init__(self, cwd, env, sockets_dir=None, sandbox=None, start_timeout=START_TIMEOUT, log=None):
+        # local sockets: no TCP port, works without a network; in a sandbox, in the folder it may write
+        self._own_sockets = sandbox is None
+        self._sockets = tempfile.mkdtemp(prefix="kmpc-sock-", dir=sockets_dir) if sandbox is None else str(sandbox.sockets)
+        self.km = _manager(sandbox)(kernel_name="python3", transport="ipc", ip=os.path.join(self._sockets, "k"))
         self.km.connection_file = os.path.join(self._sockets, "kernel.json")
-        self.km.start_kernel(cwd=str(cwd), env=env)
-        self.kc = self.km.client()
-        self.kc.start_channels()
+        self.alive = False
         try:
-            self.kc.wait_for_ready(timeout=START_TIMEOUT)
-        except RuntimeError as err:
+            if log is not None:  # the kernel's own stdout and stderr (start-up errors among them)
+                with open(log, "ab") as fh:
+                    self.km.start_kernel(cwd=str(cwd), env=env, stdout=fh, stderr=fh)
+            else:
+                self.km.start_kernel(cwd=str(cwd), env=env)
+            self.kc = self.km.client()
+            self.kc.start_channels()
+            self.kc.wait_for_ready(timeout=max(1.0, start_timeout))
+        except Exception as err:
             self.close()
-            raise KernelDied(f"the kernel did not start: {err}") from err
+            said = _tail(log)
+            raise KernelDied(f"the kernel did not start: {type(err).__name__}: {str(err)[:300]}"
+                             + (f" (it said: {said})" if said else "")) from err
         self.alive = True
 
-    def execute(self, code, timeout):
+    def execute(self, code, timeout, capture=None):
         """Run ``code`` within ``timeout`` seconds. Returns ``dict(status, ename, evalue)`` with status
         ``'ok'``, ``'error'``, ``'interrupted'`` (stopped at the time-out, the kernel still usable),
-        ``'killed'`` (stopped at the time-out by killing the kernel) or ``'died'``."""
+        ``'killed'`` (stopped at the time-out by killing the kernel) or ``'died'``; with ``capture`` (a
+        MIME type), also ``captured``: the last output of that type the code displayed (or None)."""
         if not self.alive:
-            return dict(status="died", ename="KernelDied", evalue="the kernel is not running")
+            return dict(status="died", ename="KernelDied", evalue="the kernel is not running", captured=None)
         msg_id = self.kc.execute(code, store_history=False, allow_stdin=False, stop_on_error=False)
+        self._want, self._got, self._idle = (msg_id, capture), None, False
         reply = self._reply(msg_id, time.time() + max(0.1, timeout))
+        if capture is not None and isinstance(reply, dict):  # outputs come on another socket: wait for idle
+            deadline = time.time() + IDLE_WAIT
+            while not self._idle and time.time() < deadline:
+                self._drain_iopub(wait=0.05)
+        out = self._result(reply, msg_id)
+        out["captured"] = self._got
+        return out
+
+    def _result(self, reply, msg_id):
+        """The outcome of the execution ``msg_id`` from its ``reply`` (None past the time limit: interrupt, then kill)."""
         if reply is None:
             self.km.interrupt_kernel()
             reply = self._reply(msg_id, time.time() + INTERRUPT_GRACE)
@@ -136,11 +195,21 @@ class Kernel:
             if msg.get("parent_header", {}).get("msg_id") == msg_id:
                 return msg
 
-    def _drain_iopub(self):
-        """Discard the kernel's published output (its outputs are not graded; only replies are read)."""
+    def _drain_iopub(self, wait=0.0):
+        """Read the kernel's published output: kept only where :meth:`execute` asked to capture it (the
+        notebook's own outputs are not graded)."""
+        want_id, mime = getattr(self, "_want", (None, None))
         try:
             while True:
-                self.kc.get_iopub_msg(timeout=0)
+                msg = self.kc.get_iopub_msg(timeout=wait)
+                wait = 0.0
+                if msg.get("parent_header", {}).get("msg_id") != want_id:
+                    continue
+                kind, content = msg.get("msg_type"), msg.get("content", {})
+                if kind == "status" and content.get("execution_state") == "idle":
+                    self._idle = True
+                elif mime is not None and kind == "display_data" and mime in content.get("data", {}):
+                    self._got = content["data"][mime]
         except queue.Empty:
             pass
 
@@ -169,8 +238,10 @@ class Kernel:
 
     def close(self):
         """Stop the kernel and every process it started, and return once none of them runs."""
-        self._end(self.kc.stop_channels, functools.partial(self.km.shutdown_kernel, now=True))
-        shutil.rmtree(self._sockets, ignore_errors=True)
+        kc = getattr(self, "kc", None)
+        self._end(*([kc.stop_channels] if kc is not None else []), functools.partial(self.km.shutdown_kernel, now=True))
+        if self._own_sockets:
+            shutil.rmtree(self._sockets, ignore_errors=True)
 
     def __enter__(self):
         return self
