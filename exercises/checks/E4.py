@@ -3,12 +3,29 @@ Sec. 4.1), the reference recomputed with kmpc.stability."""
 import functools
 
 import numpy as np
+from scipy import stats
 
 from kmpc.course.grader import ExerciseTest, timeout, weight
 from kmpc.course.remote import make
 
 from ._common import close, nominal_reference, pendulum
 
+# What the graded kernel's copy of the package leaves out (kmpc.course.withhold): the three steps E4
+# asks for and every other route in the package to them. kmpc.stability's sampler of the terminal set,
+# its check of the conditions (the margins of (d) and (e)) and its bisection for the largest gamma; and
+# kmpc.study.terminal_sets, which runs the whole recipe (the conditions and both largest gammas) per
+# case. The set-up's steps (model_equilibrium, linearise, terminal_ingredients: E1's) stay, as do the
+# kernel-side factories E4's tests use (the pendulum, a generator, the nominal or a learned model's
+# numpy step, a namespace, the predicates), none of which calls a withheld function.
+WITHHELD = {
+    "kmpc.stability": ("sample_sublevel_set", "check_conditions", "largest_gamma"),
+    "kmpc.study.terminal_sets": ("terminal_cases", "_case"),
+}
+
+SAMPLER_N = 4000          # samples asked of the sampler: 3000 inside, where the radii are tested
+BOUNDARY_TOL = 1e-8       # |e'Pe / gamma - 1| of a sample on the boundary (rounding is ~1e-15)
+BOUNDARY_SHARE = (0.2, 0.3)  # a quarter asked; a share drawn at random (n = 4000) stays inside by 7 sd
+KS_ALPHA = 1e-7           # a uniform fill fails the radial test this rarely; U or U^(1/4) radii: p < 1e-100
 
 def reference_margins(F, x_eq, u_eq, ing, gamma, E, rho_in_p=1.0, rho_in_q=1.0, k_sign=1.0, offsets=True,
                       d_at_start=False):
@@ -60,17 +77,34 @@ def notebook_model():
     return model, x_eq, u_eq, ing
 
 
+def hidden_reference(rng):
+    """A reference angle the notebook never uses (where the learned model's largest gamma is well inside
+    [1e-8, 1e4]) and a seed for the samples of X_f."""
+    return float(rng.choice([-1.0, 1.0]) * rng.uniform(0.05, 0.45)), int(rng.integers(2 ** 31))
+
+
+@functools.lru_cache(maxsize=None)
+def learned_ingredients(theta):
+    """The notebook's learned model's equilibrium nearest ``theta`` and its terminal ingredients."""
+    from kmpc.stability import linearise, model_equilibrium, terminal_ingredients
+    model = notebook_model()[0]
+    c = pendulum().config.mpc
+    x_eq, u_eq = model_equilibrium(pendulum(), model, np.array([theta, 0.0]))
+    return x_eq, u_eq, terminal_ingredients(*linearise(pendulum(), model, x_eq, u_eq), c.Q, c.R, c.rho)
+
+
 class E4Tests(ExerciseTest):
     title = "Theorem 1 on samples: the terminal set, conditions (d) and (e), the largest gamma (Sec. 4.1)"
 
     @weight(2)
     def test_1_sampler(self):
-        """sample_terminal_set: n points filling the ellipsoid e'Pe <= gamma"""
+        """sample_terminal_set: n points filling the ellipsoid e'Pe <= gamma, a quarter on its boundary"""
         r = nominal_reference()
-        P, gamma, n = r["ing"].P, 0.01, 2000
-        self.not_delegated("sample_terminal_set", ("sample_sublevel_set",), "the sampler (kmpc.stability)")
-        f, seed = self.function("sample_terminal_set"), int(self.hidden_rng(1).integers(2 ** 31))
-        E = self.array("sample_terminal_set(P, gamma, n, rng)", (n, 2), f(P, gamma, n, make("rng", seed=seed)))
+        P, n, nx = r["ing"].P, SAMPLER_N, r["ing"].P.shape[0]
+        rng = self.hidden_rng(1)
+        gamma, seed = float(10 ** rng.uniform(-3, 0)), int(rng.integers(2 ** 31))
+        f = self.function("sample_terminal_set")
+        E = self.array("sample_terminal_set(P, gamma, n, rng)", (n, nx), f(P, gamma, n, make("rng", seed=seed)))
         ratio = np.einsum("bi,ij,bj->b", E, P, E) / gamma
         rho = r["rho"]
         if ratio.max() > 1 + 1e-9:
@@ -81,22 +115,41 @@ class E4Tests(ExerciseTest):
                           "unit ball with the Cholesky factor L of P = L L'. Points e = sqrt(gamma) L^{-T} z with "
                           "|z| <= 1 satisfy e'Pe = gamma |z|^2 <= gamma.")
             self.fail(f"{np.mean(ratio > 1 + 1e-9):.0%} of your samples lie outside {{e : e'Pe <= gamma}} (largest "
-                      f"e'Pe / gamma = {ratio.max():.3g}). Draw z in the unit ball and map it through P's "
-                      "Cholesky factor: e = sqrt(gamma) L^{-T} z.")
+                      f"e'Pe / gamma = {ratio.max():.3g}, gamma = {gamma:.3g}). Draw z in the unit ball and map it "
+                      "through P's Cholesky factor: e = sqrt(gamma) L^{-T} z.")
         if abs(ratio.max() - 1 / rho) < 0.02:
             self.fail("your samples fill {e : rho e'Pe <= gamma}: the P of Proposition 1 already contains rho (it "
                       "solves the Lyapunov equation with rho (Q + K'RK)); the terminal set is {e'Pe <= gamma}.")
-        if ratio.max() < 0.98:
-            self.fail(f"no sample reaches the boundary (largest e'Pe / gamma = {ratio.max():.3g}). The worst case of "
-                      "(d) sits on the boundary: put some samples on it (radius 1).")
-        if np.mean(ratio < 0.9) < 0.2:
+        on = np.abs(ratio - 1) <= BOUNDARY_TOL
+        share = float(np.mean(on))
+        if share > BOUNDARY_SHARE[1] and np.mean(ratio < 0.9) < 0.2:
             self.fail("almost every sample sits on the boundary; X_f is the whole ellipsoid: draw the radius as "
                       "U^(1/nx) for a uniform fill.")
-        inner = np.mean(ratio < 0.25)  # radius below 1/2: a quarter of a uniformly filled disc's interior
-        if inner > 0.28:
-            self.fail(f"{inner:.0%} of your samples lie within half the radius, where a uniform fill of the ellipse "
-                      "puts a quarter of its interior: the radius is drawn as U. Areas grow as r^nx, so a uniform "
-                      "fill in nx dimensions draws the radius as U^(1/nx).")
+        if share == 0:
+            self.fail(f"none of your samples lies on the boundary e'Pe = gamma (largest e'Pe / gamma = "
+                      f"{ratio.max():.4f}). The worst case of (d) sits on the boundary: put a quarter of the samples "
+                      "on it (radius 1), the others inside.")
+        if not BOUNDARY_SHARE[0] <= share <= BOUNDARY_SHARE[1]:
+            self.fail(f"{share:.0%} of your samples lie on the boundary e'Pe = gamma; section 1 asks for a quarter "
+                      "there (radius 1), the other three quarters filling the inside uniformly.")
+        # inside, a uniform fill has radius r = U^(1/nx), so (e'Pe / gamma)^(nx/2) = r^nx is uniform on [0, 1]
+        radius = np.sqrt(ratio[~on])
+        p_value = stats.kstest(radius ** nx, "uniform").pvalue
+        if p_value < KS_ALPHA:
+            k = 1 / max(float(np.mean(-np.log(np.maximum(radius, 1e-300)))), 1e-12)  # r = U^(1/k): E[-ln r] = 1/k
+            inner = float(np.mean(radius < 0.5))
+            if abs(k - 1) < 0.25:
+                self.fail(f"{inner:.0%} of your samples inside the ellipse lie within half its radius, where a uniform "
+                          "fill puts a quarter: the radius is drawn as U. Areas grow as r^nx, so a uniform fill in nx "
+                          "dimensions draws the radius as U^(1/nx).")
+            if abs(k - P.size) < 0.25 * P.size and P.size != nx:
+                self.fail(f"the radii inside are distributed as U^(1/{P.size}) (only {inner:.0%} of them within half "
+                          f"the radius, where a uniform fill puts a quarter): {P.size} is P.size, the number of "
+                          f"entries of P. The exponent is 1/nx with nx = {nx}, the state dimension (P's number of rows).")
+            self.fail(f"the radii of your samples inside the ellipsoid are not those of a uniform fill: "
+                      f"(e'Pe / gamma)^(nx/2) should be uniform on [0, 1], and a Kolmogorov-Smirnov test rejects it "
+                      f"(p = {p_value:.1g}; the radii look like U^(1/{k:.2g}), {inner:.0%} of them within half the "
+                      "radius). Draw each radius as U^(1/nx), independently of its direction.")
         lam, vecs = np.linalg.eigh(P)
         reach = np.abs(E @ vecs).max(0) / np.sqrt(gamma / lam)
         if reach.min() < 0.9:
@@ -110,7 +163,6 @@ class E4Tests(ExerciseTest):
         r = nominal_reference()
         ing, gamma = r["ing"], 0.05
         F = r["model"].discrete_numpy(pendulum(), pendulum().mpc_dt)
-        self.not_delegated("condition_margins", ("check_conditions",), "the conditions (kmpc.stability)")
         E = sample_sublevel_set(ing.P, gamma, 200, self.hidden_rng(4))
         f = self.function("condition_margins")
         out = f(make("nominal_discrete"), r["x_eq"], r["u_eq"], ingredients_request(ing), gamma, E)
@@ -150,7 +202,6 @@ class E4Tests(ExerciseTest):
         f = self.function("largest_gamma_bisection")
         lo, hi = 1e-8, 1e4
         # few iterations leave a wide bracket, so returning its failing end shows
-        self.not_delegated("largest_gamma_bisection", ("largest_gamma",), "the bisection (kmpc.stability)")
         hidden = float(10 ** self.hidden_rng(3).uniform(-6, 3))
         for threshold, iters in ((0.37, 30), (3e-6, 30), (250.0, 30), (0.37, 8), (hidden, 30)):
             holds = lambda g, t=threshold: g <= t
@@ -176,16 +227,36 @@ class E4Tests(ExerciseTest):
     @weight(1)
     @timeout(120)
     def test_4_gamma_max(self):
-        """gamma_max of the notebook's learned model, near kmpc.stability.largest_gamma"""
+        """the largest gamma of the learned model, the notebook's and at a reference of the grader's"""
         from kmpc.stability import largest_gamma
         g = float(self.get("gamma_max"))
         model, x_eq, u_eq, ing = notebook_model()
         ref = largest_gamma(pendulum(), model, x_eq, u_eq, ing, ("d", "e"), n=4000, seed=0)
-        if abs(g - ref) <= 0.1 * ref:
+        if abs(g - ref) > 0.1 * ref:
+            self.fail(f"gamma_max = {g:.4g} is more than 10 % away from what kmpc.stability.largest_gamma finds for "
+                      "(d) and (e) on 4000 samples of the same model. Check the sampler and the margins (tests 1 and "
+                      "2), and that holds(gamma) draws fresh samples of X_f for each gamma.")
+        # the same search at a reference the notebook never uses: your sampler and margins, on fresh samples of
+        # X_f for each gamma, bisected here as in section 3
+        theta, seed = hidden_reference(self.hidden_rng(6))
+        x_eq, u_eq, ing = learned_ingredients(theta)
+        ref = largest_gamma(pendulum(), model, x_eq, u_eq, ing, ("d", "e"), n=4000, seed=0)
+        sampler, margins = self.function("sample_terminal_set"), self.function("condition_margins")
+        F, ing_k = make("model_discrete", weights=list(model.weights)), ingredients_request(ing)
+
+        def holds(gamma):
+            E = np.asarray(sampler(ing.P, gamma, 4000, make("rng", seed=seed)), float)
+            out = margins(F, x_eq, u_eq, ing_k, gamma, E)
+            d, e = (np.asarray(m, float).ravel() for m in out)
+            return bool(np.all(d <= 1e-12) and np.all(e <= 1e-12))
+        got = bisection(holds, 1e-8, 1e4, 30)
+        if abs(got - ref) <= 0.1 * ref:
             return
-        self.fail(f"gamma_max = {g:.4g} is more than 10 % away from what kmpc.stability.largest_gamma finds for (d) "
-                  "and (e) on 4000 samples of the same model. Check the sampler and the margins (tests 1 and 2), and that "
-                  "holds(gamma) draws fresh samples of X_f for each gamma.")
+        self.fail(f"at a reference of the grader's (theta_ref = {theta:.3f} rad, the same learned model), your "
+                  f"sample_terminal_set and condition_margins give a largest gamma of {got:.4g} (bisected in log "
+                  f"scale on fresh samples for each gamma), where kmpc.stability.largest_gamma finds {ref:.4g}. "
+                  "Fix tests 1 and 2 first; then check that both use only their arguments (P, gamma, n, rng; F, "
+                  "x_eq, u_eq, ing, gamma, E), not the notebook's variables.")
 
 
 # what the public local check of a release verifies: each name's kind (and shape)

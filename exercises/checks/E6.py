@@ -8,7 +8,21 @@ from kmpc.course.grader import ExerciseTest, timeout, weight
 
 from ._common import close, pendulum
 
+# What the graded kernel's copy of the package leaves out (kmpc.course.withhold): E6 asks for the
+# steady-state error (`steady_state`) and the closed loops of each variant; the package's own
+# steady-state metric (kmpc.metrics.steady_state_error) and the study function that computes the
+# steady-state errors of a set of runs with it (kmpc.study.sensitivity.closed_loop_summary) are
+# withheld. The tools the exercise hands out stay: the stage data, wide_mlp and PredictionModel, the
+# simplex weights (kmpc.ensemble.exact_weights: E3's step, here a given tool), the prediction MSE
+# (kmpc.metrics.prediction_mse) and the package's NMPC and closed loop (kmpc.simulation.controller,
+# closed_loop: E5's step, here the controller being compared). E6's tests use no kernel-side factory.
+WITHHELD = {
+    "kmpc.metrics": ("steady_state_error",),
+    "kmpc.study.sensitivity": ("closed_loop_summary",),
+}
+
 E6_VARIANTS = ("all five", "without the widest", "three models")
+E6_SS_RTOL = 1e-6   # the grader's closed loop is the notebook's, bitwise (deterministic compiled NMPC and plant)
 
 
 @functools.lru_cache(maxsize=None)
@@ -28,6 +42,58 @@ def steady_state_error(system, run):
         system.config.mpc.N
     segs = [e[s - last:s - N] for s in range(per, len(e) + 1, per)] or [e[-last:]]
     return float(np.mean(np.concatenate(segs)))
+
+
+def steady_state_variants(system, run):
+    """What typical wrong windows give on ``run``: ``{mistake: value}``."""
+    err = system.tracking_error(run["x"], run["x_ref"])
+    e = np.abs(err)
+    per, last, N = int(round(system.config.task["cl_step_period"] / system.dt)), int(round(1.0 / system.dt)), \
+        system.config.mpc.N
+    return {"whole": float(np.mean(e)), "no_skip": float(np.mean(e[per - last:per])),
+            "signed": float(np.mean(err[per - last:per - N])), "squared": float(np.mean(e[per - last:per - N] ** 2)),
+            "after": float(np.mean(e[per - N:per])), "last": float(np.mean(e[-last:]))}
+
+
+def hidden_runs(system, rng, n=2):
+    """Runs of the closed loop's form (5 s, one command change at the end) whose states the grader draws:
+    a random command, a decaying transient and noise, so that each window gives another value."""
+    c = system.config
+    K = int(round(c.task["cl_step_period"] / system.dt))
+    t = np.arange(K + 1) * system.dt
+    runs = []
+    for _ in range(n):
+        levels = rng.uniform(-0.8, 0.8, 2)
+        theta_ref = np.where(np.arange(K + 1) < K, levels[0], levels[1])
+        x_ref = np.stack([theta_ref, np.zeros(K + 1)], axis=1)
+        theta = theta_ref + rng.uniform(0.2, 0.6) * np.exp(-t / rng.uniform(0.3, 1.0)) \
+            + rng.uniform(-0.02, 0.02) + rng.normal(0, 0.01, K + 1)
+        x = np.stack([theta, np.gradient(theta, system.dt)], axis=1)
+        n_mpc = K // system.control_every
+        runs.append(dict(x=x, u=rng.uniform(-8, 8, (K, 1)), x_ref=x_ref, slack=np.zeros(n_mpc),
+                         fallback=np.zeros(n_mpc, bool), second_opinion=np.zeros(n_mpc, bool),
+                         solve_time=np.full(n_mpc, 1e-3)))
+    return runs
+
+
+@functools.lru_cache(maxsize=None)
+def _e6_closed_loops(members, alpha_bytes):
+    """The closed loops of E6's tasks under the package's NMPC of the ensemble of ``members`` with the
+    weights ``alpha_bytes`` (float64), as the notebook runs them; cached per ensemble."""
+    from kmpc.casadi_bridge import wide_mlp
+    from kmpc.course.problems import closed_loop_tasks
+    from kmpc.nmpc import PredictionModel
+    from kmpc.simulation import closed_loop, controller
+    p = pendulum()
+    alpha = np.frombuffer(alpha_bytes, dtype=float)
+    model = PredictionModel("E6 ensemble", "nominal", wide_mlp(e6_stages()["ens"], alpha, list(members)))
+    ctl = controller(p, model)
+    return tuple(closed_loop(p, ctl, x0, x_ref) for x0, x_ref in closed_loop_tasks(p))
+
+
+def e6_closed_loops(members, alpha):
+    """:func:`_e6_closed_loops` of ``members`` (indices) and ``alpha`` (weights)."""
+    return _e6_closed_loops(tuple(int(j) for j in members), np.ascontiguousarray(alpha, dtype=float).tobytes())
 
 
 class E6Tests(ExerciseTest):
@@ -99,11 +165,8 @@ class E6Tests(ExerciseTest):
     @weight(2)
     @timeout(120)
     def test_4_steady_state(self):
-        """steady-state error of each ensemble's MPC, in range and reproducible"""
-        from kmpc.casadi_bridge import wide_mlp
+        """steady-state errors: steady_state on the grader's runs, and every ss_error against the grader's loops"""
         from kmpc.course.problems import closed_loop_tasks
-        from kmpc.nmpc import PredictionModel
-        from kmpc.simulation import closed_loop, controller
         st, m, al, ss = e6_stages(), self._dict("members"), self._dict("alpha"), self._dict("ss_error")
         p = pendulum()
         tasks = closed_loop_tasks(p)
@@ -116,21 +179,70 @@ class E6Tests(ExerciseTest):
                 self.fail(f"ss_error['{name}'] = {v} rad lies outside [0, 0.1] rad: an MPC with a learned model "
                           "holds the pendulum within a few hundredths of a radian or better; check the window "
                           "and that you take absolute values.")
-        name = "without the widest"
-        model = PredictionModel(name, "nominal", wide_mlp(st["ens"], np.asarray(al[name], float), list(m[name])))
-        run = closed_loop(p, controller(p, model), *tasks[0])
-        ref = steady_state_error(p, run)
-        got = float(np.ravel(ss[name])[0])
-        if abs(got - ref) <= 1e-3 * ref + 1e-9:
-            return
-        whole = float(np.mean(np.abs(p.tracking_error(run["x"], run["x_ref"]))))
-        if abs(got - whole) <= 1e-3 * whole:
-            self.fail("ss_error is the mean error over the whole run, transient included. The steady state is the "
-                      "last second before each new command, minus the N samples in which the MPC already sees "
-                      "the next command.")
-        self.fail(f"ss_error['{name}'][0] = {got:.4g} rad differs from what the grader measures for the same model "
-                  "and task (mean |angle error| over the last second before the command change, without its last N "
-                  "samples).")
+        # the metric, on runs the notebook never sees
+        f = self.function("steady_state")
+        windows = {
+            "whole": "the mean error over the whole run, transient included. The steady state is the last second "
+                     "before the command changes (at 5 s), minus the N samples in which the MPC already sees the "
+                     "next command.",
+            "no_skip": "the whole last second before the command change: leave out its last N samples, in which the "
+                       "MPC already sees the next command and starts to move.",
+            "signed": "the mean of the signed error: take |theta - theta_ref|, so that errors of both signs add up.",
+            "squared": "the mean squared error: the steady-state error is the mean |theta - theta_ref| [rad].",
+            "after": "the N samples just before the command change: the window is the second before them.",
+            "last": "the last second of the run: the command changes at 5 s, so the window ends N samples before "
+                    "that change, not at the run's end.",
+        }
+        for i, run in enumerate(hidden_runs(p, self.hidden_rng(9))):
+            try:
+                got = float(np.ravel(np.asarray(f(run), float))[0])
+            except (TypeError, ValueError, IndexError):
+                self.fail("`steady_state` must return one number for a run, its steady-state error [rad].")
+            ref = steady_state_error(p, run)
+            if abs(got - ref) <= 1e-9 * max(abs(ref), 1e-12):
+                continue
+            for mistake, value in steady_state_variants(p, run).items():
+                if abs(got - value) <= 1e-9 * max(abs(value), 1e-12):
+                    self.fail(f"on a run of the grader's, steady_state gives {got:.4g} rad, expected {ref:.4g}: it is "
+                              + windows[mistake])
+            self.fail(f"on a run of the grader's (5 s, a command change at the end), steady_state gives {got:.4g} rad, "
+                      f"expected {ref:.4g}: the mean |angle error| over [4 s, 5 s - N samples), read from that run's "
+                      "own x and x_ref.")
+        # every value, against the grader's closed loop of each variant's model on each task
+        members, alphas = {}, {}
+        for name in E6_VARIANTS:
+            S = [int(j) for j in m[name]]
+            a = np.asarray(al[name], float).ravel()
+            if not S or not all(0 <= j < st["ens"].L for j in S) or a.shape != (len(S),) or not np.all(np.isfinite(a)):
+                self.fail(f"members['{name}'] and alpha['{name}'] must be model indices and one weight per member; "
+                          "fix them first (tests 1 and 2).")
+            members[name], alphas[name] = S, a
+        refs = {name: np.array([steady_state_error(p, run) for run in e6_closed_loops(members[name], alphas[name])])
+                for name in E6_VARIANTS}
+        same = lambda a, b: abs(a - b) <= E6_SS_RTOL * max(abs(b), 1e-12)
+        for name in E6_VARIANTS:
+            got = np.asarray(ss[name], float).ravel()
+            for i in range(len(tasks)):
+                if same(got[i], refs[name][i]):
+                    continue
+                where = f"ss_error['{name}'][{i}] = {got[i]:.5g} rad (task {i})"
+                other = [j for j in range(len(tasks)) if j != i and same(got[i], refs[name][j])]
+                if other:
+                    self.fail(f"{where} is the steady-state error of task {other[0]}'s run, not task {i}'s "
+                              f"({refs[name][i]:.5g} rad): compute each task's error from the run of that task.")
+                under = [o for o in E6_VARIANTS if o != name and any(same(got[i], r) for r in refs[o])]
+                if under:
+                    self.fail(f"{where} is what the controller of '{under[0]}' gives, not that of '{name}' "
+                              f"({refs[name][i]:.5g} rad): run each variant's loops under the controller built "
+                              f"for its own model, models['{name}'].")
+                run = e6_closed_loops(members[name], alphas[name])[i]
+                for mistake, value in steady_state_variants(p, run).items():
+                    if same(got[i], value):
+                        self.fail(f"{where}: expected {refs[name][i]:.5g} rad; it is " + windows[mistake])
+                self.fail(f"{where} differs from what the grader measures for the closed loop of that variant's "
+                          f"model (its members and alpha) on task {i}, {refs[name][i]:.5g} rad: check that each "
+                          f"task's run is the package's closed loop under the controller of models['{name}'], from that "
+                          "task's x0 with its x_ref, and that steady_state reads that run.")
 
     @weight(2)
     def test_5_answer(self):

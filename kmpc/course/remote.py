@@ -9,6 +9,10 @@ with ``allow_pickle=False``).
 
 Inputs that are objects (the pendulum, a torch tensor, a random generator, a model's step
 function, ...) are sent as :func:`make` requests and built in the kernel by :data:`FACTORIES`.
+A factory runs on the kernel's copy of the package, in which what the exercise teaches is withheld
+(:mod:`kmpc.course.withhold`), so it calls none of that: only the system, the prediction model's own
+step functions (:class:`kmpc.nmpc.PredictionModel`), the MPC config and the training code's
+``make_ensemble``.
 """
 import base64
 import io
@@ -143,6 +147,15 @@ def _nominal(method):
     return getattr(PredictionModel("nominal", "nominal"), method)(p, p.mpc_dt)
 
 
+def _model_discrete(weights):
+    """The numpy one-step map of the pendulum's nominal model plus the residual MLP ``weights``
+    ``(W1, b1, W2, b2)`` (a learned model's :attr:`kmpc.nmpc.PredictionModel.weights`)."""
+    from kmpc.nmpc import PredictionModel
+    p = _pendulum()
+    W = tuple(np.asarray(w, float) for w in weights)
+    return PredictionModel("learned", "nominal", W).discrete_numpy(p, p.mpc_dt)
+
+
 def _knode_ensemble(widths, seed, x, u):
     from kmpc.knode import make_ensemble
     return make_ensemble(_pendulum(), tuple(widths), seed, x, u)
@@ -166,6 +179,7 @@ FACTORIES = {
     "knode_ensemble": _knode_ensemble,
     "nominal_discrete": lambda: _nominal("discrete_numpy"),
     "nominal_step_function": lambda: _nominal("step_function"),
+    "model_discrete": _model_discrete,
     "mpc_config": _mpc_config,
     "at_most": lambda threshold: (lambda g: g <= threshold),
     "constant": lambda value: (lambda g: value),
