@@ -1,5 +1,6 @@
 """E2's checks: the KNODE one-step prediction, the paper's loss and one Adam step (paper Sec. 3),
-the reference recomputed with kmpc.knode and torch."""
+the reference recomputed with kmpc.knode and torch. Every graded function is called on inputs of
+the grader's own (states, inputs, ensembles and data drawn from a seed fresh for each grading run)."""
 import functools
 import unittest
 
@@ -8,15 +9,23 @@ import numpy as np
 from kmpc.course.grader import ExerciseTest, weight
 from kmpc.course.remote import ModuleData, make
 
-from ._common import pendulum
+from ._common import form_of, pendulum
 
-E2_WIDTHS = (8, 16)     # the two KNODE models of E2
+# what this exercise asks students to write, and the package's other routes to it: withheld in the
+# package a graded kernel (and a release) imports (kmpc.course.withhold). rk4_step is torchdiffeq's
+# 3/8 rule written out, nominal_one_step integrates any system.f with it, one_step is the KNODE step
+# itself, and train takes Adam steps on the paper's loss (one epoch of one full batch is one step).
+# The notebook keeps make_ensemble, ens.residual and the transitions; torchdiffeq itself, which the
+# exercise names, stays available.
+WITHHELD = {"kmpc.knode": ("rk4_step", "one_step", "nominal_one_step", "train")}
+
+E2_WIDTHS = (8, 16)     # the two KNODE models of the notebook
 E2_SAMPLES, E2_SEED = 64, 2
 
 
 @functools.lru_cache(maxsize=None)
 def e2_problem():
-    """The data of E2: ``(x, u, x_next)`` numpy, ``E2_SAMPLES`` true-plant transitions."""
+    """The data of the notebook: ``(x, u, x_next)`` numpy, ``E2_SAMPLES`` true-plant transitions."""
     from kmpc.course.problems import transitions
     return transitions(pendulum(), E2_SAMPLES, E2_SEED)
 
@@ -28,19 +37,36 @@ def e2_fresh_ensemble():
 
 
 @functools.lru_cache(maxsize=None)
-def e2_reference():
-    """Gradients of the summed per-model loss at the initial ensemble; the parameters after one and two
-    Adam steps (and after one step at Adam's default learning rate)."""
+def adam_problem(seed):
+    """A hidden problem of the Adam step: ``dict(x, u, x_next, widths, ens_seed)``, true-plant transitions
+    and an ensemble of two models, all drawn from ``seed``."""
+    from kmpc.course.problems import transitions
+    rng = np.random.default_rng(seed)
+    widths = (int(rng.integers(4, 12)), int(rng.integers(12, 24)))
+    x, u, x_next = transitions(pendulum(), int(rng.integers(24, 48)), int(rng.integers(2 ** 31)))
+    return dict(x=x, u=u, x_next=x_next, widths=widths, ens_seed=int(rng.integers(1000)))
+
+
+def problem_ensemble(problem):
+    from kmpc.knode import make_ensemble
+    return make_ensemble(pendulum(), problem["widths"], problem["ens_seed"], problem["x"], problem["u"])
+
+
+@functools.lru_cache(maxsize=None)
+def adam_reference(seed):
+    """For :func:`adam_problem` ``(seed)``: the gradients of the summed per-model loss at the initial
+    ensemble; the parameters initially, after one and two Adam steps (and after one step at Adam's
+    default learning rate)."""
     import torch
 
     from kmpc.knode import one_step
 
-    p = pendulum()
-    X, U, Y = (torch.as_tensor(a) for a in e2_problem())
+    p, problem = pendulum(), adam_problem(seed)
+    X, U, Y = (torch.as_tensor(problem[k]) for k in ("x", "u", "x_next"))
     cfg = p.config.training
     out = {}
     for key, lr, steps in (("ref", cfg.lr, 2), ("default_lr", 1e-3, 1)):
-        ens = e2_fresh_ensemble()
+        ens = problem_ensemble(problem)
         if key == "ref":
             out["initial"] = {n: q.detach().clone() for n, q in ens.named_parameters()}
         opt = torch.optim.Adam(ens.parameters(), lr=lr, weight_decay=cfg.weight_decay)
@@ -61,8 +87,14 @@ def fresh_ensemble_request():
     return make("knode_ensemble", widths=list(E2_WIDTHS), seed=0, x=x, u=u)
 
 
+def ensemble_request(problem):
+    """The ensemble of :func:`problem_ensemble`, built in the student's kernel."""
+    return make("knode_ensemble", widths=list(problem["widths"]), seed=problem["ens_seed"], x=problem["x"],
+                u=problem["u"])
+
+
 def tensor(t):
-    return make("tensor", value=t.detach().numpy())
+    return make("tensor", value=t.detach().numpy() if hasattr(t, "detach") else np.asarray(t))
 
 
 def _as_tensor_dict(d, names):
@@ -125,7 +157,6 @@ class KnodeFunctionTests(ExerciseTest):
         import torch
 
         from kmpc.knode import nominal_one_step, one_step
-        self.not_delegated("knode_one_step", ("one_step",), "the KNODE step (kmpc.knode.one_step)")
         p, ens, f = pendulum(), e2_fresh_ensemble(), self.function("knode_one_step")
         x, u = self._inputs(seed=int(self.hidden_rng(11).integers(2 ** 31)))
         dt = p.dt
@@ -168,23 +199,24 @@ class KnodeFunctionTests(ExerciseTest):
         """one_step_loss: per model, mean over samples of the squared error norm"""
         import torch
         f = self.function("one_step_loss")
-        rng = np.random.default_rng(3)
-        pred, target = torch.as_tensor(rng.normal(size=(2, 10, 2))), torch.as_tensor(rng.normal(size=(10, 2)))
+        rng = self.hidden_rng(13)
+        L, M = int(rng.integers(2, 4)), int(rng.integers(8, 21))
+        pred, target = torch.as_tensor(rng.normal(size=(L, M, 2))), torch.as_tensor(rng.normal(size=(M, 2)))
         out = f(tensor(pred), tensor(target))
         ref = ((pred - target) ** 2).sum(-1).mean(-1)
         if isinstance(out, torch.Tensor) and out.dim() == 0:
             self.fail("one_step_loss returned one number; return one loss per model, shape (L,) (the models "
                       "are trained side by side; the batch loss is their sum).")
-        got = self._tensor("one_step_loss", out, (2,))
+        got = self._tensor("one_step_loss", out, (L,))
         if torch.allclose(got, ref, atol=1e-12, rtol=0):
             return
         if torch.allclose(got, ref / 2, atol=1e-12, rtol=0):
             self.fail("your loss is the mean over the state components too (half the reference for nx = 2). The "
                       "paper's loss is the squared norm ||x_hat - x||^2, summed over the states, averaged over "
                       "the samples (Sec. 3).")
-        if torch.allclose(got, ref * 10, atol=1e-10, rtol=0):
+        if torch.allclose(got, ref * M, atol=1e-10, rtol=0):
             self.fail("your loss is summed over the samples; the paper averages it (1/(M-1) over the M-1 pairs).")
-        if torch.allclose(got, ref * 10 / 9, atol=1e-12, rtol=0):
+        if torch.allclose(got, ref * M / (M - 1), atol=1e-12, rtol=0):
             self.fail("you divided by M - 1 with M the number of rows. The paper's 1/(M-1) counts the M-1 pairs of "
                       "a trajectory of M samples; here each row already is a pair, so take the mean over rows.")
         if torch.allclose(got, ref.sqrt(), atol=1e-12, rtol=0):
@@ -207,19 +239,36 @@ class E2Tests(KnodeFunctionTests):
             if result.failures or result.errors:
                 self.fail(f"{what} follow from {name}, which fails its test: fix it first.")
 
+    @property
+    def problem_seed(self):
+        return int(self.hidden_rng(14).integers(2 ** 31))
+
+    def adam_step(self):
+        """``(grads, ens, reference)``: what the student's ``adam_step`` returns for the grader's problem
+        (a fresh ensemble built in the kernel, transitions of the grader's), and the reference."""
+        seed = self.problem_seed
+        problem, cfg = adam_problem(seed), pendulum().config.training
+        f = self.function("adam_step")
+        out = f(make("pendulum"), ensemble_request(problem), *(tensor(problem[k]) for k in ("x", "u", "x_next")),
+                cfg.lr, cfg.weight_decay)
+        if not isinstance(out, (tuple, list)) or len(out) != 2:
+            self.fail(f"`adam_step` must return two things, (grads, ens); got {type(out).__name__}.")
+        return out[0], out[1], adam_reference(seed)
+
     @weight(2)
     def test_4_gradients(self):
-        """grads: the loss gradients of every parameter at the initial ensemble (1e-10)"""
-        ref = e2_reference()["grads"]
-        got = _as_tensor_dict(self.get("grads"), list(ref))
+        """adam_step: the loss gradients of every parameter before the step (1e-10)"""
+        grads, _, r = self.adam_step()
+        ref = r["grads"]
+        got = _as_tensor_dict(grads, list(ref))
         if not got:
-            self.fail("`grads` is empty. After the backward pass of the summed loss (and before the optimiser "
-                      "step), store a copy of each parameter's gradient under the parameter's name.")
+            self.fail("the gradients `adam_step` returns are empty. After the backward pass of the summed loss (and "
+                      "before the optimiser step), store a copy of each parameter's gradient under the parameter's name.")
         if set(got) != set(ref):
-            self.fail(f"`grads` has the keys {sorted(got)}; expected {sorted(ref)} (the ensemble's parameter names).")
+            self.fail(f"the gradients have the keys {sorted(got)}; expected {sorted(ref)} (the ensemble's parameter names).")
         if _same(got, ref):
             return
-        L = len(E2_WIDTHS)
+        L = len(adam_problem(self.problem_seed)["widths"])
         if _same(got, {n: g / L for n, g in ref.items()}):
             self.fail(f"the gradients are 1/{L} of the reference: you back-propagated the mean over the models. "
                       "The batch loss is the sum of the L models' losses, so each model gets exactly its own gradient.")
@@ -230,35 +279,35 @@ class E2Tests(KnodeFunctionTests):
             self.fail("every gradient is zero: store them after the backward pass and before the gradients are "
                       "zeroed again, or your prediction does not depend on the parameters.")
         self.upstream("the gradients")
-        self.fail("the gradients differ from those of the paper's loss at the initial ensemble: take them from "
-                  "the first backward pass, before any optimiser step.")
+        self.fail("the gradients differ from those of the paper's loss at the ensemble `adam_step` is given: take "
+                  "them from the first backward pass, before any optimiser step.")
 
     @weight(2)
     def test_5_adam_step(self):
-        """ens after exactly one Adam step with the paper's lr and weight decay"""
+        """adam_step: the ensemble after exactly one Adam step with the lr and weight decay it is given"""
         import torch
-        r = e2_reference()
-        ens = self.get("ens")
+        _, ens, r = self.adam_step()
+        widths = adam_problem(self.problem_seed)["widths"]
         if not isinstance(ens, ModuleData) or ens.type_name != "KnodeEnsemble" or \
-                tuple(ens.widths or ()) != E2_WIDTHS or not isinstance(ens.params, dict):
-            self.fail(f"`ens` must be the ensemble of widths {E2_WIDTHS} built in the set-up cell.")
+                tuple(ens.widths or ()) != widths or not isinstance(ens.params, dict):
+            self.fail("the second thing `adam_step` returns must be the ensemble it is given (of widths "
+                      f"{widths} here), after the step.")
         got = {n: torch.as_tensor(q) for n, q in ens.params.items()}
         if _same(got, r["ref_1"]):
             return
         if _same(got, r["initial"]):
-            self.fail("`ens` still has its initial weights: take the optimiser step after the backward pass.")
+            self.fail("the ensemble still has its initial weights: take the optimiser step after the backward pass.")
         if _same(got, r["ref_2"]):
-            self.fail("`ens` has taken two Adam steps: the cell ran twice. Restart the kernel and run all cells "
-                      "from the top.")
+            self.fail("the ensemble has taken two Adam steps: `adam_step` takes exactly one.")
         if _same(got, r["default_lr_1"]):
-            self.fail("this is Adam's default learning rate 1e-3; the paper's is pendulum.config.training.lr "
-                      "(2e-2), with weight decay pendulum.config.training.weight_decay.")
+            self.fail("this is Adam's default learning rate 1e-3; use the lr and weight_decay `adam_step` is given "
+                      "(the notebook passes the paper's, pendulum.config.training.lr = 2e-2 and its weight decay).")
         self.upstream("the weights after the step")
-        self.fail("the weights after the step differ from one Adam step with the paper's learning rate and weight "
-                  "decay (pendulum.config.training) on the sum of the models' losses.")
+        self.fail("the weights after the step differ from one Adam step with the given learning rate and weight "
+                  "decay on the sum of the models' losses.")
 
 
-# what the public local check of a release verifies: each name's kind (and shape)
-FORM = {"knode_rhs": ("function",), "knode_one_step": ("function",), "one_step_loss": ("function",),
-        "grads": ("dict", None), "ens": ("object",)}
+# what the public local check of a release verifies: each name's kind (and whether it was started)
+FORM = form_of("E2", {"knode_rhs": ("function",), "knode_one_step": ("function",), "one_step_loss": ("function",),
+                      "adam_step": ("function",)})
 TESTS = E2Tests

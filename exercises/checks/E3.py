@@ -1,12 +1,22 @@
 """E3's checks: the ensemble weights, the hold-out Gram matrix, the KKT solution, the simplex (paper
-Sec. 3, eq. nnls), the reference recomputed with kmpc.ensemble."""
+Sec. 3, eq. nnls), the reference recomputed with kmpc.ensemble. The functions are called on problems
+of the grader's own (predictions and Gram matrices drawn from a seed fresh for each grading run); the
+notebook's own G and weights are recomputed here from its small ensemble."""
 import functools
 
 import numpy as np
 
 from kmpc.course.grader import ExerciseTest, weight
 
-from ._common import close, pendulum
+from ._common import close, form_of, pendulum
+
+# what this exercise asks students to write, and the package's other routes to it: withheld in the
+# package a graded kernel (and a release) imports (kmpc.course.withhold). adam_weights reaches the
+# exact affine optimum (and an interior simplex optimum) to 1e-14 given enough steps, and any G is
+# the Gram matrix of some errors, so it is withheld too; the study's stage computes G and every
+# weight at once. objective (alpha' G alpha) stays: the notebook prints it.
+WITHHELD = {"kmpc.ensemble": ("gram", "exact_weights", "adam_weights"),
+            "kmpc.study.stages": ("ensemble_weights",)}
 
 
 def e3_grams():
@@ -18,9 +28,11 @@ def e3_grams():
 
 
 def _synthetic_predictions(rng):
-    target = rng.normal(size=(40, 2))
-    common = rng.normal(size=(40, 2)) * 0.05
-    pred = target[None] + common[None] + rng.normal(size=(3, 40, 2)) * np.array([0.02, 0.05, 0.1])[:, None, None]
+    """Predictions of three models with correlated errors on 30 to 60 samples, and their targets."""
+    M = int(rng.integers(30, 61))
+    target = rng.normal(size=(M, 2))
+    common = rng.normal(size=(M, 2)) * 0.05
+    pred = target[None] + common[None] + rng.normal(size=(3, M, 2)) * np.array([0.02, 0.05, 0.1])[:, None, None]
     return pred, target
 
 
@@ -55,7 +67,6 @@ class E3Tests(ExerciseTest):
         """gram_matrix: G from the hold-out errors, as kmpc.ensemble.gram"""
         from kmpc.ensemble import gram
         f = self.function("gram_matrix")
-        self.not_delegated("gram_matrix", ("gram",), "the Gram matrix (kmpc.ensemble.gram)")
         pred, target = _synthetic_predictions(self.hidden_rng(5))
         L, M, nx = pred.shape
         got = np.asarray(f(pred, target), float)
@@ -89,7 +100,6 @@ class E3Tests(ExerciseTest):
     def test_2_kkt(self):
         """kkt_weights: min alpha' G alpha subject to sum alpha = 1, exactly"""
         from kmpc.ensemble import exact_weights
-        self.not_delegated("kkt_weights", ("exact_weights",), "the ensemble weights (kmpc.ensemble.exact_weights)")
         for G in (*e3_grams(), random_gram(self.hidden_rng(6))):
             a, ref = self._weights("kkt_weights", G), exact_weights(G, simplex=False)
             if close(a, ref, atol=1e-9):
@@ -111,7 +121,6 @@ class E3Tests(ExerciseTest):
     def test_3_simplex(self):
         """simplex_weights: the same problem with alpha >= 0 (kmpc.ensemble.exact_weights)"""
         from kmpc.ensemble import exact_weights, objective
-        self.not_delegated("simplex_weights", ("exact_weights",), "the ensemble weights (kmpc.ensemble.exact_weights)")
         for G in (*e3_grams(), random_gram(self.hidden_rng(7))):
             a, ref = self._weights("simplex_weights", G), exact_weights(G, simplex=True)
             if close(a, ref, atol=1e-9):
@@ -151,7 +160,7 @@ class E3Tests(ExerciseTest):
                           f"apply your {'simplex_weights' if simplex else 'kkt_weights'} to G.")
 
 
-# what the public local check of a release verifies: each name's kind (and shape)
-FORM = {"gram_matrix": ("function",), "kkt_weights": ("function",), "simplex_weights": ("function",),
-        "G": ("array", (3, 3)), "alpha_affine": ("array", (3,)), "alpha_simplex": ("array", (3,))}
+# what the public local check of a release verifies: each name's kind and shape (and whether it was started)
+FORM = form_of("E3", {"gram_matrix": ("function",), "kkt_weights": ("function",), "simplex_weights": ("function",),
+                      "G": ("array", (3, 3)), "alpha_affine": ("array", (3,)), "alpha_simplex": ("array", (3,))})
 TESTS = E3Tests

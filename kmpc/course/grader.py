@@ -28,6 +28,7 @@ import unittest
 import numpy as np
 
 from . import remote
+from .assign import STUDENT_MARK
 from .bridge import MISSING, GradingTimeout, KernelNamespace, KernelStopped, LocalNamespace, RemoteError, RemoteFunction
 
 from ..profiles import ROOT
@@ -95,11 +96,12 @@ def timeout(seconds):
     return mark
 
 
-MAX_REVIEW_CHARS = 6000  # a written answer's length in the instructor's report
-
-
 class AwaitingReview(Exception):
-    """A test's answer that a person scores (its text is the argument)."""
+    """A test's answer that a person scores (its text, whole, is the argument)."""
+
+
+class NotStarted(Exception):
+    """A public form check's answer whose region still holds the student copy's defaults."""
 
 
 class ExerciseTest(unittest.TestCase):
@@ -131,23 +133,11 @@ class ExerciseTest(unittest.TestCase):
 
     def await_review(self, text):
         """End the test with no points until the instructor reads and scores ``text``."""
-        raise AwaitingReview(str(text)[:MAX_REVIEW_CHARS])
+        raise AwaitingReview(str(text))  # the whole text: the report digests it
 
     def hidden_rng(self, key):
         """A generator of the grader's hidden inputs for ``key`` (an int): fresh each grading run."""
         return np.random.default_rng([key, self.ns.seed])
-
-    def not_delegated(self, name, forbidden, step):
-        """Fail if the code of function ``name`` (or, for a variable, the notebook's code) calls one of
-        ``forbidden``, the package's own implementation of ``step``, the very thing being taught."""
-        f = self.ns.get(name, MISSING)
-        text = self.ns.source(f) if isinstance(f, RemoteFunction) else self.ns.notebook_source
-        code = "\n".join(line.split("#")[0] for line in (text or "").splitlines())
-        used = [n for n in forbidden if re.search(rf"\b{re.escape(n)}\b", code)]
-        if used:
-            self.fail(f"{'`' + name + '`' if isinstance(f, RemoteFunction) else 'your notebook'} calls "
-                      f"`{used[0]}`, the package's own implementation of {step}: that is the step this exercise "
-                      "teaches, so this part earns nothing. Write it yourself (the package may check your result).")
 
     def function(self, name):
         f = self.get(name)
@@ -186,18 +176,100 @@ def _check_form(case, name, spec):
         case.get(name)
 
 
-def form_tests(title, form):
+def _lines(text):
+    """The non-blank lines of ``text``, stripped."""
+    return [line.strip() for line in (text or "").splitlines() if line.strip()]
+
+
+def untouched(text, regions):
+    """Whether ``text`` (a function's or a cell's code) still holds one of ``regions`` as the student copy
+    has it: the ``# YOUR CODE HERE`` marker, then the region's defaults unchanged, then the line that
+    follows the region (``None``: the end of ``text``). ``regions``: ``((defaults, after), ...)``."""
+    lines = _lines(text)
+    for i, line in enumerate(lines):
+        if line != STUDENT_MARK:
+            continue
+        for defaults, after in regions:
+            n = len(defaults)
+            rest = lines[i + 1 + n] if i + 1 + n < len(lines) else None
+            if lines[i + 1:i + 1 + n] == [d.strip() for d in defaults] and rest == (after.strip() if after else None):
+                return True
+    return False
+
+
+def _assigns(code, name):
+    """Whether the cell ``code`` assigns ``name`` at its top level (or defines it)."""
+    import ast
+    try:
+        tree = ast.parse(code)
+    except SyntaxError:
+        return False
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and node.name == name:
+            return True
+        targets = node.targets if isinstance(node, ast.Assign) else \
+            [node.target] if isinstance(node, (ast.AugAssign, ast.AnnAssign)) else []
+        if any(isinstance(n, ast.Name) and n.id == name for t in targets for n in ast.walk(t)):
+            return True
+    return False
+
+
+def _function_source(ns, name, f):
+    """The text of the notebook's function ``name`` (``f``, its handle), or None where it cannot be read."""
+    import inspect
+    if isinstance(ns, LocalNamespace):  # the notebook's own check: the function itself is at hand
+        try:
+            return inspect.getsource(ns.namespace[name])
+        except (OSError, TypeError, KeyError):
+            return None
+    try:
+        return ns._value(ns._exchange({"op": "source", "handle": f.handle}))
+    except Exception:
+        return None
+
+
+class FormTest(ExerciseTest):
+    """Base of a release's public local check: each answer's form, and whether it was started."""
+    form_only = True
+    graded = None   # (tests, points) the instructor's grader runs, if known
+
+    def not_started(self, name, regions):
+        """Raise :class:`NotStarted` if the code that defines ``name`` still holds one of its ``regions``
+        untouched: a function's own source, or else the last cell of the notebook's history (IPython's
+        ``In``) that assigns it."""
+        value = self.ns.get(name, MISSING)
+        if value is MISSING:
+            return
+        if isinstance(value, RemoteFunction):
+            texts = [_function_source(self.ns, name, value)]
+        else:
+            history = self.ns.get("In", MISSING)
+            history = self.ns.get("_ih", []) if history is MISSING else history
+            cells = [c for c in (history if isinstance(history, list) else []) if isinstance(c, str)]
+            texts = [next((c for c in reversed(cells) if _assigns(c, name)), None)]
+        if any(t and untouched(t, regions) for t in texts):
+            raise NotStarted(f"`{name}` is not started: its `{STUDENT_MARK}` is still followed by the student "
+                             "copy's default lines. Replace them with your code, then run the notebook again.")
+
+
+def form_tests(title, form, graded=None):
     """A test class that checks only the kind and shape of each name of ``form`` (a check file's
-    ``FORM``: ``{name: ('array', shape) | ('function',) | ('dict', keys) | ('number',) | ('text',) |
-    ('object',)}``): the public local check of a release, which holds no reference."""
+    ``FORM``: ``{name: (kind, arg[, regions])}`` with ``kind, arg`` one of ``('array', shape)``,
+    ``('function', None)``, ``('dict', keys)``, ``('number', None)``, ``('text', None)``, ``('object', None)``
+    and ``regions`` the untouched forms of the solution regions that define ``name``, see
+    :func:`untouched`): the public local check of a release, which holds no reference. Its rows score
+    no points: an answer's form is ok or not, a region still untouched is "not started", and the grade
+    (``graded``: ``(tests, points)`` of the instructor's checks, if given) is computed on hidden inputs."""
     def make(name, spec):
         def test(self):
+            if len(spec) > 2 and spec[2]:
+                self.not_started(name, spec[2])
             _check_form(self, name, spec)
         test.__doc__ = f"`{name}` is defined, of the expected kind" + (" and shape" if spec[0] == "array" else "")
         return test
     tests = {f"test_{i:02d}_{name}": make(name, spec) for i, (name, spec) in enumerate(form.items(), 1)}
-    return type("FormTests", (ExerciseTest,), dict(tests, title=f"{title} (public check of form only; the "
-                                                                  "grade is computed on hidden inputs)"))
+    return type("FormTests", (FormTest,), dict(tests, graded=None if graded is None else tuple(graded),
+                                               title=f"{title} (public check of form only)"))
 
 
 def test_names(cls):
@@ -210,6 +282,8 @@ def _title(cls, name):
 
 
 def _points(cls, name):
+    if getattr(cls, "form_only", False):  # a form check is not points
+        return 0
     return getattr(getattr(cls, name), "weight", 1)
 
 
@@ -227,7 +301,16 @@ class _Result(unittest.TestResult):
         self.outcome = ("fail", err)
 
     def addError(self, test, err):
-        self.outcome = ("review", err[1].args[0]) if isinstance(err[1], AwaitingReview) else ("error", err)
+        if isinstance(err[1], AwaitingReview):
+            self.outcome = ("review", err[1].args[0])
+        elif isinstance(err[1], NotStarted):
+            self.outcome = ("not started", err[1].args[0])
+        else:
+            self.outcome = ("error", err)
+
+
+WITHHELD_ERROR = re.compile(r"([\w.]+) is withheld in this copy of the package: it is what exercise (E\d+)")
+# the message of kmpc.course.withhold's stubs
 
 
 def _error_message(err):
@@ -240,14 +323,29 @@ def _error_message(err):
         return f"{exc}: look for a loop that does far more work than asked."
     if isinstance(exc, RemoteError):
         where = f" (in `{exc.where[0]}`, line {exc.where[1]} of its cell)" if exc.where else ""
+        withheld = WITHHELD_ERROR.match(str(exc)) if exc.type_name == "NotImplementedError" else None
+        if withheld:
+            if exc.where and exc.where[0] == withheld.group(1).split(".")[-1]:
+                where = ""  # the stub's own frame, not the student's
+            return (f"your code calls `{withheld.group(1)}`{where}, which the package withholds here: it is "
+                    f"what exercise {withheld.group(2)} asks you to write (or another route to it), so this "
+                    "part earns nothing. Write it yourself.")
         return f"your code raised {exc.type_name}: {str(exc)[:300]}{where}."
     return f"your answer could not be checked ({exc_type.__name__}: {str(exc)[:200]}): check its type and shape."
 
 
-def run_tests(exercise, namespace, only=None):
-    """Run the tests of ``exercise`` (or those named in ``only``) on ``namespace``; one dict per test:
-    ``name, title, points, max_points, message`` (message empty when the test passed)."""
-    cls = exercise_tests(exercise)
+def _tests_of(exercise, tests=None):
+    return tests if tests is not None else exercise_tests(exercise)
+
+
+def run_tests(exercise, namespace, only=None, tests=None):
+    """Run the tests of ``exercise`` (or those named in ``only``; ``tests``: a test class instead of the
+    exercise's own) on ``namespace``; one dict per test: ``name, title, points, max_points, message``
+    (message empty when the test passed). A public form check's rows score nothing and say in ``form``
+    whether the answer's form is ``'ok'``, ``'not ok'`` or ``'not started'``."""
+    cls = _tests_of(exercise, tests)
+    if getattr(cls, "form_only", False):
+        return _form_rows(cls, namespace, only)
     ns = namespace if isinstance(namespace, (LocalNamespace, KernelNamespace)) else LocalNamespace(namespace)
     rows = []
     for name in test_names(cls):
@@ -274,13 +372,27 @@ def run_tests(exercise, namespace, only=None):
             rows.append(dict(name=name, title=_title(cls, name), points=0, max_points=points, review=err,
                              message="awaiting review: the instructor reads and scores this answer"))
             continue
+        if kind == "not started":
+            rows.append(dict(name=name, title=_title(cls, name), points=0, max_points=points, message=err,
+                             not_started=True))
+            continue
         msg = str(err[1]) if kind == "fail" else _error_message(err)
         rows.append(dict(name=name, title=_title(cls, name), points=0, max_points=points, message=msg))
     return rows
 
 
-def format_table(exercise, rows, width=96):
-    cls = exercise_tests(exercise)
+def _form_rows(cls, namespace, only):
+    rows = run_tests(None, namespace, only, tests=type(cls.__name__, (cls,), {"form_only": False}))
+    for r in rows:
+        r.update(points=0, max_points=0, form="ok" if not r["message"] else
+                 "not started" if r.pop("not_started", False) else "not ok")
+    return rows
+
+
+def format_table(exercise, rows, width=96, tests=None):
+    cls = _tests_of(exercise, tests)
+    if getattr(cls, "form_only", False):
+        return _format_form_table(exercise, cls, rows, width)
     total, most = sum(r["points"] for r in rows), sum(r["max_points"] for r in rows)
     w = max([len(r["title"]) for r in rows] + [20]) + 3
     rule = "-" * (w + 12)
@@ -291,6 +403,23 @@ def format_table(exercise, rows, width=96):
         if r["message"]:
             lines += textwrap.wrap(r["message"], width, initial_indent="    ", subsequent_indent="    ")
     lines += [rule, f"{'total':<{w}} {total:>3g} / {most:g}"]
+    return "\n".join(lines)
+
+
+def _format_form_table(exercise, cls, rows, width):
+    """The public local check's table: each answer's form, then what it does not tell (the grade)."""
+    w = max([len(r["title"]) for r in rows] + [20]) + 3
+    rule = "-" * (w + 14)
+    lines = [f"{exercise} · {cls.title}", f"{'answer':<{w}} {'form':>13}", rule]
+    for i, r in enumerate(rows, 1):
+        lines.append(f"{f'{i} ' + r['title']:<{w}} {r['form']:>13}")
+        if r["message"]:
+            lines += textwrap.wrap(r["message"], width, initial_indent="    ", subsequent_indent="    ")
+    counts = {k: sum(r["form"] == k for r in rows) for k in ("ok", "not ok", "not started")}
+    graded = (f"{cls.graded[0]} tests ({cls.graded[1]:g} points)" if cls.graded else "the graded tests")
+    lines += [rule, f"form: {counts['ok']} of {len(rows)} answers ok, {counts['not ok']} not ok, "
+                    f"{counts['not started']} not started (form checks are not points)",
+              f"not yet graded: {graded} are run by the instructor on hidden inputs"]
     return "\n".join(lines)
 
 
