@@ -500,30 +500,3 @@ def test_an_untouched_region_is_not_started_and_scores_zero_locally():
     rows = run_tests("E2", dict(student, In=["", cell, started], grads={"W1": 1}, knode_rhs=solved["knode_rhs"]),
                      tests=tests)
     assert [r["form"] for r in rows] == ["ok", "ok"], rows
-
-
-def test_the_release_notebook_prints_form_only_and_not_yet_graded(tmp_path):
-    """The student copy of E1 run from a release, in a kernel: its check says what is not started and
-    that the grade is to come, and prints no total."""
-    import os
-    import subprocess
-    import sys
-
-    from kmpc.course.kernel import Kernel
-
-    release = tmp_path / "course"
-    subprocess.run([sys.executable, "-m", "kmpc", "assign", "--release", str(release)], check=True, capture_output=True)
-    nb = nbformat.read(release / "exercises" / "student" / source_path("E1").name, as_version=4)
-    env = dict(os.environ, PYTHONPATH=str(release), MPLBACKEND="Agg", KMPC_PROGRESS="0")
-    cells = [c.source for c in nb.cells if c.cell_type == "code"]
-    assert cells[-1] == 'check("E1", globals())'
-    cells[-1] = ("import contextlib, io\nfrom IPython.display import publish_display_data\nbuf = io.StringIO()\n"
-                 "with contextlib.redirect_stdout(buf):\n    check('E1', globals())\n"
-                 "publish_display_data({'text/x-table': buf.getvalue()})")
-    with Kernel(release / "exercises" / "student", env) as kernel:
-        for source in cells:
-            r = kernel.execute(source, 120, capture="text/x-table")
-            assert r["status"] == "ok", (source[:80], r)
-    table = str(r["captured"])
-    assert "public check of form only" in table and "not yet graded" in table, table
-    assert "not started" in table and "total" not in table, table

@@ -7,6 +7,10 @@ from kmpc.course.grader import ExerciseTest, weight
 
 from ._common import E1_THETA, close, form_of, nominal_reference, pendulum
 
+# the exercises whose steps this one's notebook uses from the package (its set-up needs no other exercise's
+# step): a release hands it out only once their deadlines have passed (kmpc.course.assign.release)
+AFTER = ()
+
 # what this exercise asks students to write, and the package's other routes to it: withheld in the
 # package a graded kernel (and a release) imports (kmpc.course.withhold)
 WITHHELD = {

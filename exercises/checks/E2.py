@@ -11,6 +11,10 @@ from kmpc.course.remote import ModuleData, make
 
 from ._common import form_of, pendulum
 
+# the exercises whose steps this one's notebook uses from the package (its set-up needs no other exercise's
+# step): a release hands it out only once their deadlines have passed (kmpc.course.assign.release)
+AFTER = ()
+
 # what this exercise asks students to write, and the package's other routes to it: withheld in the
 # package a graded kernel (and a release) imports (kmpc.course.withhold). rk4_step is torchdiffeq's
 # 3/8 rule written out, nominal_one_step integrates any system.f with it, one_step is the KNODE step

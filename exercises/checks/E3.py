@@ -10,6 +10,11 @@ from kmpc.course.grader import ExerciseTest, weight
 
 from ._common import close, form_of, pendulum
 
+# the exercises whose steps this one's notebook uses from the package (its set-up trains a small ensemble
+# and predicts with it (kmpc.knode.train, one_step: E2's)): a release hands it out only once their deadlines
+# have passed (kmpc.course.assign.release)
+AFTER = ('E2',)
+
 # what this exercise asks students to write, and the package's other routes to it: withheld in the
 # package a graded kernel (and a release) imports (kmpc.course.withhold). adam_weights reaches the
 # exact affine optimum (and an interior simplex optimum) to 1e-14 given enough steps, and any G is

@@ -10,6 +10,11 @@ from kmpc.course.remote import make
 
 from ._common import close, nominal_reference, pendulum
 
+# the exercises whose steps this one's notebook uses from the package (its set-up trains a small ensemble
+# (E2's train) and computes the learned model's equilibrium and terminal ingredients (E1's)): a release
+# hands it out only once their deadlines have passed (kmpc.course.assign.release)
+AFTER = ('E1', 'E2')
+
 # What the graded kernel's copy of the package leaves out (kmpc.course.withhold): the three steps E4
 # asks for and every other route in the package to them. kmpc.stability's sampler of the terminal set,
 # its check of the conditions (the margins of (d) and (e)) and its bisection for the largest gamma; and

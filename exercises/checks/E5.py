@@ -11,6 +11,11 @@ from kmpc.course.remote import make
 from ._common import E1_THETA, close, nominal_reference, pendulum
 from .E4 import notebook_model
 
+# the exercises whose steps this one's notebook uses from the package (its set-up trains a small ensemble
+# (E2's train) and computes the learned model's equilibrium and terminal ingredients (E1's)): a release
+# hands it out only once their deadlines have passed (kmpc.course.assign.release)
+AFTER = ('E1', 'E2')
+
 # What the graded kernel's copy of the package leaves out (kmpc.course.withhold): every route in the
 # package to the NMPC that E5 asks for, and to its closed loop. kmpc.nmpc: the reference formulation
 # (ReferenceNmpc), the compiled SQP that solves the same problem (CompiledNmpc), IPOPT's second

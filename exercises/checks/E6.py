@@ -8,6 +8,12 @@ from kmpc.course.grader import ExerciseTest, timeout, weight
 
 from ._common import close, pendulum
 
+# the exercises whose steps this one's notebook uses from the package (its set-up and tools train the
+# stages' ensemble (E2's), weigh models (E3's exact_weights) and run the package's NMPC (E5's controller,
+# closed_loop; E1's terminal ingredients)): a release hands it out only once their deadlines have passed
+# (kmpc.course.assign.release)
+AFTER = ('E1', 'E2', 'E3', 'E5')
+
 # What the graded kernel's copy of the package leaves out (kmpc.course.withhold): E6 asks for the
 # steady-state error (`steady_state`) and the closed loops of each variant; the package's own
 # steady-state metric (kmpc.metrics.steady_state_error) and the study function that computes the

@@ -145,63 +145,120 @@ def assign(source_dir=SOURCE_DIR, out_dir=STUDENT_DIR):
 PACKAGE_FILES = ("pyproject.toml", "environment.txt")
 README = """# Exercises
 
-Six exercises, one notebook each, in `student/`. Install the package (`pip install -e .` in the
-folder above this one, with the packages of `environment.txt`), then `jupyter lab exercises/student/`.
+{n} exercise{s}, one notebook each, in `student/`: {names}. Install the package (`pip install -e .` in
+the folder above this one, with the packages of `environment.txt`), then `jupyter lab exercises/student/`.
 Replace the lines under each `# YOUR CODE HERE`, then *Kernel -> Restart & Run All*. The last cell
-checks the kind and shape of your answers; the grade is computed by your instructor on inputs the
-notebook does not use. Hand in the notebook file itself.
+checks the kind and shape of your answers and says which parts you have not started; it gives no
+points: your grade is computed by your instructor on inputs the notebook does not use. Hand in the
+notebook file itself.
+
+In this copy of the package the functions that these exercises ask you to write (and the package's
+other routes to the same results) are withheld: calling one says so. Write them yourself.
 """
 PUBLIC_CHECK = '''"""{ex}'s public local check: the kind and shape of each answer (the graded checks, on hidden
 inputs, are the instructor's)."""
 from kmpc.course.grader import form_tests
 
-TESTS = form_tests({title!r}, {form!r})
+TESTS = form_tests({title!r}, {form!r}, graded={graded!r})
 '''
 
 
-def release(dest, source_dir=SOURCE_DIR):
-    """Write the student release into ``dest`` (which must not exist yet): the package (``kmpc/``,
-    ``pyproject.toml``, ``environment.txt``), ``exercises/student/``, ``exercises/README.md`` and the
-    public local checks ``exercises/checks/E<k>.py`` (:func:`kmpc.course.grader.form_tests`); returns ``dest``."""
-    from .grader import exercise_tests, exercises, load_checks
+def release(dest, source_dir=SOURCE_DIR, exercises=None):
+    """Write the student release of ``exercises`` (a list, e.g. ``['E1', 'E2']``; none that uses another's
+    step, see :func:`waves`) into ``dest`` (which must not exist yet): the package with what those exercises
+    teach withheld (:mod:`kmpc.course.withhold`: an exercise whose deadline has passed is left out of the
+    list, and its functions are back), ``pyproject.toml``,
+    ``environment.txt``, those exercises' student notebooks in ``exercises/student/``, an
+    ``exercises/README.md`` and their public local checks ``exercises/checks/E<k>.py``
+    (:func:`kmpc.course.grader.form_tests`); returns ``dest``."""
+    from . import grader
+    from .withhold import withheld_package
 
     dest = pathlib.Path(dest)
     if dest.exists():
         raise SystemExit(f"{dest} exists: a release goes into a new folder")
-    shutil.copytree(ROOT / "kmpc", dest / "kmpc", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    known = grader.exercises()
+    order = "; then ".join(" ".join(w) for w in waves())
+    if not exercises:
+        raise SystemExit(f"name the exercises this release hands out (--exercises E1 E2): an exercise's notebook uses "
+                         f"the package's own steps of the exercises before it, so they go out in waves: {order}")
+    chosen = list(dict.fromkeys(exercises))
+    unknown = [e for e in chosen if e not in known]
+    if unknown:
+        raise SystemExit(f"unknown exercise(s) {', '.join(unknown)}: the exercises are {', '.join(known)}")
+    clash = [(e, a) for e in chosen for a in after(e) if a in chosen]
+    if clash:
+        e, a = clash[0]
+        raise SystemExit(f"{e} cannot go out with {a}: {e}'s notebook uses the package's own step of {a}, which "
+                         f"a release of {a} withholds. Hand {e} out once {a}'s deadline has passed; the waves: {order}")
+    for ex in chosen:
+        if getattr(grader.load_checks(ex), "FORM", None) is None:
+            raise SystemExit(f"exercises/checks/{ex}.py has no FORM: the release's public check needs it")
+    dest.mkdir(parents=True)
+    withheld_package(chosen, dest)
+    shutil.rmtree(dest / "build")  # the sandbox's mount point; a student's own run makes it again
     for name in PACKAGE_FILES:
         if (ROOT / name).exists():
             shutil.copyfile(ROOT / name, dest / name)
-    assign(source_dir, dest / "exercises" / "student")
-    (dest / "exercises" / "README.md").write_text(README, encoding="utf-8")
+    students = dest / "exercises" / "student"
+    assign(source_dir, students)
+    for nb in students.glob("*.ipynb"):
+        m = EXERCISE_NAME.match(nb.name)
+        if m is None or m.group(1) not in chosen:
+            nb.unlink()
+    (dest / "exercises" / "README.md").write_text(
+        README.format(n=len(chosen), s="" if len(chosen) == 1 else "s", names=", ".join(chosen)), encoding="utf-8")
     checks = dest / "exercises" / "checks"
     checks.mkdir()
-    for ex in exercises():
-        form = getattr(load_checks(ex), "FORM", None)
-        if form is None:
-            raise SystemExit(f"exercises/checks/{ex}.py has no FORM: the release's public check needs it")
-        (checks / f"{ex}.py").write_text(PUBLIC_CHECK.format(ex=ex, title=exercise_tests(ex).title, form=form),
-                                         encoding="utf-8")
+    for ex in chosen:
+        cls = grader.exercise_tests(ex)
+        graded = (len(grader.test_names(cls)), grader.max_points()[ex])
+        (checks / f"{ex}.py").write_text(PUBLIC_CHECK.format(ex=ex, title=cls.title, form=grader.load_checks(ex).FORM,
+                                                             graded=graded), encoding="utf-8")
     return dest
 
 
+def after(exercise):
+    """The exercises whose steps ``exercise``'s notebook uses from the package (its check file's ``AFTER``)."""
+    from .grader import load_checks
+    return tuple(getattr(load_checks(exercise), "AFTER", ()))
+
+
+def waves():
+    """The exercises in release waves: each wave's notebooks use only steps of earlier waves."""
+    from .grader import exercises
+
+    left, done, out = list(exercises()), set(), []
+    while left:
+        wave = [e for e in left if set(after(e)) <= done]
+        if not wave:
+            raise ValueError(f"the AFTER of {left} form a cycle")
+        out.append(wave)
+        done |= set(wave)
+        left = [e for e in left if e not in done]
+    return out
+
+
 def add_parser(subparsers):
-    """The command ``assign [--source DIR] [--out DIR] [--release DIR]``."""
+    """The command ``assign [--source DIR] [--out DIR] [--release DIR [--exercises E ...]]``."""
     p = subparsers.add_parser("assign", help="write the student copies of the exercises (exercises/student/)",
                               description="Write the student copy of every exercise notebook: solutions "
                                           "replaced by their defaults, outputs cleared.")
     p.add_argument("--source", default=str(SOURCE_DIR), help="folder of the source notebooks (with solutions)")
     p.add_argument("--out", default=str(STUDENT_DIR), help="folder for the student copies")
     p.add_argument("--release", default=None, metavar="DIR",
-                   help="instead, write what students get into the new folder DIR: the package, the student "
-                        "notebooks and the public local checks, no solution and no reference")
+                   help="instead, write what students get into the new folder DIR: the package with the exercises' "
+                        "steps withheld, the student notebooks and the public local checks, no solution and no reference")
+    p.add_argument("--exercises", nargs="+", default=None, metavar="E",
+                   help="with --release: the exercises handed out (e.g. E1 E2); the others' functions are not "
+                        "withheld, as for exercises whose deadline has passed")
     p.set_defaults(main=main)
     return p
 
 
 def main(args):
     if args.release:
-        print(f"wrote the release {release(args.release, args.source)}")
+        print(f"wrote the release {release(args.release, args.source, args.exercises)}")
         return 0
     for p in assign(args.source, args.out):
         print(f"wrote {p}")

@@ -169,21 +169,25 @@ def _grade_in(kernel, ex, deadline, row):
 
 
 def _run_cells(cells, work, timeout, t0, row, start):
-    """Execute ``cells`` (``(index, source)`` pairs) in a fresh kernel in folder ``work`` until
-    ``t0 + timeout``. A cell that had to be killed (or killed its kernel) is left out and the notebook
-    runs again in a new kernel, until ``t0 + timeout + RERUN_SHARE * OVERRUN``: in a re-run, a cell that
-    ran before may take twice its time and five seconds more, and a cell not yet timed at most half of
-    the time left after those, so that a second (or third) hanging cell leaves time for the others.
-    Notes in ``row`` each cell's error, time-out or skip; returns the live kernel (or None if none starts)."""
+    """Execute ``cells`` (``(index, source)`` pairs) in a fresh kernel in folder ``work`` within the
+    time-out (a cell still running at ``t0 + timeout - INTERRUPT_GRACE`` is interrupted, and killed if it
+    does not stop). A cell that had to be killed (or killed its kernel) is left out and the notebook runs
+    again in a new kernel, until ``t0 + timeout + RERUN_SHARE * OVERRUN``. In a re-run a cell that ran
+    before may take twice its time and five seconds more; a cell not yet timed at most half of what is
+    left once the cells after it that were timed, and one more re-run (a kernel's start, the timed cells
+    before it, an interrupt's grace), are paid for (all that is left where no re-run is affordable any more):
+    so a second or third hanging cell still leaves time for the others. Notes in ``row`` each cell's error, time-out or skip; returns the live kernel (or None)."""
     skipped, notes, took = [], {}, {}
-    end, rerun = t0 + timeout, False
+    end, rerun, started = t0 + timeout - INTERRUPT_GRACE, False, 0.0
     while True:
+        t_start = time.time()
         try:
             kernel = Kernel(work, **start, start_timeout=min(START_TIMEOUT, max(1.0, end - time.time())))
         except Exception as err:  # the kernel could not start
             row["errors"].append(f"the kernel stopped: {type(err).__name__}: {str(err)[:300]}")
             row["status"] = "kernel died"
             return None
+        started = max(started, time.time() - t_start)
         notes = {i: note for i, note in notes.items() if i in skipped}
         again = False
         for n, (i, source) in enumerate(cells):
@@ -191,10 +195,15 @@ def _run_cells(cells, work, timeout, t0, row, start):
                 continue
             left = end - time.time()
             if rerun:
-                known = sum(2 * took[j] + 5 for j, _ in cells[n + 1:] if j in took and j not in skipped)
-                cap = 2 * took[i] + 5 if i in took else 0.5 * (left - known)
+                cost = lambda part: sum(2 * took[j] + 5 for j, _ in part if j in took and j not in skipped)
+                again_cost = started + sum(took.get(j, 0.0) for j, _ in cells[:n] if j not in skipped) + INTERRUPT_GRACE + 1
+                spare = left - cost(cells[n + 1:]) - again_cost  # what is left once one more re-run is paid for
+                if i in took:
+                    cap = 2 * took[i] + 5
+                else:  # half of the spare time; where no re-run is affordable any more, all there is
+                    cap = 0.5 * spare if spare > 2 else left - cost(cells[n + 1:])
                 left = min(left, max(1.0, cap))
-            if left <= 1:
+            if left <= 0.5:
                 notes[i] = ("time-out", f"cell {i} not run: the time-out of {timeout} s ran out")
                 continue
             t_cell = time.time()

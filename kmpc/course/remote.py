@@ -189,8 +189,14 @@ _HANDLES = []
 
 
 def _where(tb):
-    """The function and line of the last frame of the student's code in traceback ``tb``."""
-    frames = [f for f in traceback.extract_tb(tb) if f.filename != REMOTE_FILE and "kmpc/course/" not in f.filename]
+    """The function and line of the last frame of the student's code in traceback ``tb`` (the package's
+    own frames, a withheld function's among them, and this module's left out)."""
+    import os
+    import sys
+    kmpc = sys.modules.get("kmpc")
+    package = os.path.dirname(os.path.abspath(kmpc.__file__)) + os.sep if getattr(kmpc, "__file__", None) else None
+    frames = [f for f in traceback.extract_tb(tb) if f.filename != REMOTE_FILE
+              and not (package and os.path.abspath(f.filename).startswith(package))]
     return [frames[-1].name, frames[-1].lineno] if frames else None
 
 

@@ -79,23 +79,28 @@ def _stub(node, message):
     return ast.fix_missing_locations(ast.copy_location(new, node))
 
 
-def withhold_source(text, names, exercise, module):
-    """The source ``text`` of ``module`` with each definition of ``names`` stubbed; the other lines as they are."""
+def withhold_source(text, names, module):
+    """The source ``text`` of ``module`` with each definition of ``names`` (``{qualname: exercises}``)
+    stubbed, its message naming the exercises that ask for it; the other lines as they are. A class and
+    one of its methods both named: the whole class is withheld."""
     tree = ast.parse(text)
     lines = text.splitlines(keepends=True)
+    whole = {q for q in names if "." not in q}
     spans = []
-    for qualname in names:
+    for qualname, exs in sorted(names.items()):
+        if "." in qualname and qualname.split(".")[0] in whole:
+            continue
         node = _find(tree, qualname)
         if node is None:
-            raise ValueError(f"exercises/checks/{exercise}.py withholds {module}.{qualname}, which the package "
+            raise ValueError(f"exercises/checks/{exs[0]}.py withholds {module}.{qualname}, which the package "
                              "does not define: fix WITHHELD")
+        asked = sorted(set(exs) | {e for q, es in names.items() if q.startswith(qualname + ".") for e in es},
+                       key=lambda e: int(e[1:]) if e[1:].isdigit() else 0)
         first = min([node.lineno] + [d.lineno for d in node.decorator_list])
         indent = " " * node.col_offset
-        stub = ast.unparse(_stub(node, MESSAGE.format(qualname=f"{module}.{qualname}", ex=exercise)))
+        stub = ast.unparse(_stub(node, MESSAGE.format(qualname=f"{module}.{qualname}", ex=" and ".join(asked))))
         spans.append((first, node.end_lineno, "".join(indent + line + "\n" for line in stub.splitlines())))
     for first, last, new in sorted(spans, reverse=True):
-        if any(f <= last and first <= l for f, l, _ in spans if (f, l) != (first, last)):
-            raise ValueError(f"{module}: withheld definitions overlap ({names})")
         lines[first - 1:last] = [new]
     out = "".join(lines)
     ast.parse(out)  # still a module
@@ -113,11 +118,10 @@ def withheld_package(exercises, dest):
     by_file = {}
     for ex in exercises:
         for module, names in declared(ex).items():
-            by_file.setdefault(_module_file(target, module), []).append((ex, module, names))
-    for path, entries in by_file.items():
-        text = path.read_text(encoding="utf-8")
-        for ex, module, names in entries:
-            text = withhold_source(text, names, ex, module)
-        path.write_text(text, encoding="utf-8")
+            entry = by_file.setdefault(_module_file(target, module), (module, {}))
+            for name in names:
+                entry[1].setdefault(name, []).append(ex)
+    for path, (module, names) in by_file.items():
+        path.write_text(withhold_source(path.read_text(encoding="utf-8"), names, module), encoding="utf-8")
     (dest / "build").mkdir()  # where a sandbox mounts the kernel's own compiled-model cache
     return dest
