@@ -1,4 +1,4 @@
-"""Command line: ``python -m kmpc reproduce|report|sensitivity|bench|clean|assign|grade``.
+"""Command line: ``python -m kmpc reproduce|report|sensitivity|bench|clean|assign|grade|book``.
 
 Each command is a module with ``add_parser(subparsers)`` (its options, ``set_defaults(main=main)``) and
 ``main(args)``; this module only builds the parser, checks the environment and dispatches. A command's module is
@@ -16,7 +16,7 @@ from .profiles import get_profile
 # each command and the module that defines it
 COMMANDS = {"reproduce": "kmpc.study.reproduce", "report": "kmpc.study.report", "sensitivity": "kmpc.study.sensitivity",
             "bench": "kmpc.study.bench", "clean": "kmpc.study.stages", "assign": "kmpc.course.assign",
-            "grade": "kmpc.course.grade"}
+            "grade": "kmpc.course.grade", "book": "kmpc.book.build"}
 
 
 def parser(argv=None):
