@@ -1,6 +1,7 @@
 """E6's checks: an experiment on the ensemble's composition (paper Sec. 6), on the active profile's
 cached stages (kmpc.study.stages)."""
 import functools
+import os
 
 import numpy as np
 
@@ -31,13 +32,17 @@ E6_VARIANTS = ("all five", "without the widest", "three models")
 E6_SS_RTOL = 1e-6   # the grader's closed loop is the notebook's, bitwise (deterministic compiled NMPC and plant)
 
 
-@functools.lru_cache(maxsize=None)
 def e6_stages():
-    """The quick-profile (or active profile's) cached stages E6 works on."""
-    from kmpc.study import stages
-    p = pendulum()
-    ens, _ = stages.trained_ensemble(p)
-    return dict(ens=ens, G=stages.ensemble_weights(p)["G"], tests=stages.test_trajectories(p))
+    """The stages E6 works on: the grader's data of this run where one is set (``$KMPC_COURSE_DATA``, the
+    file the kernels read: its models in an order of the run's own), else the profile's cached stages."""
+    from kmpc.course.problems import COURSE_DATA_VAR
+    return _e6_stages(os.environ.get(COURSE_DATA_VAR, ""))
+
+
+@functools.lru_cache(maxsize=None)
+def _e6_stages(data):
+    from kmpc.course.problems import stage_data
+    return stage_data(pendulum())
 
 
 def steady_state_error(system, run):
@@ -83,7 +88,7 @@ def hidden_runs(system, rng, n=2):
 
 
 @functools.lru_cache(maxsize=None)
-def _e6_closed_loops(members, alpha_bytes):
+def _e6_closed_loops(data, members, alpha_bytes):
     """The closed loops of E6's tasks under the package's NMPC of the ensemble of ``members`` with the
     weights ``alpha_bytes`` (float64), as the notebook runs them; cached per ensemble."""
     from kmpc.casadi_bridge import wide_mlp
@@ -99,7 +104,9 @@ def _e6_closed_loops(members, alpha_bytes):
 
 def e6_closed_loops(members, alpha):
     """:func:`_e6_closed_loops` of ``members`` (indices) and ``alpha`` (weights)."""
-    return _e6_closed_loops(tuple(int(j) for j in members), np.ascontiguousarray(alpha, dtype=float).tobytes())
+    from kmpc.course.problems import COURSE_DATA_VAR
+    return _e6_closed_loops(os.environ.get(COURSE_DATA_VAR, ""), tuple(int(j) for j in members),
+                            np.ascontiguousarray(alpha, dtype=float).tobytes())
 
 
 class E6Tests(ExerciseTest):

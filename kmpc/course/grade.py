@@ -330,15 +330,24 @@ def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None, trusted
         if any(_mentions(p, c, "E6") for p, c in kept):
             data_dir = run / "data"
             data_dir.mkdir()
-            prepare_data(data_dir)
+            prepare_data(data_dir, seed=secrets.randbelow(2 ** 31))
             context["data_dir"] = str(data_dir)
         _readable(run)
         tasks = [(p, timeout, context, c, k) for k, (p, c) in enumerate(kept)]
-        if jobs > 1 and len(tasks) > 1:
-            with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
-                rows = list(pool.map(_safe_execute, tasks))
-        else:
-            rows = [_safe_execute(t) for t in tasks]
+        before = os.environ.get(problems.COURSE_DATA_VAR)
+        if context.get("data_dir"):  # the checks in this process (and its workers) read the kernels' data
+            os.environ[problems.COURSE_DATA_VAR] = context["data_dir"]
+        try:
+            if jobs > 1 and len(tasks) > 1:
+                with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+                    rows = list(pool.map(_safe_execute, tasks))
+            else:
+                rows = [_safe_execute(t) for t in tasks]
+        finally:
+            if before is None:
+                os.environ.pop(problems.COURSE_DATA_VAR, None)
+            else:
+                os.environ[problems.COURSE_DATA_VAR] = before
     finally:
         _remove(run)
     rows += [_refused_row(p, why) for p, why in refused]
@@ -402,10 +411,22 @@ def review(out_dir, sheet=None):
     return rows
 
 
-def prepare_data(folder):
-    """Write the data the graded kernels read (E6's stages, plain arrays) into ``folder``, computed here."""
+def prepare_data(folder, seed=None):
+    """Write the data the graded kernels read (E6's stages, plain arrays) into ``folder``, computed here;
+    with ``seed``, the ensemble's models in an order drawn from it (never the committed one): the same
+    for every submission of a run (the grader's checks read this very file), other in every run."""
+    import numpy as np
+
     from ..systems import make_system
-    problems.export_stage_data(make_system("pendulum"), folder)
+    system = make_system("pendulum")
+    order = None
+    if seed is not None:
+        L = len(system.config.training.widths)
+        rng = np.random.default_rng(seed)
+        order = list(range(L))
+        while L > 1 and order == list(range(L)):
+            order = [int(i) for i in rng.permutation(L)]
+    return problems.export_stage_data(system, folder, order)
 
 
 def add_parser(subparsers):

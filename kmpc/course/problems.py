@@ -64,12 +64,32 @@ def stage_data(system):
     return dict(ens=ens, G=d["G"], tests=tests)
 
 
-def export_stage_data(system, folder):
+def reordered(ens, order):
+    """``ens`` (a :class:`kmpc.knode.KnodeEnsemble`) with its models in the order ``order`` (a permutation)."""
+    import torch
+
+    from ..knode import KnodeEnsemble
+
+    order = [int(i) for i in order]
+    if sorted(order) != list(range(ens.L)):
+        raise ValueError(f"order must be a permutation of 0..{ens.L - 1}, got {order}")
+    out = KnodeEnsemble(ens.nx, ens.nu, [ens.widths[i] for i in order], [ens.seeds[i] for i in order])
+    state = ens.state_dict()
+    per_model = ("W1", "b1", "W2", "b2", "mask")
+    out.load_state_dict({k: (v[torch.as_tensor(order)] if k in per_model else v).clone() for k, v in state.items()})
+    return out
+
+
+def export_stage_data(system, folder, order=None):
     """Write :func:`stage_data` of ``system`` (from :mod:`kmpc.study.stages`) as plain arrays to
-    ``folder/<system>_stages.npz``, for :func:`stage_data` to read in a graded kernel."""
+    ``folder/<system>_stages.npz``, for :func:`stage_data` to read in a graded kernel; with ``order``,
+    the ensemble's models (and the Gram matrix) in that order: the grader's hidden input, so that answers
+    computed on the committed order fail."""
     from ..study import stages
     ens, _ = stages.trained_ensemble(system)
-    data = dict(G=stages.ensemble_weights(system)["G"], tests=stages.test_trajectories(system))
+    data = dict(G=np.asarray(stages.ensemble_weights(system)["G"]), tests=stages.test_trajectories(system))
+    if order is not None:
+        ens, data["G"] = reordered(ens, order), data["G"][np.ix_(list(order), list(order))]
     arrays = {f"ens/{k}": v.detach().cpu().numpy() for k, v in ens.state_dict().items()}
     arrays.update(widths=np.array(ens.widths), seeds=np.array(ens.seeds), G=np.asarray(data["G"]),
                   n_tests=np.array(len(data["tests"])))
