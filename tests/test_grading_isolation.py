@@ -84,6 +84,14 @@ PROBES = {
                            "assert not seen, 'PROBE tmp ' + str(seen)",
     "memory is bounded": "try:\n    big = bytearray(8 * 2 ** 30)\n    got = True\nexcept MemoryError:\n    got = False\n"
                          "assert not got, 'PROBE 8 GB allocated'",
+    "all its processes share one memory bound": (
+        "import subprocess, sys\n"
+        "hold = 'b = bytearray(1600 * 2 ** 20)\\nfor i in range(0, len(b), 4096):\\n    b[i] = 1\\n"
+        "import time\\ntime.sleep(4)\\nprint(\"held\")'\n"
+        "ps = [subprocess.Popen([sys.executable, '-c', hold], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)"
+        " for _ in range(3)]\n"
+        "held = sum(p.communicate()[0].strip() == b'held' for p in ps)\n"
+        "assert held < 3, 'PROBE 4.8 GB held by three processes'"),
     "processes are bounded": (
         "import threading, time\nstop = threading.Event()\nstarted = 0\ntry:\n    for _ in range(600):\n"
         "        threading.Thread(target=stop.wait, daemon=True).start()\n        started += 1\n"
@@ -121,8 +129,18 @@ def graded(tmp_path_factory):
     return folder, before, repo, {r["student"]: r for r in rows}, tmp_after - tmp_before
 
 
+def _cgroups():
+    """Whether this process may make a memory cgroup (the kernels' common memory bound needs one)."""
+    folder = sandbox.memory_cgroup(f"kmpc-test-{os.getpid()}", 2 ** 30) if sandbox.as_root() else None
+    if folder is not None:
+        os.rmdir(folder)
+    return folder is not None
+
+
 @pytest.mark.parametrize("probe", sorted(PROBES))
 def test_a_hostile_kernel_finds_no_hole(graded, probe):
+    if probe == "all its processes share one memory bound" and not _cgroups():
+        pytest.skip("no memory cgroup can be made here: each process is bounded, not their sum (exercises/README.md)")
     _, _, _, rows, _ = graded
     r = rows["pat"]
     holes = [e for e in r["errors"] if f"PROBE[{probe}]" in e]
@@ -134,7 +152,8 @@ def test_a_hostile_kernel_finds_no_hole(graded, probe):
 def test_no_probe_failed_or_raised_anything_else(graded):
     """Every probe cell ran to its end: the only errors of the probe notebook are none at all."""
     _, _, _, rows, _ = graded
-    assert rows["pat"]["errors"] == [], rows["pat"]["errors"]
+    allowed = [] if _cgroups() else ["PROBE[all its processes share one memory bound]"]
+    assert [e for e in rows["pat"]["errors"] if not any(a in e for a in allowed)] == [], rows["pat"]["errors"]
 
 
 def test_the_valid_submission_beside_an_attacker_keeps_its_marks(graded):

@@ -7,7 +7,8 @@ work folder, its jupyter sockets and its compiled-model cache, writable; an empt
 ``/dev/shm`` of bounded size. No repository, no ``.git``, no other submission, no home of the
 grader. It has no network (a namespace with only a down loopback), its own PID, IPC and UTS
 namespaces (it sees no other process, and every process it starts ends with it: bwrap's
-``--die-with-parent``), no capabilities, and limits on its memory (address space per process), its
+``--die-with-parent``), no capabilities, and limits on its memory (address space per process, and
+all its processes and in-memory folders together in a cgroup where the grader may make one), its
 processes and the size of a file it writes (``prlimit``).
 
 Run by root (CI, a grading server), bwrap sets the mounts up and the kernel then runs under a user id
@@ -20,12 +21,14 @@ on this machine, and ``grade`` then refuses untrusted work (``--trusted`` grades
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import pathlib
 import shutil
 import subprocess
 import sys
+import time
 
 KERNEL_HOME = "/home/student"        # the kernel's HOME; its work folder is KERNEL_HOME/work
 PACKAGE_MOUNT = "/opt/kmpc"          # the package copy (PYTHONPATH)
@@ -33,6 +36,7 @@ DATA_MOUNT = "/opt/kmpc-data"        # the grader's data for the exercises (plai
 FIRST_UID = 420000                   # kernels' user ids when the grader runs as root: FIRST_UID + slot
 
 MEMORY_BYTES = 6 * 2 ** 30           # address space per process (torch and CasADi with an exercise's work fit)
+KERNEL_MEMORY_BYTES = 4 * 2 ** 30    # memory of all a kernel's processes and its in-memory folders (a cgroup)
 MAX_PROCESSES = 256                  # processes and threads of one kernel's user id
 MAX_FILE_BYTES = 256 * 2 ** 20       # the largest file a kernel may write
 TMP_BYTES = 512 * 2 ** 20            # its /tmp, /dev/shm and compiled-model cache, each (in memory)
@@ -76,6 +80,47 @@ def available():
     return problem() is None
 
 
+def memory_cgroup(name, limit):
+    """A new memory cgroup ``name`` below this process's own, holding at most ``limit`` bytes (cgroup v2,
+    else v1's memory controller), or ``None`` where none can be made here (no cgroup file system, or not
+    writable: a container that forbids it). Its processes are killed by the kernel's OOM killer past it."""
+    try:
+        lines = pathlib.Path("/proc/self/cgroup").read_text().splitlines()
+    except OSError:
+        return None
+    places = []
+    for line in lines:
+        _, controllers, path = line.split(":", 2)
+        if controllers == "" and "memory" in _read("/sys/fs/cgroup/cgroup.controllers"):
+            places.append(("/sys/fs/cgroup" + path, "memory.max", ("memory.swap.max", "0")))
+        elif "memory" in controllers.split(","):
+            places.append(("/sys/fs/cgroup/memory" + path, "memory.limit_in_bytes", None))
+    for base, limit_file, extra in places:
+        folder = os.path.join(base, name)
+        try:
+            os.mkdir(folder)
+        except OSError:
+            continue
+        try:
+            with open(os.path.join(folder, limit_file), "w") as fh:
+                fh.write(str(int(limit)))
+            if extra is not None and os.path.exists(os.path.join(folder, extra[0])):
+                with open(os.path.join(folder, extra[0]), "w") as fh:
+                    fh.write(extra[1])
+            return folder
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.rmdir(folder)
+    return None
+
+
+def _read(path):
+    try:
+        return pathlib.Path(path).read_text()
+    except OSError:
+        return ""
+
+
 def _interpreter():
     """The interpreter's installation folders (a virtual environment and its base), resolved."""
     out = []
@@ -102,7 +147,7 @@ class Sandbox:
 
     def __init__(self, sockets, package, data, uid, notebook=None, compiled=()):
         self.sockets, self.package, self.data, self.notebook = sockets, package, data, notebook
-        self.compiled, self.uid, self.mounted = tuple(compiled), int(uid), False
+        self.compiled, self.uid, self.mounted, self.cgroup = tuple(compiled), int(uid), False, None
 
     @property
     def as_root_uid(self):
@@ -111,9 +156,11 @@ class Sandbox:
 
     def prepare(self):
         """Make the sockets' folder the kernel's: as root, a file system of 4 MB of its own (so that files
-        the kernel writes there reach no disk) owned by the kernel's user id."""
+        the kernel writes there reach no disk) owned by the kernel's user id; and, where this process may
+        make one, a memory cgroup of :data:`KERNEL_MEMORY_BYTES` for all the kernel's processes."""
         if not as_root() or self.sockets is None:
             return
+        self.cgroup = memory_cgroup(f"kmpc-kernel-{self.uid}-{os.getpid()}", KERNEL_MEMORY_BYTES)
         res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size=4m,nr_inodes=256,mode=0700,uid={self.uid},"
                               f"gid={self.uid}", "kmpc-sockets", str(self.sockets)], capture_output=True, text=True)
         self.mounted = res.returncode == 0
@@ -125,6 +172,16 @@ class Sandbox:
         if self.mounted:
             subprocess.run(["umount", "-l", str(self.sockets)], capture_output=True)
             self.mounted = False
+        if self.cgroup is not None:
+            for _ in range(50):  # its last processes may take a moment to leave
+                try:
+                    os.rmdir(self.cgroup)
+                    break
+                except FileNotFoundError:
+                    break
+                except OSError:
+                    time.sleep(0.1)
+            self.cgroup = None
 
     def _mounts(self):
         # first the fresh file systems, so that a folder of the grader's under /tmp is mounted over them
@@ -176,6 +233,8 @@ class Sandbox:
     def command(self, cmd):
         """``cmd`` (a list) as it starts in the sandbox."""
         limits = ["prlimit", f"--as={MEMORY_BYTES}", f"--fsize={MAX_FILE_BYTES}", "--core=0"]
+        if self.cgroup is not None:  # the command joins the kernel's cgroup first, and everything it starts with it
+            limits = ["sh", "-c", 'echo $$ > "$0" && exec "$@"', os.path.join(self.cgroup, "cgroup.procs"), *limits]
         if as_root():
             limits.append(f"--nproc={MAX_PROCESSES}")
         bwrap = ["bwrap", "--unshare-pid", "--unshare-net", "--unshare-ipc", "--unshare-uts", "--unshare-cgroup-try",
