@@ -23,6 +23,10 @@ AFTER = ('E1', 'E2', 'E3', 'E5')
 # simplex weights (kmpc.ensemble.exact_weights: E3's step, here a given tool), the prediction MSE
 # (kmpc.metrics.prediction_mse) and the package's NMPC and closed loop (kmpc.simulation.controller,
 # closed_loop: E5's step, here the controller being compared). E6's tests use no kernel-side factory.
+# the case studies whose stages (kmpc.study.stages: the trained ensemble, G, the test trajectories) the
+# notebook reads: the grader computes them and hands them to the kernel as plain arrays (kmpc.course.problems)
+STAGE_DATA = ("pendulum",)
+
 WITHHELD = {
     "kmpc.metrics": ("steady_state_error",),
     "kmpc.study.sensitivity": ("closed_loop_summary",),

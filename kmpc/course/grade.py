@@ -22,7 +22,7 @@ from concurrent.futures import ProcessPoolExecutor
 from ..profiles import ROOT
 from . import problems, report, sandbox
 from .bridge import KernelNamespace, KernelStopped
-from .grader import max_points, run_tests, zero_results
+from .grader import load_checks, max_points, run_tests, zero_results
 from .kernel import INTERRUPT_GRACE, REAP_TIMEOUT, START_TIMEOUT, Kernel
 from .withhold import withheld_package
 
@@ -326,11 +326,14 @@ def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None, trusted
     kept = [(p, c) for p, c in zip(paths, contents) if c is not None and len(c) <= MAX_NOTEBOOK_BYTES]
     run = pathlib.Path(tempfile.mkdtemp(prefix="kmpc-run-"))
     try:
-        context = dict(trusted=trusted, packages=_packages(kept, run))
-        if any(_mentions(p, c, "E6") for p, c in kept):
+        handed_in = _exercises_in(kept)
+        context = dict(trusted=trusted, packages={ex: str(withheld_package([ex], run / f"package-{ex}"))
+                                                  for ex in handed_in})
+        systems = sorted({s for ex in handed_in for s in getattr(load_checks(ex), "STAGE_DATA", ())})
+        if systems:  # the stages some exercise's notebook reads, computed here, handed over as plain arrays
             data_dir = run / "data"
             data_dir.mkdir()
-            prepare_data(data_dir, seed=secrets.randbelow(2 ** 31))
+            prepare_data(data_dir, seed=secrets.randbelow(2 ** 31), systems=systems)
             context["data_dir"] = str(data_dir)
         _readable(run)
         tasks = [(p, timeout, context, c, k) for k, (p, c) in enumerate(kept)]
@@ -359,12 +362,8 @@ def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None, trusted
     return rows
 
 
-def _mentions(path, content, ex):
-    return ex in pathlib.Path(path).name or f'"{ex}"'.encode() in content
-
-
-def _packages(kept, run):
-    """``{exercise: folder}``: for each exercise handed in, a copy of the package with its steps withheld."""
+def _exercises_in(kept):
+    """The exercises (with a check file) the notebooks ``[(path, bytes)]`` belong to, in order."""
     import nbformat
 
     found = set()
@@ -373,10 +372,8 @@ def _packages(kept, run):
             found.add(exercise_of(nbformat.reads(c.decode("utf-8"), as_version=4), p))
         except Exception:
             continue
-    out = {}
-    for ex in sorted(e for e in found if e in max_points()):
-        out[ex] = str(withheld_package([ex], run / f"package-{ex}"))
-    return out
+    known = max_points()
+    return sorted(e for e in found if e in known)
 
 
 def _readable(folder):
@@ -411,22 +408,24 @@ def review(out_dir, sheet=None):
     return rows
 
 
-def prepare_data(folder, seed=None):
-    """Write the data the graded kernels read (E6's stages, plain arrays) into ``folder``, computed here;
-    with ``seed``, the ensemble's models in an order drawn from it (never the committed one): the same
-    for every submission of a run (the grader's checks read this very file), other in every run."""
+def prepare_data(folder, seed=None, systems=("pendulum",)):
+    """Write the data the graded kernels read (the stages of ``systems`` that a check file's ``STAGE_DATA``
+    names, plain arrays) into ``folder``, computed here; with ``seed``, each ensemble's models in an order
+    drawn from it (never the committed one): the same for every submission of a run (the grader's checks
+    read these very files), other in every run."""
     import numpy as np
 
     from ..systems import make_system
-    system = make_system("pendulum")
-    order = None
-    if seed is not None:
-        L = len(system.config.training.widths)
-        rng = np.random.default_rng(seed)
-        order = list(range(L))
-        while L > 1 and order == list(range(L)):
-            order = [int(i) for i in rng.permutation(L)]
-    return problems.export_stage_data(system, folder, order)
+    rng = np.random.default_rng(seed)
+    for name in systems:
+        system = make_system(name)
+        order = None
+        if seed is not None:
+            L = len(system.config.training.widths)
+            order = list(range(L))
+            while L > 1 and order == list(range(L)):
+                order = [int(i) for i in rng.permutation(L)]
+        problems.export_stage_data(system, folder, order)
 
 
 def add_parser(subparsers):
@@ -457,5 +456,6 @@ def main(args):
     for r in rows:
         print(f"{r['file']}: {r['exercise']} {r['points']:g} / {r['max_points']:g} ({r['status']}, {r['seconds']:g} s)")
     out = pathlib.Path(args.out or args.folder)
-    print(f"reports in {out}: grades.md, grades.csv, lms.csv, feedback/, reviews.csv (answers to read), grades.json")
+    print(f"reports in {out}: grades.md, grades.csv, lms.csv, feedback/, reviews.csv (answers to read), "
+          "similarities.md, grades.json")
     return 0
