@@ -155,11 +155,13 @@ def gamma_slider(margins, largest, gamma=0.01, paper_gamma=0.01, span=(1e-3, 10.
     lo, hi = np.log10(span[0]), np.log10(span[1])
     gammas = np.logspace(lo, hi, grid)
     share = np.array([[np.mean(m > 1e-12) for m in margins(float(g))[1:]] for g in gammas])
+    n = len(margins(float(gamma))[1])
+    shown = np.sort(np.random.default_rng(0).permutation(n)[:min(n, 1500)])  # the samples drawn as dots
     art = {}
 
     def setup(fig):
         axes = fig.subplots(1, 3, width_ratios=[1, 1, 1.25],
-                            gridspec_kw=dict(left=0.06, right=0.99, bottom=0.14, top=0.9, wspace=0.45))
+                            gridspec_kw=dict(left=0.06, right=0.99, bottom=0.14, top=0.9, wspace=0.62))
         for ax, key, name in [(axes[0], "d", "(d): p(f(x, v(x))) / gamma - 1"), (axes[1], "e", "(e): p(f) - p(x) + q")]:
             sc = ax.scatter([0.0], [0.0], c=[0.0], s=5, cmap="viridis")
             bad = ax.scatter([], [], s=16, marker="x", color="crimson", label="fails")
@@ -190,8 +192,8 @@ def gamma_slider(margins, largest, gamma=0.01, paper_gamma=0.01, span=(1e-3, 10.
         for key, m in [("d", d / gamma), ("e", e)]:
             ax, sc, bad, cb = art[key]
             fails = (d if key == "d" else e) > 1e-12
-            sc.set_offsets(E[:, :2])
-            sc.set_array(m)
+            sc.set_offsets(E[shown, :2])  # a fixed share of the samples, for a light picture; every failing one
+            sc.set_array(m[shown])
             sc.set_clim(float(m.min()), float(max(m.max(), m.min() + 1e-300)))
             bad.set_offsets(E[fails, :2] if fails.any() else np.empty((0, 2)))
             pad = 0.08 * np.ptp(E[:, :2], axis=0)
