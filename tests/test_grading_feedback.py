@@ -9,9 +9,7 @@ import difflib
 import pathlib
 
 import nbformat
-import numpy as np
 import pytest
-import torch
 
 from kmpc.course.assign import solution_split
 from kmpc.course.grade import grade

@@ -22,8 +22,7 @@ from ..profiles import ROOT
 
 SOURCE_DIR = ROOT / "exercises" / "source"
 STUDENT_DIR = ROOT / "exercises" / "student"
-BEGIN, END, DEFAULT = "# BEGIN SOLUTION", "# END SOLUTION", "# STUDENT DEFAULT:"
-STUDENT_MARK = "# YOUR CODE HERE"
+from .checks import BEGIN, DEFAULT, END, STUDENT_MARK  # noqa: F401 (the markers, named here too)
 EXERCISE_NAME = re.compile(r"(E\d+)_")
 
 
@@ -220,13 +219,13 @@ def release(dest, source_dir=SOURCE_DIR, exercises=None):
 
 def after(exercise):
     """The exercises whose steps ``exercise``'s notebook uses from the package (its check file's ``AFTER``)."""
-    from .grader import load_checks
+    from .checks import load_checks
     return tuple(getattr(load_checks(exercise), "AFTER", ()))
 
 
 def waves():
     """The exercises in release waves: each wave's notebooks use only steps of earlier waves."""
-    from .grader import exercises
+    from .checks import exercises
 
     left, done, out = list(exercises()), set(), []
     while left:

@@ -24,7 +24,7 @@ MESSAGE = ("{qualname} is withheld in this copy of the package: it is what exerc
 
 def declared(exercise):
     """``{module: (name, ...)}`` that ``exercise`` withholds: its check file's ``WITHHELD`` (empty if none)."""
-    from .grader import load_checks
+    from .checks import load_checks
 
     withheld = getattr(load_checks(exercise), "WITHHELD", {})
     if not isinstance(withheld, dict) or not all(isinstance(v, (tuple, list)) for v in withheld.values()):
