@@ -453,7 +453,7 @@ def test_the_sliders_move_in_jupyterlab(jupyterlab, tmp_path):
         page.wait_for_function(CHANGED, arg=[0, before[0][0]], timeout=60_000)
         gamma_handle = handles.nth(handles.count() - 1)
         gamma_handle.focus()
-        for _ in range(40):
+        for _ in range(10):  # ten steps of the log slider: gamma from 0.01 to about 0.016
             page.keyboard.press("ArrowRight")
         page.wait_for_function(CHANGED, arg=[1, before[0][1]], timeout=60_000)
         after = [captions.nth(i).inner_text() for i in range(2)], [images.nth(i).get_attribute("src") for i in range(2)]

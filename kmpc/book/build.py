@@ -255,8 +255,20 @@ def paper_sections(first_cell, name):
     return SENTENCE_END.split(paper_paragraph(first_cell, name), maxsplit=1)[0].rstrip(".")
 
 
+GREEK = {"alpha": "α", "beta": "β", "gamma": "γ", "delta": "δ", "epsilon": "ε", "theta": "θ", "lambda": "λ",
+         "mu": "μ", "rho": "ρ", "sigma": "σ", "tau": "τ", "phi": "φ", "omega": "ω", "Delta": "Δ", "top": "ᵀ",
+         "le": "≤", "leq": "≤", "ge": "≥", "geq": "≥", "in": "∈", "sum": "Σ", "approx": "≈", "times": "×"}
+
+
+def _tex_plain(tex):
+    """TeX of inline math as plain text, roughly, for an alt text: Greek letters as letters, markup dropped."""
+    tex = re.sub(r"\\(?:mathcal|mathbb|mathrm|hat|bar|tilde|operatorname|text|mathbf)\s*", "", tex)
+    tex = re.sub(r"\\([A-Za-z]+)", lambda m: GREEK.get(m.group(1), m.group(1)), tex)
+    return re.sub(r"[{}]", "", tex).replace("\\", "")
+
+
 def _plain(text):
-    text = re.sub(r"\$([^$]*)\$", r"\1", text)
+    text = re.sub(r"\$([^$]*)\$", lambda m: _tex_plain(m.group(1)), text)
     text = re.sub(r"[*`]", "", text)
     text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", text)
     return " ".join(text.split())
@@ -278,9 +290,10 @@ def figure_alt(cells, index, where):
             continue
         text = "".join(c["source"])
         if not see:
-            m = re.search(r"\*\*What to see[^*]*\*\*\s*(.+?)(?:\n\s*\n|\Z)", text, re.S)
-            if m:
-                see = _plain(m.group(1))
+            found = re.findall(r"\*\*What to see[^*]*\*\*\s*(.+?)(?:\n\s*\n|\Z)", text, re.S)
+            if found:  # the last one: the nearest to the figure
+                see = _plain(found[-1])
+                see = see[:1].upper() + see[1:]
         h = re.findall(r"^#{1,3}\s+(.+)$", text, re.M)
         if h:
             heading = _plain(h[-1])
@@ -481,6 +494,8 @@ def build(root=ROOT, out=None, rev=None, clean=False, quiet=True):
     stage_dir.mkdir(parents=True, exist_ok=True)
     site, written = stage(Source(root, rev), stage_dir)
     sphinx(stage_dir, out_dir, doctrees, quiet)
+    for p in (out_dir / "_static").rglob("*.map"):  # the theme's source maps: for debugging its scripts only
+        p.unlink()
     size = sum(p.stat().st_size for p in out_dir.rglob("*") if p.is_file())
     return dict(out=out_dir, pages=list(site.docs.values()), written=written, seconds=time.perf_counter() - t0,
                 bytes=size)
