@@ -269,7 +269,7 @@ def crawl(server, tmp_path_factory):
         page.set_viewport_size({"width": 1280, "height": 900})
         log.clear()
         page.goto(server + "search.html?q=terminal+set", wait_until="load")
-        page.wait_for_selector("#search-results ul.search li a", timeout=60_000)
+        page.wait_for_function("() => document.body.innerText.includes('Search finished')", timeout=60_000)
         results = page.eval_on_selector_all("#search-results ul.search li a", "els => els.map(a => a.href)")
         search = dict(results=results, log=list(log))
         ctx.close()

@@ -86,7 +86,7 @@ class SliderFigure:
         from IPython.display import display
 
         print(f"The slider{'s are' if len(self.controls) > 1 else ' is'} {LIVE}. A static page shows the figure "
-              f"below: {self.title}.")
+              f"below: {self.title}.\nThere, {self.text}.")
         display(self.widget)
 
 
