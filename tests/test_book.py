@@ -174,7 +174,7 @@ def test_links_are_rewritten_for_the_site(tmp_path):
               metadata={}, nbformat=4, nbformat_minor=4)
     (tmp_path / "notebooks" / "01_a.ipynb").write_text(json.dumps(nb))
     readme = ("# R\n\n[speed](docs/speed.md), [params](kmpc/params.py), ![F1](figures/f.png), "
-              "`01_a` and `docs/speed.md`; notebook 01.\n\n```\n[x](docs/speed.md) `01_a`\n```\n")
+              "`01_a` and `docs/speed.md`; notebook 01, notebooks 01 and 02.\n\n```\n[x](docs/speed.md) `01_a`\n```\n")
     (tmp_path / "README.md").write_text(readme)
     site = Site(Source(tmp_path))
     out = rewrite_markdown(readme, "README.md", site)
@@ -183,6 +183,7 @@ def test_links_are_rewritten_for_the_site(tmp_path):
     assert "![F1](figures/f.png)" in out
     assert "[`01_a`](notebooks/01_a.ipynb)" in out and "[`docs/speed.md`](docs/speed.md)" in out
     assert "[notebook 01](notebooks/01_a.ipynb)" in out
+    assert "notebooks [01](notebooks/01_a.ipynb) and 02." in out  # the site has no notebook 02
     assert "```\n[x](docs/speed.md) `01_a`\n```" in out  # fenced code is left alone
     assert "[the README](../index.md)" in rewrite_markdown((tmp_path / "docs" / "speed.md").read_text(),
                                                           "docs/speed.md", site)

@@ -92,7 +92,7 @@ def pages(files):
 
 LINK = re.compile(r"(!?)\[([^\]]*)\]\(([^)\s]+)\)")
 CODE = re.compile(r"(?<![\[`])`([^`\n]+)`(?![`\]])")
-NB_MENTION = re.compile(r"\b([Nn]otebooks?) (0[1-9])\b")
+NB_MENTION = re.compile(r"\b([Nn]otebooks?) (0[1-9])((?:(?:, | and | or | to )0[1-9]\b)*)\b")
 FENCE = re.compile(r"^\s*(```|~~~)")
 
 
@@ -198,11 +198,17 @@ def _rewrite_line(line, repo, staged, site, prose_links):
             return m.group(0)
         return f"[`{word}`]({site.rel(staged, site.docs[name])})"
 
+    def number(nn, text):
+        name = site.by_number(nn)
+        return text if name is None or name == repo else f"[{text}]({site.rel(staged, site.docs[name])})"
+
     def mention(m):
-        name = site.by_number(m.group(2))
-        if name is None or name == repo:
-            return m.group(0)
-        return f"[{m.group(0)}]({site.rel(staged, site.docs[name])})"
+        word, first, more = m.groups()
+        if not more:  # "notebook 04": the words are the link
+            return number(first, f"{word} {first}")
+        # "notebooks 03 and 04": each number its link
+        rest = re.sub(r"0[1-9]", lambda k: number(k.group(0), k.group(0)), more)
+        return f"{word} {number(first, first)}{rest}"
 
     out = []
     for is_link, chunk in parts:
