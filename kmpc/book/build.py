@@ -59,9 +59,11 @@ class Source:
         except (OSError, subprocess.CalledProcessError) as err:
             if rev is not None:
                 raise SystemExit(f"python -m kmpc book: cannot read revision {rev!r} ({err})") from None
-            # not a git work tree (a release folder): every file under the root
-            self.files = sorted(p.relative_to(self.root).as_posix() for p in self.root.rglob("*")
-                                if p.is_file() and "build" not in p.relative_to(self.root).parts[:1])
+            # not a git work tree (a release folder): the files under the folders the book reads
+            found = [self.root / "README.md"]
+            for d in ("notebooks", "docs", "figures", "exercises"):
+                found += (self.root / d).rglob("*")
+            self.files = sorted(p.relative_to(self.root).as_posix() for p in found if p.is_file())
 
     def read(self, name):
         if self.rev is None:
