@@ -40,8 +40,15 @@ def check_environment():
         raise SystemExit(f"python -m kmpc: {err}") from None
 
 
+# the commands that compute the study's numbers: their processes pin the numeric libraries' instruction set
+STUDY_COMMANDS = ("reproduce", "sensitivity")
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
+    if next((a for a in argv if not a.startswith("-")), None) in STUDY_COMMANDS:
+        from .results import pin_numeric_paths
+        pin_numeric_paths()  # before the command's module loads torch
     args = parser(argv).parse_args(argv)
     check_environment()
     try:

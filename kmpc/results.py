@@ -30,7 +30,27 @@ def machine():
                     break
     except OSError:
         pass
-    return dict(cpu=cpu, simd=[x for x in ("avx2", "fma", "avx512f") if x in flags], cores=os.cpu_count())
+    out = dict(cpu=cpu, simd=[x for x in ("avx2", "fma", "avx512f") if x in flags], cores=os.cpu_count())
+    pinned = {k: os.environ[k] for k in NUMERIC_PATHS if os.environ.get(k)}
+    if pinned:  # the numeric libraries held to one instruction set, whatever this CPU has
+        out["pinned"] = pinned
+    return out
+
+
+# the variables that hold torch's kernels, MKL and OpenBLAS to one instruction set, and the values the study's
+# commands set where the CPU has AVX2 (the study was made on AVX2 machines: on a CPU with AVX-512, the pendulum's
+# numbers are then bitwise an AVX2 machine's; the quadrotor's compiled NMPC still follows the CPU)
+NUMERIC_PATHS = {"ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "AVX2", "OPENBLAS_CORETYPE": "Haswell"}
+
+
+def pin_numeric_paths():
+    """Set :data:`NUMERIC_PATHS` in this process's environment (before torch or numpy load; kept where already
+    set, and left unset on a CPU without AVX2), so that it and every kernel and worker it starts compute with
+    the instruction set the study was made with. Returns what is set."""
+    if "avx2" in machine()["simd"]:
+        for k, v in NUMERIC_PATHS.items():
+            os.environ.setdefault(k, v)
+    return {k: os.environ[k] for k in NUMERIC_PATHS if os.environ.get(k)}
 
 
 def clean(v):

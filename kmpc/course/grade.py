@@ -55,15 +55,14 @@ SLACK = INTERRUPT_GRACE + REAP_TIMEOUT
 KEPT_ENV = ("PATH", "LANG", "LC_ALL", "LC_CTYPE", "VIRTUAL_ENV", "KMPC_PROFILE", "KMPC_SEED")
 
 
-def _kernel_env(home, package, data):
-    """The kernel's environment: the interpreter's and the profile's variables, its own HOME and TMPDIR,
-    the package copy first on the path (``package``), the grader's stage data (``data``)."""
+def _kernel_env(home, tmp, package, data):
+    """The kernel's environment: the interpreter's and the profile's variables, its own HOME and TMPDIR
+    (``tmp``), the package copy first on the path (``package``), the grader's stage data (``data``)."""
     env = {k: os.environ[k] for k in KEPT_ENV if k in os.environ}
     if data:
         env[problems.COURSE_DATA_VAR] = str(data)
-    return dict(env, HOME=str(home), TMPDIR=str(home / "tmp") if not str(home).startswith(sandbox.KERNEL_HOME)
-                else "/tmp", MPLCONFIGDIR=str(home / ".matplotlib"), PYTHONPATH=str(package),
-                PYTHONNOUSERSITE="1", KMPC_PROGRESS="0", MPLBACKEND="Agg")
+    return dict(env, HOME=str(home), TMPDIR=str(tmp), MPLCONFIGDIR=str(home / ".matplotlib"),
+                PYTHONPATH=str(package), PYTHONNOUSERSITE="1", KMPC_PROGRESS="0", MPLBACKEND="Agg")
 
 
 def _remove(folder):
@@ -124,9 +123,10 @@ def execute_submission(path, timeout=600, context=None, content=None, slot=0):
         if context.get("trusted"):  # no sandbox: the kernel works in a folder of this process's
             home = private / "home"
             work = home / "work"
-            work.mkdir(parents=True)
+            for d in (work, home / "tmp"):
+                d.mkdir(parents=True)
             (work / path.name).write_bytes(content)
-            env = _kernel_env(home, package, data)
+            env = _kernel_env(home, home / "tmp", package, data)
         else:
             copy = private / "notebook" / path.name
             copy.parent.mkdir()
@@ -137,7 +137,7 @@ def execute_submission(path, timeout=600, context=None, content=None, slot=0):
                                   notebook=copy, compiled=_compiled_models())
             box.prepare()
             work = private  # the host folder the kernel's command starts in; inside, its own work folder
-            env = _kernel_env(pathlib.PurePosixPath(sandbox.KERNEL_HOME), sandbox.PACKAGE_MOUNT,
+            env = _kernel_env(pathlib.PurePosixPath(sandbox.KERNEL_HOME), "/tmp", sandbox.PACKAGE_MOUNT,
                               data and sandbox.DATA_MOUNT)
         start = dict(env=env, sandbox=box, sockets_dir=sockets, log=private / "kernel.log")
         cells = [(i, _graded_source(c)) for i, c in enumerate(nb.cells) if c.cell_type == "code"]

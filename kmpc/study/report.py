@@ -181,7 +181,8 @@ def run_lines(results):
         stages_s = f"{run['prediction_stages_seconds']:.0f} s" if "prediction_stages_seconds" in run else "-"
         nbs = ", ".join(k[:2] for k in run.get("notebook_seconds", {})) or "-"
         v, m = d.get("versions", {}), d.get("machine")
-        cpu = f"{m['cpu']} ({', '.join(m['simd']) or 'no AVX'})" if m else "not recorded"
+        pinned = f"; pinned to {m['pinned']['ATEN_CPU_CAPABILITY']}" if m and "ATEN_CPU_CAPABILITY" in m.get("pinned", {}) else ""
+        cpu = f"{m['cpu']} ({', '.join(m['simd']) or 'no AVX'}{pinned})" if m else "not recorded"
         lines.append(f"| {s} | `{made_by({s: d})}` | {d.get('profile')} | {wall} | {stages_s} | {nbs} | {cpu} | "
                      f"{v.get('casadi')} | {v.get('torch')} | {v.get('control')} | {v.get('numpy')} | {v.get('python')} |")
     return lines + ["", "A whole run's wall time includes its prediction stages (data, ensembles, weights and test sets of "
