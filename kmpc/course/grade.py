@@ -392,8 +392,9 @@ def _earlier(out_dir):
 
 def _merge(old, new):
     """``old`` rows with those of the files in ``new`` replaced (new files appended), in file order."""
-    fresh = {str(pathlib.Path(r["file"]).resolve()): r for r in new}
-    kept = [r for r in old if str(pathlib.Path(r["file"]).resolve()) not in fresh]
+    where = lambda r: os.path.abspath(r["file"])  # a link is its own file here, not its target's
+    fresh = {where(r): r for r in new}
+    kept = [r for r in old if where(r) not in fresh]
     return sorted(kept + list(fresh.values()), key=lambda r: str(r["file"]))
 
 
