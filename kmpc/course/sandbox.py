@@ -121,7 +121,7 @@ def _read(path):
         return ""
 
 
-def _interpreter():
+def interpreter_folders():
     """The interpreter's installation folders (a virtual environment and its base), resolved."""
     out = []
     for p in (sys.prefix, sys.base_prefix, os.path.dirname(os.path.realpath(sys.executable))):
@@ -205,7 +205,7 @@ class Sandbox:
             if os.path.exists(f"/etc/{name}"):
                 parents(f"/etc/{name}")
                 args.extend(["--ro-bind", f"/etc/{name}", f"/etc/{name}"])
-        for d in _interpreter():
+        for d in interpreter_folders():
             if not any(d.is_relative_to(s) for s in SYSTEM if os.path.isdir(s) and not os.path.islink(s)):
                 parents(d)
                 args.extend(["--ro-bind", str(d), str(d)])
