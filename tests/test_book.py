@@ -30,7 +30,7 @@ from pathlib import Path
 
 import pytest
 
-from kmpc.book.build import NOTEBOOK, OUT, STAGE, Site, Source, build, rewrite_markdown, stage
+from kmpc.book.build import OUT, STAGE, Site, Source, build, rewrite_markdown, stage
 
 ROOT = Path(__file__).resolve().parent.parent
 SITE = ROOT / OUT

@@ -11,7 +11,6 @@ import pathlib
 import textwrap
 
 import casadi as ca
-import control
 import nbformat
 import numpy as np
 import pytest

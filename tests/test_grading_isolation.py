@@ -3,7 +3,7 @@
 A probe notebook asserts, cell by cell, what a hostile kernel would try (each failed assert is listed
 in its row's errors, so a hole shows by name); an attacker tries to damage its neighbour and the
 repository while a valid submission is graded beside it. Needs bubblewrap: where it is missing the tests
-skip, and fail where ``KMPC_REQUIRE_SANDBOX=1`` (CI) says it must be there."""
+skip, and fail where ``KMPC_REQUIRE_SANDBOX=1`` (CI) says it must be there (the root conftest.py)."""
 import os
 import pathlib
 import subprocess
@@ -19,15 +19,6 @@ from kmpc.course.grade import grade
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SOURCE, STUDENT = ROOT / "exercises" / "source", ROOT / "exercises" / "student"
-
-
-def require_sandbox():
-    if sandbox.available():
-        return
-    why = f"no sandbox on this machine: {sandbox.problem()}"
-    if os.environ.get("KMPC_REQUIRE_SANDBOX"):
-        pytest.fail(why + " (KMPC_REQUIRE_SANDBOX is set: the isolation tests must run here)")
-    pytest.skip(why)
 
 
 def _notebook(dest, ex, source_dir, cells=()):
@@ -109,7 +100,6 @@ PROBES = {
 
 @pytest.fixture(scope="module")
 def graded(tmp_path_factory):
-    require_sandbox()
     folder = tmp_path_factory.mktemp("isolation")
     probe_cells = [f"# {name}\n{code.replace('PROBE', f'PROBE[{name}]')}" for name, code in PROBES.items()]
     _notebook(folder / "pat" / "E1.ipynb", "E1", STUDENT, probe_cells)
@@ -180,7 +170,6 @@ def test_every_temporary_folder_is_removed(graded):
 def test_no_process_of_a_submission_outlives_its_grading(tmp_path):
     """A process the notebook starts in a session of its own (out of the kernel's process group) ends with
     the kernel: the sandbox's PID namespace takes every process of the submission with it."""
-    require_sandbox()
     marker = "sleep 4711.25"  # an unusual duration names the process
     _notebook(tmp_path / "E1_daemon.ipynb", "E1", SOURCE,
               [f"import subprocess\nsubprocess.Popen(['setsid', *{marker.split()!r}])"])
@@ -193,7 +182,6 @@ def test_no_process_of_a_submission_outlives_its_grading(tmp_path):
 
 
 def test_links_and_special_files_are_refused_with_a_row_that_says_so(tmp_path):
-    require_sandbox()
     (tmp_path / "ann").mkdir()
     real = _notebook(tmp_path / "ann" / "E1.ipynb", "E1", STUDENT)
     (tmp_path / "ben").mkdir()

@@ -17,7 +17,6 @@ Any Sphinx warning fails the build.
 """
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 import os
@@ -398,7 +397,7 @@ def toctree(caption, entries, hidden=True):
     if not entries:
         return ""
     opts = [":hidden:"] if hidden else []
-    return "\n".join(["", f"```{{toctree}}", *opts, f":caption: {caption}", ":maxdepth: 1", "",
+    return "\n".join(["", "```{toctree}", *opts, f":caption: {caption}", ":maxdepth: 1", "",
                       *[posixpath.splitext(e)[0] for e in entries], "```", ""])
 
 

@@ -195,7 +195,6 @@ def release(dest, source_dir=SOURCE_DIR, exercises=None):
             raise SystemExit(f"exercises/checks/{ex}.py has no FORM: the release's public check needs it")
     dest.mkdir(parents=True)
     withheld_package(chosen, dest)
-    shutil.rmtree(dest / "build")  # the sandbox's mount point; a student's own run makes it again
     for name in PACKAGE_FILES:
         if (ROOT / name).exists():
             shutil.copyfile(ROOT / name, dest / name)

@@ -17,6 +17,7 @@ import shutil
 import stat
 import tempfile
 import time
+import unittest.mock
 from concurrent.futures import ProcessPoolExecutor
 
 from ..profiles import ROOT
@@ -96,8 +97,7 @@ def execute_submission(path, timeout=600, context=None, content=None, slot=0):
 
     path = pathlib.Path(path)
     t0 = time.time()
-    row = dict(file=str(path), exercise=None, points=0.0, max_points=0.0, seconds=0.0, status="ok",
-               tests=[], errors=[])
+    row = _row(path, "ok")
     context = context or {}
     try:
         content = path.read_bytes() if content is None else content
@@ -281,9 +281,10 @@ def _read(path):
 MAX_NOTEBOOK_BYTES = 64 * 2 ** 20
 
 
-def _refused_row(path, why):
-    return dict(file=str(path), exercise=None, points=0.0, max_points=0.0, seconds=0.0, status="refused",
-                tests=[], errors=[f"not graded: {why}"])
+def _row(path, status, *errors):
+    """A row of the reports for the file ``path``, no test graded yet."""
+    return dict(file=str(path), exercise=None, points=0.0, max_points=0.0, seconds=0.0, status=status,
+                tests=[], errors=list(errors))
 
 
 def _safe_execute(args):
@@ -292,8 +293,7 @@ def _safe_execute(args):
     try:
         return execute_submission(path, timeout, context, content, slot)
     except Exception as err:  # a fault of the grader's, reported in the row instead of ending the run
-        return dict(file=str(path), exercise=None, points=0.0, max_points=0.0, seconds=0.0, status="grader error",
-                    tests=[], errors=[f"the grader failed on this notebook: {type(err).__name__}: {str(err)[:300]}"])
+        return _row(path, "grader error", f"the grader failed on this notebook: {type(err).__name__}: {str(err)[:300]}")
 
 
 def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None, trusted=False):
@@ -313,8 +313,8 @@ def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None, trusted
     paths, refused = submissions(submissions_dir)
     if only:
         chosen = [pathlib.Path(o).resolve() for o in only]
-        pick = lambda p: any(p.parent.resolve() / p.name == c or c in p.parent.resolve().parents
-                             or p.parent.resolve() == c for c in chosen)
+        full = lambda p: p.parent.resolve() / p.name  # a link itself, not its target
+        pick = lambda p: any(c == full(p) or c in full(p).parents for c in chosen)
         paths, refused = [p for p in paths if pick(p)], [(p, w) for p, w in refused if pick(p)]
     if not paths and not refused:
         raise SystemExit(f"no notebooks under {' '.join(map(str, only or [submissions_dir]))}")
@@ -327,8 +327,7 @@ def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None, trusted
     run = pathlib.Path(tempfile.mkdtemp(prefix="kmpc-run-"))
     try:
         handed_in = _exercises_in(kept)
-        context = dict(trusted=trusted, packages={ex: str(withheld_package([ex], run / f"package-{ex}"))
-                                                  for ex in handed_in})
+        context = dict(trusted=trusted, packages={ex: str(_package(ex, run)) for ex in handed_in})
         systems = sorted({s for ex in handed_in for s in getattr(load_checks(ex), "STAGE_DATA", ())})
         if systems:  # the stages some exercise's notebook reads, computed here, handed over as plain arrays
             data_dir = run / "data"
@@ -337,29 +336,31 @@ def grade(submissions_dir, timeout=600, jobs=1, out_dir=None, only=None, trusted
             context["data_dir"] = str(data_dir)
         _readable(run)
         tasks = [(p, timeout, context, c, k) for k, (p, c) in enumerate(kept)]
-        before = os.environ.get(problems.COURSE_DATA_VAR)
-        if context.get("data_dir"):  # the checks in this process (and its workers) read the kernels' data
-            os.environ[problems.COURSE_DATA_VAR] = context["data_dir"]
-        try:
+        # the checks in this process (and its workers) read the kernels' data
+        with unittest.mock.patch.dict(os.environ, {problems.COURSE_DATA_VAR: context["data_dir"]}
+                                      if context.get("data_dir") else {}):
             if jobs > 1 and len(tasks) > 1:
                 with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
                     rows = list(pool.map(_safe_execute, tasks))
             else:
                 rows = [_safe_execute(t) for t in tasks]
-        finally:
-            if before is None:
-                os.environ.pop(problems.COURSE_DATA_VAR, None)
-            else:
-                os.environ[problems.COURSE_DATA_VAR] = before
     finally:
         _remove(run)
-    rows += [_refused_row(p, why) for p, why in refused]
+    rows += [_row(p, "refused", f"not graded: {why}") for p, why in refused]
     report.assign_students(rows, submissions_dir)
     if only:
         rows = _merge(_earlier(out_dir), rows)
     report.apply_reviews(rows, out_dir)
     report.write_reports(rows, out_dir)
     return rows
+
+
+def _package(exercise, run):
+    """The package with ``exercise``'s steps withheld, in the run's folder ``run``, with an empty ``build/``
+    where the sandbox mounts the kernel's own compiled-model cache."""
+    dest = withheld_package([exercise], run / f"package-{exercise}")
+    (dest / "build").mkdir()
+    return dest
 
 
 def _exercises_in(kept):

@@ -123,5 +123,4 @@ def withheld_package(exercises, dest):
                 entry[1].setdefault(name, []).append(ex)
     for path, (module, names) in by_file.items():
         path.write_text(withhold_source(path.read_text(encoding="utf-8"), names, module), encoding="utf-8")
-    (dest / "build").mkdir()  # where a sandbox mounts the kernel's own compiled-model cache
     return dest
