@@ -81,13 +81,17 @@ def test_an_edit_recomputes_exactly_the_stages_that_depend_on_it(copy):
     edit(copy / "kmpc" / "params.py", "drag_k1=0.01,", "drag_k1=0.02,")
     assert run(copy)[0]["computed"] == []
 
-    # a function the training stage uses: training and everything downstream, not the data or test set
+    # a comment or a docstring in a function the training stage uses: nothing (keys by meaning)
     edit(copy / "kmpc" / "knode.py", "    batch_size = M if config.full_batch else config.batch_size\n",
          "    batch_size = M if config.full_batch else config.batch_size  # edited\n")
+    assert run(copy)[0]["computed"] == []
+
+    # a statement in it: training and everything downstream, not the data or test set
+    edit(copy / "kmpc" / "knode.py", "config.batch_size  # edited\n", "config.batch_size\n    batch_size = int(batch_size)\n")
     assert run(copy)[0]["computed"] == ["ensemble", "weights", "closed_loop"]
 
     # the simulation: every stage (the data feed training)
-    edit(copy / "kmpc" / "simulation.py", "def reference_window(", "# edited\ndef reference_window(")
+    edit(copy / "kmpc" / "simulation.py", "def reference_window(", "EDITED = True\n\n\ndef reference_window(")
     assert run(copy)[0]["computed"] == ALL
 
 
@@ -137,8 +141,8 @@ def step(name, path, old, new):
     out[name] = dict(moved=[st for st, k in keys().items() if k != before[st]], changed=stages.code_changed())
 src = pathlib.Path(stages.__file__)
 step("lines above every function", src, "from __future__", "# a\\n# b\\n# c\\nfrom __future__")
-step("rng", src, "def rng(profile, stage, *more):\\n", "def rng(profile, stage, *more):  # edited\\n")
-step("plant", stages.PACKAGE / "plant.py", "", "# edited\\n")
+step("rng", src, "def rng(profile, stage, *more):\\n", "def rng(profile, stage, *more):\\n    more = more + ()\\n")
+step("plant", stages.PACKAGE / "plant.py", "\\nimport", "\\nEDITED = 1\\nimport")
 out["keys"] = before
 print(json.dumps(out))
 """
@@ -156,3 +160,66 @@ def test_a_running_process_keys_the_code_it_loaded_and_names_an_edit_since(tmp_p
     # a new process keys the edited code: the stages that run the plant or rng, and those downstream of them
     fresh, _ = run(tmp_path, LOADED.split("before, out")[0] + "print(json.dumps(keys()))")
     assert sorted(fresh) == sorted(ALL) and all(fresh[st] != r["keys"][st] for st in ALL)
+
+
+# every stage's key for every system, and each digested file's path relative to the package
+KEYS = """
+import json
+from kmpc.profiles import get_profile
+from kmpc.study import stages
+from kmpc.systems import SYSTEMS, make_system
+prof = get_profile("paper")
+files = sorted({p.relative_to(stages.PACKAGE).as_posix() for spec in stages.STAGES.values() for m in spec.modules
+                for p in stages._source_files(m)})
+print(json.dumps(dict(keys={f"{s}:{st}:{part}": stages.stage_key(make_system(s), st, prof, part) for s in SYSTEMS
+                            for st in stages.STAGES for part in ("key", "setup", "code")}, files=files)))
+"""
+
+
+def _comment_and_docstring(text, suffix):
+    """``text`` of a Python or C file with a comment added to each line that opens a block, and a docstring added
+    to (or changed in) every function of a Python file."""
+    if suffix in (".c", ".h"):
+        return "/* a comment\n   over two lines */\n" + text.replace("{\n", "{ // a comment\n").replace(";\n", ";  \n")
+    import ast
+    tree = ast.parse(text)
+    lines = text.splitlines(keepends=True)
+    for node in sorted((n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))),
+                       key=lambda n: -n.body[0].lineno):
+        first = node.body[0]
+        indent = " " * first.col_offset
+        if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str):
+            lines[first.lineno - 1:first.end_lineno] = [f'{indent}"""Another docstring."""\n']
+        elif first.lineno > node.lineno:  # a body on lines of its own
+            lines.insert(first.lineno - 1, f'{indent}"""A new docstring."""  # and a comment\n')
+    return "# a comment at the top\n" + "".join(lines)
+
+
+def test_comments_and_docstrings_move_no_key_a_constant_moves_exactly_its_readers(tmp_path):
+    """Keys by meaning: a comment and a docstring in every digested module (Python and C) move no stage key of any
+    system; a changed constant of the NMPC moves exactly the stages that run the NMPC, and one of the weights'
+    code exactly the weights stage and what reads it."""
+    shutil.copytree(ROOT / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    before, _ = run(tmp_path, KEYS)
+    edited = 0
+    for rel in before["files"] + ["study/stages.py"]:
+        path = tmp_path / "kmpc" / rel
+        if path.suffix in (".py", ".c", ".h"):
+            new = _comment_and_docstring(path.read_text(), path.suffix)
+            assert new != path.read_text()
+            path.write_text(new)
+            edited += 1
+    assert edited >= 15, before["files"]
+    after, _ = run(tmp_path, KEYS)
+    assert after["keys"] == before["keys"], [k for k in before["keys"] if after["keys"][k] != before["keys"][k]]
+
+    edit(tmp_path / "kmpc" / "nmpc" / "sqp.py", "\nimport", "\nA_NEW_CONSTANT = 2\nimport")
+    nmpc, _ = run(tmp_path, KEYS)
+    moved = lambda keys: {k.split(":")[1] for k in before["keys"] if keys[k] != before["keys"][k]}
+    assert moved(nmpc["keys"]) == {"data", "ensemble", "weights", "test", "closed_loop"}  # the data run the NMPC
+
+    shutil.rmtree(tmp_path / "kmpc")
+    shutil.copytree(ROOT / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    edit(tmp_path / "kmpc" / "ensemble.py", "\nimport", "\nA_NEW_CONSTANT = 2\nimport")
+    weights, _ = run(tmp_path, KEYS)
+    assert moved(weights["keys"]) == {"weights", "closed_loop"}

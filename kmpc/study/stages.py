@@ -6,14 +6,14 @@ variant is another config). Seeds: every stage draws from ``numpy.random.default
 
 A stage's cache key is a digest of: the profile's name, seed and the sizes the stage reads; the
 case study's settings the stage reads (``system.config``: plant, task, data, training, weights,
-mpc); the source of the kmpc modules and sub-packages and of the stage functions it runs; and the keys
-of the stages it reads. Edit a parameter or a function and exactly the stages that depend on it
-recompute; an old entry is never served for new code. ``python -m kmpc clean`` removes entries no key
+mpc); what the kmpc modules and sub-packages and the stage functions it runs do (their meaning,
+:mod:`kmpc.study.code_keys`: a comment or a docstring moves no key); and the keys of the stages it reads. Edit a
+parameter or a function and exactly the stages that depend on it recompute; an old entry is never served for new
+code unless ``python -m kmpc verify`` showed that the new code computes the same. ``python -m kmpc clean`` removes entries no key
 points to.
 """
 from __future__ import annotations
 
-import ast
 import hashlib
 import os
 import pathlib
@@ -33,6 +33,7 @@ from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, get_profile
 from ..progress import progress
 from ..simulation import controller, run_task
 from ..systems import SYSTEMS, make_system
+from . import code_keys
 from .cluster import run_tasks
 
 STAGE = dict(data=1, test=2, closed_loop=3, train=4)
@@ -99,33 +100,22 @@ _LOADED = {}
 
 
 def _source_digest(spec, now=False):
-    """The digest of ``spec``'s code as this process loaded it, or with ``now`` as the files on disk are now."""
+    """The digest by meaning (:func:`kmpc.study.code_keys.digest`) of ``spec``'s code as this process loaded it, or
+    with ``now`` as the files on disk are now."""
     if not now and spec in _LOADED:
         return _LOADED[spec]
-    h = hashlib.sha256()
-    for m in spec.modules:
-        for path in _source_files(m):
-            h.update(path.relative_to(PACKAGE).as_posix().encode())
-            h.update(path.read_bytes())
-    functions = _function_sources()
-    for f in spec.functions:
-        h.update(functions.get(f, "").encode())
+    functions = code_keys.function_meanings(pathlib.Path(__file__))
+    d = code_keys.digest([p for m in spec.modules for p in _source_files(m)], PACKAGE,
+                         [functions.get(f) for f in spec.functions])
     if not now:
-        _LOADED[spec] = h.hexdigest()
-    return h.hexdigest()
+        _LOADED[spec] = d
+    return d
 
 
-def _function_sources():
-    """This module's functions as its file is now, each from its first decorator to its last line (the text
-    ``inspect.getsource`` gives; {} if the file does not parse: then every stage counts as changed)."""
-    text = pathlib.Path(__file__).read_text()
-    lines = text.splitlines(keepends=True)
-    try:
-        tree = ast.parse(text)
-    except SyntaxError:
-        return {}
-    return {n.name: "".join(lines[min([n.lineno] + [d.lineno for d in n.decorator_list]) - 1:n.end_lineno])
-            for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+def code_digest(stage):
+    """The digest ``stage``'s keys are made of: the oldest digest its code (as loaded) was shown to compute the same
+    as (:func:`kmpc.study.code_keys.canonical`), its own if none."""
+    return code_keys.canonical(stage, _source_digest(STAGES[stage]))
 
 
 def code_changed():
@@ -145,14 +135,14 @@ def stage_key(system, stage, profile, part="key"):
     spec = STAGES[stage]
     upstream = tuple(stage_key(system, u, profile, part) for u in spec.upstream)
     if part == "code":
-        return hashlib.sha256(repr((stage, _source_digest(spec), upstream)).encode()).hexdigest()[:20]
+        return hashlib.sha256(repr((stage, code_digest(stage), upstream)).encode()).hexdigest()[:20]
     sizes = []
     for name in spec.sizes:
         v = getattr(profile, name)
         sizes.append((name, v.get(system.name) if isinstance(v, dict) else v))
     text = repr((stage, system.name, profile.name, profile.seed if part == "key" else None, tuple(sizes),
                  tuple((c, _canon(getattr(system.config, c))) for c in spec.config),
-                 _source_digest(spec), upstream))
+                 code_digest(stage), upstream))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
