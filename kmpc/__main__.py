@@ -1,4 +1,4 @@
-"""Command line: ``python -m kmpc reproduce|report|sensitivity|bench|clean|assign|grade|book``.
+"""Command line: ``python -m kmpc reproduce|verify|report|sensitivity|bench|clean|assign|grade|book``.
 
 Each command is a module with ``add_parser(subparsers)`` (its options, ``set_defaults(main=main)``) and
 ``main(args)``; this module only builds the parser, checks the environment and dispatches. A command's module is
@@ -16,7 +16,7 @@ from .profiles import get_profile
 # each command and the module that defines it
 COMMANDS = {"reproduce": "kmpc.study.reproduce", "report": "kmpc.study.report", "sensitivity": "kmpc.study.sensitivity",
             "bench": "kmpc.study.bench", "clean": "kmpc.study.stages", "assign": "kmpc.course.assign",
-            "grade": "kmpc.course.grade", "book": "kmpc.book.build"}
+            "grade": "kmpc.course.grade", "book": "kmpc.book.build", "verify": "kmpc.study.verify"}
 
 
 def parser(argv=None):
@@ -40,15 +40,8 @@ def check_environment():
         raise SystemExit(f"python -m kmpc: {err}") from None
 
 
-# the commands that compute the study's numbers: their processes pin the numeric libraries' instruction set
-STUDY_COMMANDS = ("reproduce", "sensitivity")
-
-
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
-    if next((a for a in argv if not a.startswith("-")), None) in STUDY_COMMANDS:
-        from .results import pin_numeric_paths
-        pin_numeric_paths()  # before the command's module loads torch
     args = parser(argv).parse_args(argv)
     check_environment()
     try:

@@ -155,7 +155,7 @@ def train(system, ensemble, x, u, x_next, config, seed, desc="train"):
     epochs, dt, M, L = config.epochs, system.dt, len(x), ensemble.L
     batch_size = M if config.full_batch else config.batch_size
     X, U, Y = (torch.as_tensor(a, dtype=DTYPE) for a in (x, u, x_next))
-    # the batches are tiny: one thread is fastest, and threads contend badly with parallel work (measured 30x)
+    # the batches are tiny: one thread is fastest (why: docs/decisions/2026-12-13-one-torch-thread-in-training.md)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     opt = torch.optim.Adam(ensemble.parameters(), lr=config.lr, weight_decay=config.weight_decay)

@@ -120,16 +120,14 @@ QUADROTOR = CaseStudy(
     training=TrainConfig(
         widths=(8, 16, 24, 32, 40), epochs=1000, lr=2e-2, weight_decay=1e-9, batch_size=128,
         # CHOICE: floors of the spread that standardises the KNODE inputs [r, v, q, w, eta, tau], at the
-        # scale of a manoeuvre (a fifth of the thrust range, a tenth of the moment range). Measured:
-        # without them yaw (std 2e-4 in the data) was scaled up 1000-fold and IPOPT could not solve the
-        # learned MPC; with a 0.02 N thrust floor the residual bent so sharply in the thrust that the
-        # Gauss-Newton NMPC stalled.
+        # scale of a manoeuvre (a fifth of the thrust range, a tenth of the moment range)
+        # why: docs/decisions/2026-12-13-input-std-floors.md
         input_std_floor=tuple([0.5] * 3 + [0.5] * 3 + [0.1] * 4 + [0.5] * 3 + [0.1, 1e-3, 1e-3, 2.5e-4]),
     ),
     weights=WeightConfig(lr=3e-2, weight_decay=1e-9, epochs=1500),
     mpc=MpcConfig(
         N=20, Q=np.diag([0.05] * 6 + [0.1] * 7), R=np.diag([0.001] * 4), rho=1.1, gamma=0.5,
         terminal_penalty=1e3,
-        solver="hpipm",               # CHOICE (measured): its Riccati interior point, 0.6-0.8 ms a QP against qrqp's 1.2
+        solver="hpipm",               # CHOICE (why: docs/decisions/2026-12-15-hpipm-in-steady-tracking.md)
     ),
 )

@@ -21,12 +21,13 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from .cpu import TARGET
 from .nmpc.codegen import _compile_c
 
 RTOL, ATOL = 1e-10, 1e-12  # solve_ivp's tolerances for the true plant
 RK45_C = pathlib.Path(__file__).parent / "kernels" / "rk45.c"
 # plain IEEE arithmetic like numpy's: no -ffast-math, and no multiply-add fused unless rk45.c asks
-PLANT_FLAGS = ("-fPIC", "-shared", "-O3", "-march=native", "-ffp-contract=off")
+PLANT_FLAGS = ("-fPIC", "-shared", "-O3", "-ffp-contract=off") + TARGET
 RHS = "kmpc_plant_rhs"  # the C name of the right-hand side
 MESSAGES = {1: "Required step size is less than spacing between numbers.",  # scipy's
             2: "a non-finite step size or state (a NaN or overflowing input or state)"}

@@ -15,7 +15,8 @@ ENV_VAR = "KMPC_PROFILE"
 SEED_VAR = "KMPC_SEED"
 OUTPUT_ROOT_VAR = "KMPC_OUTPUT_ROOT"
 STUDY_VAR = "KMPC_STUDY"
-DEFAULT = "quick"
+DEFAULT = "quick"  # a notebook or a test without a switch: minutes (the stored outputs are the paper's)
+STUDY_DEFAULT = "paper"  # the study's commands (reproduce, verify, clean) without a switch: the paper's settings
 # the study a run writes to: the published one (figures/, the stored notebooks), or the one being made on new code
 # (figures/next/, same layout, until ``reproduce --promote`` makes it the published one)
 STUDIES = ("published", "next")
@@ -91,6 +92,12 @@ def current_study() -> str:
     if study not in STUDIES:
         raise ValueError(f"unknown study {study!r}: {STUDY_VAR} must be one of {', '.join(STUDIES)} (or unset)")
     return study
+
+
+def study_profile(name: str | None = None, seed: int | None = None) -> Profile:
+    """The profile of a study command: ``name`` (its ``--profile``) if given, else ``$KMPC_PROFILE``, else
+    :data:`STUDY_DEFAULT`; the rest as :func:`get_profile`."""
+    return get_profile(name or os.environ.get(ENV_VAR) or STUDY_DEFAULT, seed)
 
 
 def get_profile(name: str | None = None, seed: int | None = None) -> Profile:

@@ -5,6 +5,7 @@ import json
 import os
 import platform
 
+from .cpu import machine
 from .profiles import get_profile
 
 
@@ -12,45 +13,6 @@ def versions():
     import casadi, control, numpy, scipy, torch, torchdiffeq  # noqa: E401
     return {m.__name__: m.__version__ for m in (casadi, control, numpy, scipy, torch, torchdiffeq)} | {
         "python": platform.python_version()}
-
-
-def machine():
-    """The CPU the numbers were computed on: its model and the vector extensions BLAS and the compiled kernels may
-    use. Float results agree across CPUs only to rounding, and the training amplifies rounding (the report's
-    'How much is chaos'), so two machines give two samples of the same seed."""
-    cpu, flags = platform.processor() or platform.machine(), set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name":
-                    cpu = value.strip()
-                elif key.strip() == "flags":
-                    flags = set(value.split())
-                    break
-    except OSError:
-        pass
-    out = dict(cpu=cpu, simd=[x for x in ("avx2", "fma", "avx512f") if x in flags], cores=os.cpu_count())
-    pinned = {k: os.environ[k] for k in NUMERIC_PATHS if os.environ.get(k)}
-    if pinned:  # the numeric libraries held to one instruction set, whatever this CPU has
-        out["pinned"] = pinned
-    return out
-
-
-# the variables that hold torch's kernels, MKL and OpenBLAS to one instruction set, and the values the study's
-# commands set where the CPU has AVX2 (the study was made on AVX2 machines: on a CPU with AVX-512, the pendulum's
-# numbers are then bitwise an AVX2 machine's; the quadrotor's compiled NMPC still follows the CPU)
-NUMERIC_PATHS = {"ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "AVX2", "OPENBLAS_CORETYPE": "Haswell"}
-
-
-def pin_numeric_paths():
-    """Set :data:`NUMERIC_PATHS` in this process's environment (before torch or numpy load; kept where already
-    set, and left unset on a CPU without AVX2), so that it and every kernel and worker it starts compute with
-    the instruction set the study was made with. Returns what is set."""
-    if "avx2" in machine()["simd"]:
-        for k, v in NUMERIC_PATHS.items():
-            os.environ.setdefault(k, v)
-    return {k: os.environ[k] for k in NUMERIC_PATHS if os.environ.get(k)}
 
 
 def clean(v):
@@ -91,3 +53,44 @@ def record(section: str, values: dict, profile=None) -> None:
     data["profile"], data["seed"], data["versions"], data["machine"] = prof.name, prof.seed, versions(), machine()
     data[section] = clean(values)
     write_atomic(path, json.dumps(data, indent=1, sort_keys=True))
+
+
+# what differs between two runs of one seed by the clock or the machine alone: left out when results are compared
+META_SECTIONS = ("run", "run_partial", "machine", "versions", "provenance", "profile", "seed")
+TIMING_LEAVES = ("ratio_of_medians", "over_period_pct")  # besides every leaf named *_ms: solve times
+
+
+def leaves(d, path=()):
+    """``{path: value}`` of every leaf of the nested dicts and lists ``d``."""
+    if isinstance(d, dict):
+        return {k: v for key, x in d.items() for k, v in leaves(x, path + (str(key),)).items()}
+    if isinstance(d, list):
+        return {k: v for i, x in enumerate(d) for k, v in leaves(x, path + (str(i),)).items()}
+    return {path: d}
+
+
+def is_timing(path):
+    """Whether the leaf at ``path`` is a time measured (a solve time, or a share or ratio of them)."""
+    return path[-1].endswith("_ms") or path[-1] in TIMING_LEAVES
+
+
+def compare_results(committed, new, sections=None):
+    """Compare the results ``new`` with ``committed`` leaf by leaf, bitwise, in ``sections`` (default every section
+    ``new`` holds), meta data and times aside. Returns ``(n_compared, moved, missing, added)``: the leaves compared,
+    those that differ (``[(path, committed, new)]``), those ``committed`` holds and ``new`` lacks, and the sections
+    ``new`` holds that ``committed`` lacks."""
+    sections = [s for s in (sections if sections is not None else new) if s not in META_SECTIONS]
+    old = {k: v for s in sections if s in committed for k, v in leaves(committed[s], (s,)).items() if not is_timing(k)}
+    now = {k: v for s in sections if s in new for k, v in leaves(new[s], (s,)).items() if not is_timing(k)}
+    moved = [(k, old[k], now[k]) for k in sorted(old) if k in now and old[k] != now[k]]
+    missing = sorted(k for k in old if k not in now)
+    added = sorted(s for s in sections if s in new and s not in committed)
+    return len(old), moved, missing, added
+
+
+def describe_moved(moved, missing, limit=12):
+    """Lines naming the leaves that moved (with their values) and those missing, at most ``limit`` of each."""
+    lines = [f"  {'/'.join(k)}: {a!r} -> {b!r}" for k, a, b in moved[:limit]]
+    lines += [f"  ... and {len(moved) - limit} more"] if len(moved) > limit else []
+    lines += [f"  {'/'.join(k)}: missing" for k in missing[:limit]]
+    return lines

@@ -14,11 +14,6 @@ from kmpc.systems import make_system
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.fixture(scope="module")
-def pendulum():
-    return make_system("pendulum")
-
-
 @pytest.mark.parametrize("system_name", ["pendulum", "quadrotor"])
 def test_wrong_shapes_and_nan_states(system_name):
     s = make_system(system_name)

@@ -10,52 +10,14 @@ with a note on why the numbers moved.
 """
 import json
 import os
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from kmpc.casadi_bridge import wide_mlp
-from kmpc.ensemble import adam_weights, exact_weights, gram
-from kmpc.knode import make_ensemble, train
-from kmpc.metrics import prediction_mse
-from kmpc.nmpc import PredictionModel
-from kmpc.simulation import closed_loop, controller, run_task
-from kmpc.study.stages import holdout_predictions
-from kmpc.systems import make_system
+from kmpc.study.regression import ATOL, CHAIN, DATA, RTOL, chain
 
-DATA = Path(__file__).resolve().parent / "data"
-RTOL, ATOL = 1e-7, 1e-12
 UPDATE = os.environ.get("KMPC_UPDATE_REFERENCES") == "1"
-# small sizes so that the chain takes seconds; the settings are otherwise the case study's own
-CHAIN = dict(pendulum=dict(duration=1.0, widths=(8, 16, 24), epochs=3, weight_epochs=50, mpc_steps=5),
-             quadrotor=dict(duration=1.5, widths=(4, 8), epochs=3, weight_epochs=50, mpc_steps=4))
-
-
-def chain(system_name, seed=0):
-    """The regression chain's numbers, as a flat dict of lists."""
-    c = CHAIN[system_name]
-    system = make_system(system_name)
-    rng = np.random.default_rng([seed, 77])
-    run = run_task(system, PredictionModel("nominal", "nominal"), rng, c["duration"])
-    x, u, xn = run["x"][:-1], run["u"], run["x"][1:]
-    m = int(round(system.config.data.train_fraction * len(x)))
-    torch.manual_seed(seed)
-    ens = make_ensemble(system, c["widths"], seed, x[:m], u[:m])
-    history = train(system, ens, x[:m], u[:m], xn[:m], replace(system.config.training, epochs=c["epochs"]), seed=seed)
-    pred, target = holdout_predictions(system, ens, (x[m:], u[m:], xn[m:]))
-    alpha, _ = adam_weights(pred, target, replace(system.config.weights, epochs=c["weight_epochs"]), simplex=True)
-    model = PredictionModel("different", "nominal", wide_mlp(ens, alpha))
-    ctl = controller(system, model)
-    x0, x_ref = system.sample_task(np.random.default_rng([seed, 78]), (c["mpc_steps"] + ctl.N) * system.mpc_dt)
-    cl = closed_loop(system, ctl, x0, x_ref, steps=c["mpc_steps"] * system.control_every)
-    one, horizon = prediction_mse(system, model, run, ctl.N)
-    return dict(data_final_state=run["x"][-1], data_inputs_sum=[run["u"].sum()], train_loss_last=history[-1],
-                alpha_different=alpha, alpha_exact=exact_weights(gram(pred, target), True),
-                mpc_inputs=cl["u"][:: system.control_every].ravel(), mpc_final_state=cl["x"][-1],
-                mpc_fallbacks=[float(cl["fallback"].sum())], prediction_mse=[one, horizon])
 
 
 @pytest.mark.parametrize("system_name", list(CHAIN))

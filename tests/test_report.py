@@ -88,8 +88,9 @@ def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is
     assert "Its headline row holds seeds 0, 1, the claims above seeds 0: where the seeds differ, so may the " \
         "medians." in "\n".join(sensitivity_lines(tmp_path, results))
     (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value + 1, "a")}}}))
-    with pytest.raises(ValueError, match="differs from the claims' results of the same stages"):
-        sensitivity_lines(tmp_path, results)
+    text = "\n".join(sensitivity_lines(tmp_path, results))  # said in one line, with what to run; no table
+    assert "Stale, not shown**: the sensitivity study's headline" in text and "python -m kmpc sensitivity" in text
+    assert "differs from the claims' results of the same stages" in text and "| variant |" not in text
     (tmp_path / "sensitivity.json").write_text(json.dumps({"headline": {"pendulum": {"0": entry(value + 1, "b")}}}))
     assert "Made by other code than the claims above" in "\n".join(sensitivity_lines(tmp_path, results))
 
@@ -103,8 +104,8 @@ def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is
     (tmp_path / "sensitivity.json").write_text(json.dumps(closed(1.5)))
     assert "Made by the code of the claims above" in "\n".join(sensitivity_lines(tmp_path, results))
     (tmp_path / "sensitivity.json").write_text(json.dumps(closed(2.5)))
-    with pytest.raises(ValueError, match=r"headline \(F4 Equal below KNODE-MPC, position MSE \[%\], seed 0: 2.5\)"):
-        sensitivity_lines(tmp_path, results)
+    assert "headline (F4 Equal below KNODE-MPC, position MSE [%], seed 0: 2.5)" in \
+        "\n".join(sensitivity_lines(tmp_path, results))
 
 
 def test_every_claim_and_baseline_is_defined_once_and_read_from_the_results():

@@ -40,8 +40,9 @@ if "ipykernel_launcher" in sys.orig_argv and os.environ.get("KERNEL_STARTING"):
 """
 
 
-def write_notebook(repo, name, *cells):
-    nb = new_notebook(cells=[new_markdown_cell(f"# {name}")] + [new_code_cell(c) for c in cells])
+def write_notebook(repo, name, *cells, metadata=None):
+    nb = new_notebook(cells=[new_markdown_cell(f"# {name}")] + [new_code_cell(c) for c in cells],
+                      metadata={"kmpc": metadata} if metadata else {})
     nbformat.write(nb, repo / "notebooks" / f"{name}.ipynb")
 
 
@@ -121,8 +122,36 @@ def test_a_paper_seed_sees_the_other_seeds_and_a_partial_run_adds_up(repo):
 
     (seed1 / "results.json").write_text(json.dumps(results(seed1) | dict(kept=1)))
     run = kmpc(repo, "reproduce", "--profile", "paper", "--first-seed", "1", "--only", "02")
+    assert run.returncode == 0 and "seed 1: reproduced: 1 result leaves" in run.stdout, run.stdout + run.stderr
+    assert "run_partial" not in results(seed1), "a seed the study holds is compared, not replaced"
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--first-seed", "1", "--only", "02", "--replace")
     assert run.returncode == 0, run.stderr
     assert {"kept", "B", "run_partial"} <= set(results(seed1)), "a partial run starts from the committed results"
+
+
+def test_a_seed_the_study_holds_is_compared_and_replaced_only_when_asked(repo):
+    """Re-running a published seed reports whether it reproduced the committed results, leaf by leaf, and changes
+    nothing committed; a moved leaf is named with both values; ``--replace`` stores the run."""
+    seed1 = repo / "figures" / "seeds" / "seed1"
+    held = dict(A=dict(x=1), B=dict(y=2), profile="paper", seed=1,
+                run=dict(notebook_seconds={"01_figure.ipynb": 1.0, "02_record.ipynb": 1.0}))
+    (seed1 / "results.json").write_text(json.dumps(held))
+    before = committed(repo)
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--first-seed", "1")
+    assert run.returncode == 0, run.stderr
+    assert "seed 1: reproduced: 2 result leaves of figures/seeds/seed1/results.json bitwise equal" in run.stdout
+    assert committed(repo) == before, "a comparison changes nothing committed"
+
+    (seed1 / "results.json").write_text(json.dumps(held | dict(A=dict(x=5))))
+    before = committed(repo)
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--first-seed", "1")
+    assert run.returncode != 0 and "seed 1: NOT reproduced: 1 of 2 result leaves" in run.stdout, run.stdout
+    assert "  A/x: 5 -> 1" in run.stdout and "nothing committed was changed" in run.stderr
+    assert committed(repo) == before
+
+    run = kmpc(repo, "reproduce", "--profile", "paper", "--first-seed", "1", "--replace")
+    assert run.returncode == 0, run.stderr
+    assert results(seed1)["A"] == {"x": 1} and "run" in results(seed1)
 
 
 def test_a_notebook_that_reads_every_seed_runs_with_seed_0_only(monkeypatch, capsys):
@@ -170,7 +199,7 @@ def test_a_run_resumes_where_the_results_of_this_code_end_and_never_mixes_in_oth
     assert seed1["provenance"]["pendulum"]["data"]["key"] != made["provenance"]["pendulum"]["data"]["key"]
 
     with open(repo / "kmpc" / "plant.py", "a") as f:  # the plant's code changes: what the data stage runs
-        f.write("\n# changed\n")
+        f.write("\nCHANGED = 1\n")
     run = kmpc(repo, "reproduce", "--profile", "quick", "--only", "02")
     assert run.returncode != 0 and "made by other code" in run.stderr, run.stderr
     assert json.loads(out.read_text()) == made, "a partial run never adds to results of other code"
@@ -410,9 +439,20 @@ if any("compute_stages" in a for a in sys.orig_argv) and os.environ.get("PREFETC
 """
 
 
-def test_the_notebooks_prediction_stages_are_found_in_their_code():
-    from kmpc.study.reproduce import NOTEBOOKS, prefetch_systems
+def test_the_notebooks_declare_the_prediction_stages_their_code_uses():
+    """Each notebook's metadata names the systems whose prediction stages its code calls (``reproduce`` computes
+    those first, side by side), and the part of the study it belongs to."""
+    import re
 
+    from kmpc.study.reproduce import NOTEBOOKS, notebook_metadata, prefetch_systems
+
+    calls = re.compile(r"stages\.(trained_ensemble|ensemble_weights|prediction_models|prediction_study)\(")
+    for path in NOTEBOOKS:
+        code = "\n".join(c.source for c in nbformat.read(path, as_version=4).cells if c.cell_type == "code")
+        named = sorted(set(re.findall(r'make_system\("(\w+)"\)', code))) if calls.search(code) else []
+        assert prefetch_systems([path]) == named, path.name
+        meta = notebook_metadata(path)
+        assert meta.get("reads_every_seed") or meta.get("study_part") in ("prediction", "closed_loop"), path.name
     assert prefetch_systems(NOTEBOOKS) == ["pendulum", "quadrotor"]
     assert prefetch_systems([p for p in NOTEBOOKS if p.name[:2] in ("05", "06")]) == ["quadrotor"]
     assert prefetch_systems([p for p in NOTEBOOKS if p.name[:2] in ("01", "07")]) == []
@@ -420,7 +460,7 @@ def test_the_notebooks_prediction_stages_are_found_in_their_code():
 
 @pytest.mark.parametrize("fails", [False, True])
 def test_an_interrupted_or_failed_prefetch_ends_the_run_and_its_processes(repo, tmp_path, fails):
-    write_notebook(repo, "02_record", RECORD_B, USES_STAGES)
+    write_notebook(repo, "02_record", RECORD_B, USES_STAGES, metadata={"prediction_stages_of": ["pendulum"]})
     (repo / "sitecustomize.py").write_text(SLOW_PREFETCH)
     before = committed(repo)
     running = tmp_path / "prefetch_running"
@@ -442,7 +482,7 @@ def test_an_interrupted_or_failed_prefetch_ends_the_run_and_its_processes(repo, 
 
 
 def test_a_run_during_which_the_code_changes_publishes_nothing(repo):
-    write_notebook(repo, "02_record", RECORD_B, 'open("../kmpc/plant.py", "a").write("\\n# changed mid-run\\n")')
+    write_notebook(repo, "02_record", RECORD_B, 'open("../kmpc/plant.py", "a").write("\\nCHANGED_MID_RUN = 1\\n")')
     before = committed(repo)
     run = kmpc(repo, "reproduce", "--profile", "quick")
     assert run.returncode != 0 and "the code or parameters changed while seed 0 ran" in run.stderr, run.stderr

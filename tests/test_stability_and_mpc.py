@@ -15,11 +15,6 @@ from kmpc.systems import make_system
 C = params.PENDULUM.mpc
 
 
-@pytest.fixture(scope="module")
-def pendulum():
-    return make_system("pendulum")
-
-
 def test_lyapunov_equation_and_sign_convention(pendulum):
     m = PredictionModel("nominal", "nominal")
     x_eq, u_eq = model_equilibrium(pendulum, m, np.zeros(2))

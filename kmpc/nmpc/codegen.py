@@ -17,7 +17,9 @@ import tempfile
 import casadi as ca
 import numpy as np
 
-GCC_FLAGS = ("-fPIC", "-shared", "-O3", "-ffast-math", "-march=native")  # part of every library's digest
+from ..cpu import TARGET
+
+GCC_FLAGS = ("-fPIC", "-shared", "-O3", "-ffast-math") + TARGET  # part of every library's digest (TARGET: kmpc.cpu)
 MAX_GENERATED_C = 1e7  # bytes; the quadrotor ensemble's QP data are about 4 MB (gcc takes minutes beyond)
 MLP_KERNEL = pathlib.Path(__file__).parent / "kernels" / "mlp.c"
 

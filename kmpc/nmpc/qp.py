@@ -227,10 +227,9 @@ class Qrqp:
 
 
 class HpipmFirst(Qrqp):
-    """HPIPM, Riccati-based (0.6-0.8 ms against qrqp's 1.2 ms on the quadrotor's 354 variables), in
-    steady tracking only (``start.steady``: from a start far off the exact Hessian can be indefinite
-    and HPIPM takes its whole budget to fail; measured: first steps of 50-170 ms on the quadrotor,
-    against 10-15 ms with qrqp); qrqp (:class:`Qrqp`) is its retry and the rest of the time."""
+    """HPIPM, Riccati-based, in steady tracking only (``start.steady``: from a start far off the exact
+    Hessian can be indefinite); qrqp (:class:`Qrqp`) is its retry and the rest of the time.
+    Why: docs/decisions/2026-12-15-hpipm-in-steady-tracking.md."""
 
     def __init__(self, layout):
         super().__init__(layout)

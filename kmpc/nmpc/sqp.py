@@ -9,16 +9,12 @@ compiled C function per problem (:class:`kmpc.nmpc.qp.StructuredQp`).
   shows it is far off: the first iteration from a start that is not steady tracking, an iteration
   after a step the merit cut short or a QP that failed, or after a convexified step of at least
   ``SMALL_STEP``; and at once, out of steady tracking, when the QP solver fails or steps outside the
-  bounds. Measured on the pendulum's transients (start-up, command changes; the terminal set out of
-  reach, its multiplier at the penalty weight): qrqp took the indefinite QPs' whole budget or
-  reported steps 5-50 outside the input bounds as solved, and the SQP wandered. Near the solution
-  the exact Hessian keeps the convergence quadratic; a solve from steady tracking with full steps and
-  QPs that solve never convexifies (its steps are bitwise those without).
+  bounds (why: docs/decisions/2026-12-16-convexified-qp.md). Near the solution the exact Hessian
+  keeps the convergence quadratic; a solve from steady tracking with full steps and QPs that solve
+  never convexifies (its steps are bitwise those without).
 * Stops when the step, scaled by the input range, is below ``config.tol``, or when quadratic
   convergence predicts the next one below ``config.predicted_tol`` (exact Hessian;
-  :class:`ContractionPredictor`): measured, two iterations on most steps of steady tracking (one
-  where the warm start is close enough: the quick profile's pendulum), first inputs within 5e-7
-  (relative) of the reference.
+  :class:`ContractionPredictor`; why: docs/decisions/2026-12-15-predicted-step-stop.md).
 * The worst case is bounded: at most ``config.max_iter`` SQP iterations (``RECOVERY_BUDGET`` times as
   many for the first solve, after a failed step and once a step is at least ``SMALL_STEP``: a start far
   from the solution, where convexified steps converge linearly), ``QP_MAX_ITER`` active-set and

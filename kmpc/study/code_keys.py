@@ -106,16 +106,41 @@ def digest(files, package, functions):
     return h.hexdigest()
 
 
-def equivalences(path=EQUIVALENCES):
-    """``{stage: {digest: record}}``: each record says which older digest (``same_as``) this one computes the same
-    as, and what showed it."""
+def equivalences_path(profile_name="paper"):
+    """Where the equivalences shown on ``profile_name``'s study are kept: the paper's beside this module (they hold
+    for every profile), another profile's in its build folder (they hold for that profile alone: its runs are
+    smaller and cover less)."""
+    if profile_name == "paper":
+        return EQUIVALENCES
+    from ..profiles import ROOT
+    return ROOT / "build" / profile_name / EQUIVALENCES.name
+
+
+_READ = {}  # path -> (mtime, table): a long run reads the file once unless verify writes it
+
+
+def _table(path):
     if not path.exists():
         return {}
-    return json.loads(path.read_text()).get("stages", {})
+    mtime = path.stat().st_mtime_ns
+    if _READ.get(path, (None,))[0] != mtime:
+        _READ[path] = (mtime, json.loads(path.read_text()).get("stages", {}))
+    return _READ[path][1]
+
+
+def equivalences(profile_name="paper"):
+    """``{stage: {digest: record}}`` that hold for ``profile_name``: each record says which older digest
+    (``same_as``) this one computes the same as, and what showed it."""
+    table = {st: dict(v) for st, v in _table(EQUIVALENCES).items()}
+    if profile_name != "paper":
+        for st, v in _table(equivalences_path(profile_name)).items():
+            table.setdefault(st, {}).update(v)
+    return table
 
 
 def canonical(stage, d, table=None):
-    """The oldest digest of ``stage`` that ``d`` is equivalent to (``d`` itself if none)."""
+    """The oldest digest of ``stage`` that ``d`` is equivalent to (``d`` itself if none), by ``table`` (default
+    the paper's :func:`equivalences`)."""
     table = equivalences() if table is None else table
     seen = set()
     while d in table.get(stage, {}) and d not in seen:
@@ -125,7 +150,8 @@ def canonical(stage, d, table=None):
 
 
 def record_equivalences(records, path=EQUIVALENCES):
-    """Add ``records`` (``[(stage, digest, same_as, evidence)]``) to the file of equivalences."""
+    """Add ``records`` (``[(stage, digest, same_as, evidence)]``) to the file of equivalences at ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     data = json.loads(path.read_text()) if path.exists() else {"stages": {}}
     for stage, d, same_as, evidence in records:
         if d == same_as:

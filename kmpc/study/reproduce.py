@@ -32,7 +32,8 @@ from dataclasses import replace
 from jupyter_client.manager import AsyncKernelManager
 from tqdm import tqdm
 
-from ..profiles import ENV_VAR, OUTPUT_ROOT_VAR, PROFILES, ROOT, SEED_VAR, STUDY_VAR, get_profile
+from ..profiles import (ENV_VAR, OUTPUT_ROOT_VAR, PROFILES, ROOT, SEED_VAR, STUDY_DEFAULT, STUDY_VAR, get_profile,
+                        study_profile)
 from ..results import load, record
 from .cluster import SCHEDULER_VAR, scheduler_address
 from .report import figures_dir, write_report
@@ -41,11 +42,11 @@ from .seeds import (NOTEBOOKS, STOP_SIGNALS, made_by_this_code, made_here, other
 
 STAGING = ROOT / "build" / "staging"
 WORKER_GRACE = 10.0  # seconds the notebook's worker thread gets to clean up once its kernel is killed
-CELL_TIMEOUT = 7200.0  # seconds a cell may run: a cell that never ends stops the run (measured: a whole notebook
-                       # of the paper profile, 02 on a fresh clone beside other work, took 924 s)
-# a notebook that calls one of these needs its system's prediction stages; ``prefetch`` computes them first
-PREDICTION_CALLS = re.compile(r"stages\.(trained_ensemble|ensemble_weights|prediction_models|prediction_study)\(")
-PREFETCH = ("ensemble_weights", "test_trajectories")  # with what they depend on (the data, the ensemble)
+CELL_TIMEOUT = 7200.0  # seconds a cell may run: a cell that never ends stops the run
+                       # why: docs/decisions/2026-12-23-cell-timeout.md
+# the stages ``prefetch`` computes (with what they depend on: the data, the ensemble) for the systems whose
+# prediction stages a notebook uses (its metadata: "kmpc": {"prediction_stages_of": [...]})
+PREFETCH = ("ensemble_weights", "test_trajectories")
 
 
 def main(args):
@@ -69,7 +70,7 @@ def main(args):
         if not notebooks:
             raise SystemExit(f"--only {' '.join(args.only)}: no notebook starts with these numbers "
                              f"(have {', '.join(p.name[:2] for p in NOTEBOOKS)})")
-    name = args.profile or os.environ.get(ENV_VAR) or "paper"  # the main job is the paper's
+    name = study_profile(args.profile).name  # the main job is the paper's
     if args.scheduler:  # the kernels inherit it: their closed-loop runs go to that cluster
         os.environ[SCHEDULER_VAR] = args.scheduler
         try:
@@ -77,6 +78,7 @@ def main(args):
         except ValueError as err:
             raise SystemExit(f"python -m kmpc: {err}") from None
     every_seed = [p for p in notebooks if not reads_every_seed(p)]  # what a seed other than 0 runs
+    not_reproduced = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         prof = get_profile(name, seed)
         mine = notebooks if seed == 0 else every_seed
@@ -101,10 +103,62 @@ def main(args):
                 "'A change to code'). Nothing was changed.")
         if args.fresh:
             shutil.rmtree(prof.cache_dir, ignore_errors=True)
+        if not args.replace and held_by_study(prof, mine):
+            if not compare_seed(prof, mine, partial=bool(args.only), cell_timeout=args.cell_timeout):
+                not_reproduced.append(seed)
+            continue
         run_seed(prof, mine, partial=bool(args.only), cell_timeout=args.cell_timeout)
         if prof.name == "paper":  # after each seed, so that the committed report always matches the committed results
             table = " (and the README's headline table)" if prof.study == "published" else ""
             print(f"report: {write_report(figures_dir(ROOT))}{table}")
+    if not_reproduced:
+        raise SystemExit(f"seeds {', '.join(map(str, not_reproduced))}: this run did not reproduce their committed "
+                         "results (the leaves above); nothing committed was changed")
+
+
+def held_by_study(prof, notebooks):
+    """Whether the study holds ``prof``'s seed as made by some of ``notebooks`` already (a paper seed whose committed
+    results record a run of one of them): a run of them then compares, and replaces nothing unless asked."""
+    done = load(prof)
+    ran = set(done.get("run", {}).get("notebook_seconds", {})) | \
+        set(done.get("run_partial", {}).get("notebook_seconds", {}))
+    return prof.name == "paper" and bool(ran & {p.name for p in notebooks})
+
+
+def compare_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
+    """Run ``notebooks`` for a seed the study holds, in staging, and compare its results with the committed ones,
+    leaf by leaf, bitwise, times aside; print whether it reproduced them and change nothing committed. Returns
+    whether every leaf was equal."""
+    from ..results import compare_results, describe_moved
+
+    staging, _ = stage(prof, partial)
+    with kernel_environment(prof, staging):
+        prefetch(prof, notebooks, staging)
+        execute_all(prof, notebooks, staging, cell_timeout)
+    new_path = prof.output_dir(staging) / "results.json"
+    new = json.loads(new_path.read_text()) if new_path.exists() else {}
+    sections = sorted({s for p in notebooks for s in recorded_sections(p)})
+    n, moved, missing, added = compare_results(load(prof), new, sections)
+    shutil.rmtree(staging)
+    with contextlib.suppress(OSError):
+        STAGING.rmdir()
+    where = prof.output_dir(ROOT).relative_to(ROOT)
+    if not moved and not missing:
+        extra = f"; {len(added)} sections it does not hold yet ({', '.join(added)})" if added else ""
+        print(f"seed {prof.seed}: reproduced: {n} result leaves of {where}/results.json bitwise equal, times aside"
+              f"{extra}. Nothing committed was changed (--replace stores this run's outputs)")
+        return True
+    print(f"seed {prof.seed}: NOT reproduced: {len(moved)} of {n} result leaves of {where}/results.json moved, "
+          f"{len(missing)} missing:\n" + "\n".join(describe_moved(moved, missing)) + "\nNothing committed was "
+          "changed: --replace stores this run's numbers over the committed ones; reproduce --next makes a new study")
+    return False
+
+
+def recorded_sections(path):
+    """The sections of ``results.json`` the notebook at ``path`` records (``record("NAME", ...)`` in its code)."""
+    cells = json.loads(path.read_text())["cells"]
+    code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
+    return set(re.findall(r"record\(\s*[\"'](\w+)[\"']", code))
 
 
 def run_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
@@ -145,10 +199,10 @@ def run_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
           f"{prof.output_dir(ROOT)}")
 
 
-def stage(prof, partial):
-    """A fresh staging folder for ``prof`` with a copy of the committed outputs of every seed of its profile and of
-    the paper's (notebook 07 reports on them), and the digests of what it holds before the run."""
-    staging = STAGING / f"{prof.name}-seed{prof.seed}"
+def stage(prof, partial, root=STAGING):
+    """A fresh staging folder for ``prof`` (under ``root``) with a copy of the committed outputs of every seed of its
+    profile and of the paper's (notebook 07 reports on them), and the digests of what it holds before the run."""
+    staging = root / f"{prof.name}-seed{prof.seed}"
     shutil.rmtree(staging, ignore_errors=True)
     for name in sorted({"paper", prof.name}):  # seed 0's folder holds the other seeds' folders (and the next study's)
         study = replace(PROFILES[name], study=prof.study)
@@ -202,14 +256,14 @@ def kernel_environment(prof, staging):
 
 
 def prefetch_systems(notebooks):
-    """The systems (``make_system("...")``) of the notebooks whose code uses their prediction stages."""
-    names = set()
-    for path in notebooks:
-        cells = json.loads(path.read_text())["cells"]
-        code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
-        if PREDICTION_CALLS.search(code):
-            names.update(re.findall(r'make_system\("(\w+)"\)', code))
-    return sorted(names)
+    """The systems whose prediction stages the notebooks use, as their metadata declare them
+    (``"kmpc": {"prediction_stages_of": ["pendulum"]}``)."""
+    return sorted({s for path in notebooks for s in notebook_metadata(path).get("prediction_stages_of", [])})
+
+
+def notebook_metadata(path):
+    """The ``kmpc`` part of the notebook's metadata (``{}`` if none)."""
+    return json.loads(path.read_text()).get("metadata", {}).get("kmpc", {})
 
 
 def prefetch(prof, notebooks, staging):
@@ -432,7 +486,7 @@ def current_interpreter_specs():
 def add_parser(subparsers):
     profiles = sorted(PROFILES)
     r = subparsers.add_parser("reproduce", help="run every notebook with a profile, write figures/ and results.json")
-    r.add_argument("--profile", choices=profiles, help=f"default ${ENV_VAR}, else paper")
+    r.add_argument("--profile", choices=profiles, help=f"default ${ENV_VAR}, else {STUDY_DEFAULT}")
     r.add_argument("--only", nargs="+", metavar="NN",
                    help="run only these notebooks (e.g. 05 06), adding to the committed results")
     r.add_argument("--seeds", type=int, default=1, help="number of independent seeds to run (default 1)")
@@ -446,6 +500,9 @@ def add_parser(subparsers):
                         "processes)")
     r.add_argument("--cell-timeout", type=float, default=CELL_TIMEOUT, metavar="SECONDS",
                    help=f"the most a notebook cell may run before the run stops (default {CELL_TIMEOUT:.0f} s)")
+    r.add_argument("--replace", action="store_true",
+                   help="a seed the study holds is re-run and compared, and nothing committed changes; with --replace "
+                        "this run's outputs replace the committed ones")
     r.add_argument("--next", action="store_true",
                    help="write the next study (figures/next/, the same layout) instead of the published one: a re-run "
                         "of the whole study on new code, committed seed by seed")

@@ -45,8 +45,10 @@ def _cells(row, labels):  # median [min .. max] over seeds, "-" where a claim wa
 
 
 def check_headline(study, claims):
-    """The sensitivity study's headline is the claims' by construction (the same stages): raise if any seed both have
-    disagrees in a column (prediction or closed loop) that is also a claim or a reported baseline."""
+    """The sensitivity study's headline is the claims' by construction (the same stages): the disagreements (one
+    line each) of every seed both have, in a column (prediction or closed loop) that is also a claim or a reported
+    baseline; none when they agree."""
+    out = []
     columns = [(q, study) for q in PREDICTION_COLUMNS.values()] + \
         [(q, study.get("closed_loop", {})) for q in CLOSED_LOOP_COLUMNS.values()]
     for q, block in columns:
@@ -59,8 +61,9 @@ def check_headline(study, claims):
                 a = lookup(claims[int(seed)], where)
                 b = lookup(entry, q.sensitivity.key)
                 if a is not None and b is not None and abs(a - b) > 1e-9 * max(1.0, abs(a)):
-                    raise ValueError(f"the sensitivity study's headline ({label}, seed {seed}: {b}) differs from the "
-                                     f"claims' results of the same stages ({a}): the study or the results are stale")
+                    out.append(f"the sensitivity study's headline ({label}, seed {seed}: {b}) differs from the "
+                               f"claims' results of the same stages ({a})")
+    return out
 
 
 def _seeds_apart(study, claims):
@@ -82,8 +85,13 @@ def sensitivity_lines(folder, claims=None):
         return []
     data, claims = json.loads(path.read_text()), claims or {}
     current, excluded = current_study(data, claims)
+    stale = check_headline(current, claims) if current else []
+    if stale:
+        return ["", "## Sensitivity: what the claims depend on", "",
+                f"**Stale, not shown**: {stale[0]}" + (f" (and {len(stale) - 1} more)" if len(stale) > 1 else "") +
+                "; the study or the claims' results are out of date. Run `python -m kmpc sensitivity` (and "
+                "`--closed-loop`) on this code to make it again."]
     if current:
-        check_headline(current, claims)
         data = current
         made = ("Made by the code of the claims above (its entries' provenance); its headline row is the claims' by "
                 "construction (the same stages)." + (f" {excluded} entries made by other code are left out."

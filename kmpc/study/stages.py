@@ -29,7 +29,7 @@ from ..ensemble import adam_weights, exact_weights, gram
 from ..knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
 from ..metrics import prediction_mse, single_names
 from ..nmpc import PredictionModel
-from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, get_profile
+from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, STUDY_DEFAULT, get_profile, study_profile
 from ..progress import progress
 from ..simulation import controller, run_task
 from ..systems import SYSTEMS, make_system
@@ -38,7 +38,8 @@ from .cluster import run_tasks
 
 STAGE = dict(data=1, test=2, closed_loop=3, train=4)
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent
-SIMULATION_CODE = ("systems", "plant", "kernels", "simulation", "nmpc", "stability", "casadi_bridge")  # what a closed loop runs
+# what a closed loop runs (cpu: the target the NMPC and the plant are compiled for)
+SIMULATION_CODE = ("systems", "plant", "kernels", "simulation", "nmpc", "stability", "casadi_bridge", "cpu")
 
 
 @dataclass(frozen=True)
@@ -54,10 +55,11 @@ class StageSpec:
 STAGES = {
     "data": StageSpec(SIMULATION_CODE, ("training_data", "rng"), ("plant", "task", "data", "mpc"),
                       ("data_duration_scale",)),
-    "ensemble": StageSpec(("systems", "knode"), ("trained_ensemble", "scaled"), ("training",), ("epoch_scale",),
+    # cpu: the numeric libraries' instruction set, which the training's and the weights' rounding follows
+    "ensemble": StageSpec(("systems", "knode", "cpu"), ("trained_ensemble", "scaled"), ("training",), ("epoch_scale",),
                           ("data",)),
-    "weights": StageSpec(("ensemble", "knode"), ("ensemble_weights", "holdout_predictions", "scaled"), ("weights",),
-                         ("epoch_scale",), ("ensemble", "data")),
+    "weights": StageSpec(("ensemble", "knode", "cpu"), ("ensemble_weights", "holdout_predictions", "scaled"),
+                         ("weights",), ("epoch_scale",), ("ensemble", "data")),
     "test": StageSpec(SIMULATION_CODE, ("test_trajectories", "rng"), ("plant", "task", "mpc"),
                       ("n_test", "test_duration")),
     "closed_loop": StageSpec(SIMULATION_CODE + ("knode",),
@@ -112,16 +114,21 @@ def _source_digest(spec, now=False):
     return d
 
 
-def code_digest(stage):
+def code_digest(stage, profile_name="paper"):
     """The digest ``stage``'s keys are made of: the oldest digest its code (as loaded) was shown to compute the same
-    as (:func:`kmpc.study.code_keys.canonical`), its own if none."""
-    return code_keys.canonical(stage, _source_digest(STAGES[stage]))
+    as on ``profile_name``'s study (:func:`kmpc.study.code_keys.canonical`), its own if none."""
+    return code_keys.canonical(stage, _source_digest(STAGES[stage]), code_keys.equivalences(profile_name))
 
 
 def code_changed():
     """The stages whose code on disk differs from the code this process loaded: an edit since it started. A run
     that finds any stores nothing more (its records would name code it did not run)."""
     return [name for name, spec in STAGES.items() if _source_digest(spec, now=True) != _source_digest(spec)]
+
+
+def code_key(stage, digest, upstream):
+    """A stage's code key: its code's ``digest`` and its upstream stages' code keys (``stage_key(..., "code")``)."""
+    return hashlib.sha256(repr((stage, digest, tuple(upstream))).encode()).hexdigest()[:20]
 
 
 def stage_key(system, stage, profile, part="key"):
@@ -135,14 +142,14 @@ def stage_key(system, stage, profile, part="key"):
     spec = STAGES[stage]
     upstream = tuple(stage_key(system, u, profile, part) for u in spec.upstream)
     if part == "code":
-        return hashlib.sha256(repr((stage, code_digest(stage), upstream)).encode()).hexdigest()[:20]
+        return code_key(stage, code_digest(stage, profile.name), upstream)
     sizes = []
     for name in spec.sizes:
         v = getattr(profile, name)
         sizes.append((name, v.get(system.name) if isinstance(v, dict) else v))
     text = repr((stage, system.name, profile.name, profile.seed if part == "key" else None, tuple(sizes),
                  tuple((c, _canon(getattr(system.config, c))) for c in spec.config),
-                 code_digest(stage), upstream))
+                 code_digest(stage, profile.name), upstream))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -418,7 +425,7 @@ def cached_seeds(name):
 def add_parser(subparsers):
     c = subparsers.add_parser("clean", help="remove stage-cache entries whose inputs (code, parameters, profile, "
                                             "seed) changed")
-    c.add_argument("--profile", choices=sorted(PROFILES), help=f"default ${ENV_VAR}, else paper")
+    c.add_argument("--profile", choices=sorted(PROFILES), help=f"default ${ENV_VAR}, else {STUDY_DEFAULT}")
     c.add_argument("--all-seeds", action="store_true", help=f"every seed with a cache (default: ${SEED_VAR}, else 0)")
     c.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
     c.set_defaults(main=main)
@@ -426,7 +433,7 @@ def add_parser(subparsers):
 
 def main(args):
     """Remove (or with ``--dry-run`` list) the stage-cache entries whose key no longer matches their inputs."""
-    name = args.profile or os.environ.get(ENV_VAR) or "paper"
+    name = study_profile(args.profile).name
     seeds = cached_seeds(name) if args.all_seeds else [get_profile(name).seed]
     removed = [p for seed in seeds for p in clean_stale(get_profile(name, seed), dry_run=args.dry_run)]
     verb = "would remove" if args.dry_run else "removed"

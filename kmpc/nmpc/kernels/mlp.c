@@ -15,11 +15,6 @@
    W1T [NZ][NH], W1R [NH][NZP] (W1 zero-padded), B1 [1][NH], W2 [NX][NH], B2 [1][NX], and the macro
    MLP_SYMBOL(part), the symbol prefix. */
 #include <math.h>
-/* the kernels' loops in 512-bit vectors where the CPU has them (measured: 30 % faster than 256 on
-   AVX-512); an x86 option of gcc, so only there */
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
-#pragma GCC target("prefer-vector-width=512")
-#endif
 typedef double casadi_real;
 typedef long long int casadi_int;
 #include "mlp_weights.h"

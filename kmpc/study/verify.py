@@ -1,0 +1,160 @@
+"""``python -m kmpc verify``: show that changed code still computes the published study, instead of re-running it.
+
+1. The regression chain (:mod:`kmpc.study.regression`) against its stored references.
+2. Which stages' code differs by meaning from the code that made the study (seed 0's recorded provenance), each
+   found through the recorded equivalences (:mod:`kmpc.study.code_keys`).
+3. For those, seed 0 of the paper profile is re-made in a folder of its own with the notebooks of the study's
+   prediction part (``--closed-loop``: also of its closed-loop part), every stage they need computed afresh, and
+   its results are compared with the committed ones leaf by leaf, bitwise, times aside.
+
+All equal: the new code's digests are recorded as equivalent to the study's (what was compared, on which CPU,
+when), so that ``reproduce``, ``report`` and ``sensitivity`` accept the study under the new code, and its caches
+serve it. Not equal: the leaves that moved are named, nothing is recorded, and the change makes a new study
+(``reproduce --next``).
+"""
+from __future__ import annotations
+
+import datetime
+import shutil
+import time
+
+from ..cpu import machine
+from ..profiles import PROFILES, ROOT, STUDY_DEFAULT, get_profile
+from ..results import compare_results, describe_moved, load
+from . import code_keys
+from .reproduce import (CELL_TIMEOUT, NOTEBOOKS, execute_all, kernel_environment, notebook_metadata, prefetch,
+                        recorded_sections, stage)
+
+FOLDER = ROOT / "build" / "verify"
+PREDICTION_STAGES = ("data", "ensemble", "weights", "test")  # what the study's prediction part computes
+
+
+def study_digests(recorded, stages, table):
+    """``{stage: digest}``: for each stage, the digest the study's recorded code keys (``recorded``, one system's
+    ``{stage: {"code": ...}}``) were made of, among the digests the equivalences know and this code's own; a stage
+    whose key matches none is left out (its maker cannot be named). ``table``: the equivalences that hold."""
+    out = {}
+    for st, spec in stages.STAGES.items():  # upstream first (the table's order)
+        own = stages._source_digest(spec)
+        candidates = {own, code_keys.canonical(st, own)} | set(table.get(st, {})) | \
+            {r["same_as"] for r in table.get(st, {}).values()}
+        upstream = [recorded.get(u, {}).get("code") for u in spec.upstream]
+        for c in sorted(candidates):
+            if stages.code_key(st, c, upstream) == recorded.get(st, {}).get("code"):
+                out[st] = code_keys.canonical(st, c, table)
+                break
+    return out
+
+
+def changed_stages(prof):
+    """``(changed, unknown)``: the stages whose code, by meaning and by the recorded equivalences, is not the code
+    that made ``prof``'s committed results, and those whose maker the records cannot name."""
+    from ..systems import SYSTEMS
+    from . import stages
+    recorded = load(prof).get("provenance", {})
+    if not recorded:
+        raise SystemExit(f"verify: seed {prof.seed}'s committed results record no provenance; nothing to compare with")
+    changed, unknown = set(), set()
+    table = code_keys.equivalences(prof.name)
+    for system in SYSTEMS:
+        made = study_digests(recorded.get(system, {}), stages, table)
+        for st in stages.STAGES:
+            if st not in made:
+                unknown.add(st)
+            elif stages.code_digest(st, prof.name) != made[st]:
+                changed.add(st)
+    order = list(stages.STAGES)
+    return sorted(changed, key=order.index), sorted(unknown, key=order.index), made
+
+
+def regression():
+    """Run the regression chain of every system; ``(ok, lines)``."""
+    from .regression import CHAIN, compare
+    ok, lines = True, []
+    for name in CHAIN:
+        bitwise, moved = compare(name)
+        if moved:
+            ok = False
+            lines.append(f"regression chain, {name}: moved beyond its tolerance:\n  " + "\n  ".join(moved))
+        else:
+            lines.append(f"regression chain, {name}: " + ("bitwise the stored references" if bitwise else
+                         "within the tolerance of the stored references, not bitwise (another machine kind)"))
+    return ok, lines
+
+
+def main(args):
+    prof = get_profile(args.profile or STUDY_DEFAULT, 0)  # the published study's, whatever $KMPC_PROFILE says
+    if prof.name != "paper":
+        print(f"verify: against the {prof.name} profile's seed 0 ({prof.output_dir(ROOT).relative_to(ROOT)}/), not "
+              "the published study", flush=True)
+    t0 = time.time()
+    ok, lines = regression()
+    print("\n".join(lines), flush=True)
+    if not ok:
+        raise SystemExit("verify: the regression chain moved: this change moves numbers; it makes a new study "
+                         "(reproduce --next), or update the references deliberately (tests/test_regression.py)")
+    changed, unknown, made = changed_stages(prof)
+    if unknown:
+        raise SystemExit(f"verify: the code that made the study's stages {', '.join(unknown)} is not among the "
+                         "recorded codes (kmpc/study/equivalent_code.json); it cannot be compared: make a new study "
+                         "(reproduce --next)")
+    if not changed:
+        print("verify: every stage's code is the study's (by meaning, or by a recorded equivalence); nothing to "
+              f"re-make ({time.time() - t0:.0f} s)")
+        return
+    parts = ["prediction"] + (["closed_loop"] if args.closed_loop else [])
+    checked = [st for st in changed if st in PREDICTION_STAGES or args.closed_loop]
+    notebooks = [p for p in NOTEBOOKS if notebook_metadata(p).get("study_part") in parts]
+    for part in parts:  # a part no notebook computes would be verified by nothing
+        if not any(notebook_metadata(p).get("study_part") == part for p in notebooks):
+            raise SystemExit(f"verify: no notebook declares the study's {part} part (metadata \"kmpc\": "
+                             f"{{\"study_part\": \"{part}\"}}); nothing could show that its stages compute the same")
+    print(f"verify: the code of stages {', '.join(changed)} differs from the study's; re-making seed 0 with notebooks "
+          f"{' '.join(p.name[:2] for p in notebooks)} (every stage they need afresh)", flush=True)
+    shutil.rmtree(FOLDER, ignore_errors=True)
+    staging, _ = stage(prof, partial=False, root=FOLDER)
+    with kernel_environment(prof, staging):
+        prefetch(prof, notebooks, staging)
+        execute_all(prof, notebooks, staging, args.cell_timeout)
+    new = load_json(prof.output_dir(staging) / "results.json")
+    committed = load(prof)
+    sections = sorted({s for p in notebooks for s in recorded_sections(p)})
+    n, moved, missing, _ = compare_results(committed, new, sections)
+    seconds = time.time() - t0
+    if moved or missing:
+        raise SystemExit(f"verify: {len(moved)} of {n} result leaves of seed 0 moved ({len(missing)} missing): this "
+                         "change makes a new study (python -m kmpc reproduce --next); nothing was recorded. The "
+                         f"leaves:\n" + "\n".join(describe_moved(moved, missing)) + f"\nThe run: {staging}/")
+    evidence = dict(by="python -m kmpc verify" + (" --closed-loop" if args.closed_loop else ""),
+                    compared=f"seed 0 of the paper profile, notebooks {' '.join(p.name[:2] for p in notebooks)}: "
+                             f"{n} result leaves bitwise equal (times aside); the regression chain" + (
+                                 "" if prof.name == "paper" else f" (the {prof.name} profile)"),
+                    cpu=machine(), date=datetime.datetime.now().isoformat(timespec="seconds"))
+    from . import stages
+    path = code_keys.equivalences_path(prof.name)
+    code_keys.record_equivalences([(st, stages._source_digest(stages.STAGES[st]), made[st], evidence)
+                                   for st in checked], path)
+    shutil.rmtree(FOLDER, ignore_errors=True)
+    left = [st for st in changed if st not in checked]
+    print(f"verify: {n} result leaves of seed 0 bitwise equal, times aside; recorded the code of stages "
+          f"{', '.join(checked)} as the study's ({path.relative_to(ROOT)}) in {seconds:.0f} s" +
+          (f". Not verified: {', '.join(left)} (its closed loops: verify --closed-loop)" if left else ""))
+    if left:
+        raise SystemExit(1)
+
+
+def load_json(path):
+    import json
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def add_parser(subparsers):
+    v = subparsers.add_parser("verify", help="show that changed code still computes the published study (seed 0 "
+                                             "re-made and compared leaf by leaf); record it if so")
+    v.add_argument("--closed-loop", action="store_true", help="re-make seed 0's closed loops too (notebooks 03, 04, "
+                                                              "06): needed when the closed loop's code changed")
+    v.add_argument("--profile", choices=sorted(PROFILES), help="the profile whose seed 0 is compared (default paper: "
+                                                               "the published study)")
+    v.add_argument("--cell-timeout", type=float, default=CELL_TIMEOUT, metavar="SECONDS",
+                   help=f"the most a notebook cell may run (default {CELL_TIMEOUT:.0f} s)")
+    v.set_defaults(main=main)

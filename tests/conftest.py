@@ -1,0 +1,33 @@
+"""What the tests share: the session's fixtures and the ``slow`` marker.
+
+The root ``conftest.py`` forces the quick profile for every test and notebook. ``python -m pytest -m "not slow"``
+is the inner loop (the unit tests, a few minutes); the whole suite adds what starts kernels, subprocesses or a
+browser: every notebook under nbval, the grader's sandboxed kernels, ``reproduce`` and ``verify`` on package
+copies, the book.
+"""
+import pytest
+
+from kmpc.systems import make_system
+
+# the test modules that run kernels, subprocesses of python -m kmpc or a browser: each a minute or more
+SLOW_MODULES = {"test_book", "test_cache", "test_cluster", "test_exercises", "test_exercises_e4_e6",
+                "test_grading_adversarial", "test_grading_feedback", "test_grading_isolation", "test_grading_release",
+                "test_grading_reports", "test_grading_timeouts", "test_reproduce", "test_verify",
+                "test_stored_outputs"}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: starts kernels, subprocesses or a browser (deselect with -m 'not slow')")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = getattr(item, "module", None)
+        if item.path.suffix == ".ipynb" or (module is not None and module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES):
+            item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(scope="session")
+def pendulum():
+    """The pendulum case study with the paper's parameters."""
+    return make_system("pendulum")

@@ -1,0 +1,91 @@
+"""``python -m kmpc verify``: a change that computes the same is recorded as the study's code, one that moves a
+number is named and recorded as nothing. In a copy of the package, on the quick profile (its equivalences are its
+own: they never count for the paper's study), with a notebook that records a number of the data stage."""
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import nbformat
+import pytest
+from nbformat.v4 import new_code_cell, new_notebook
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+DATA_NOTEBOOK = """from kmpc.results import record
+from kmpc.study import stages
+from kmpc.systems import make_system
+x = stages.training_data(make_system("pendulum"))["train"][0]
+record("D", dict(total=float(x.sum()), n=len(x)))"""
+KEYS = """import json
+from kmpc.profiles import get_profile
+from kmpc.study import stages
+from kmpc.systems import make_system
+print(json.dumps({st: stages.stage_key(make_system("pendulum"), st, get_profile("quick"), "code") for st in stages.STAGES}))"""
+
+
+@pytest.fixture
+def repo(tmp_path):
+    shutil.copytree(REPO / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    (tmp_path / "notebooks").mkdir()
+    nb = new_notebook(cells=[new_code_cell(DATA_NOTEBOOK)], metadata={"kmpc": {"study_part": "prediction"}})
+    nbformat.write(nb, tmp_path / "notebooks" / "01_data.ipynb")
+    return tmp_path
+
+
+def kmpc(repo, *args):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("KMPC_")} | dict(PYTHONPATH=str(repo))
+    env["PATH"] = f"{pathlib.Path(sys.executable).parent}{os.pathsep}{env['PATH']}"
+    return subprocess.run([sys.executable, "-m", "kmpc", *args], cwd=repo, env=env, capture_output=True, text=True,
+                          timeout=600)
+
+
+def code_keys(repo):
+    out = subprocess.run([sys.executable, "-c", KEYS], cwd=repo, env=dict(os.environ, PYTHONPATH=str(repo)),
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def edit(path, old, new):
+    text = path.read_text()
+    assert old in text, f"{old!r} not in {path.name}: the test needs updating"
+    path.write_text(text.replace(old, new, 1))
+
+
+def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
+    run = kmpc(repo, "reproduce", "--profile", "quick")
+    assert run.returncode == 0, run.stderr
+    made = code_keys(repo)
+    paper = (repo / "kmpc" / "study" / "equivalent_code.json").read_bytes()
+    run = kmpc(repo, "verify", "--profile", "quick")
+    assert run.returncode == 0 and "every stage's code is the study's" in run.stdout, run.stdout + run.stderr
+    assert "regression chain, pendulum: " in run.stdout
+
+    # a statement that changes no number: the data and test stages are re-made, compared and recorded
+    plant = repo / "kmpc" / "plant.py"
+    edit(plant, "\nRTOL, ATOL", "\nUNUSED_BY_THE_STUDY = 1\nRTOL, ATOL")
+    assert code_keys(repo)["data"] != made["data"], "the edit is a change by meaning"
+    run = kmpc(repo, "verify", "--profile", "quick")
+    assert run.returncode == 1, run.stdout + run.stderr
+    assert "the code of stages data, test, closed_loop differs from the study's" in run.stdout
+    assert "2 result leaves of seed 0 bitwise equal, times aside; recorded the code of stages data, test" in run.stdout
+    assert "Not verified: closed_loop" in run.stdout
+    now = code_keys(repo)
+    assert now["data"] == made["data"] and now["test"] == made["test"] and now["closed_loop"] != made["closed_loop"]
+    record = json.loads((repo / "build" / "quick" / "equivalent_code.json").read_text())["stages"]["data"]
+    [(digest, evidence)] = record.items()
+    assert evidence["by"] == "python -m kmpc verify" and "notebooks 01: 2 result leaves" in evidence["compared"]
+    assert {"cpu", "date", "same_as"} <= set(evidence)
+    assert (repo / "kmpc" / "study" / "equivalent_code.json").read_bytes() == paper, \
+        "a quick profile's verification never counts for the paper's study"
+    run = kmpc(repo, "verify", "--profile", "quick", "--closed-loop")
+    assert run.returncode != 0 and "no notebook declares the study's closed_loop part" in run.stderr, run.stderr
+
+    # a change that moves numbers: named, with both values, and nothing recorded
+    recorded = (repo / "build" / "quick" / "equivalent_code.json").read_bytes()
+    edit(plant, "\nRTOL, ATOL = 1e-10, 1e-12", "\nRTOL, ATOL = 1e-5, 1e-7")
+    run = kmpc(repo, "verify", "--profile", "quick")
+    assert run.returncode != 0 and "result leaves of seed 0 moved" in run.stderr, run.stdout + run.stderr
+    assert "  D/total: " in run.stderr and "reproduce --next" in run.stderr
+    assert (repo / "build" / "quick" / "equivalent_code.json").read_bytes() == recorded
