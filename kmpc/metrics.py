@@ -171,3 +171,15 @@ def solver_summary(runs, period=None):
         if period is not None:
             out[n]["over_period_pct"] = 100 * float(np.mean(t > period))
     return out
+
+
+def band(values):
+    """The min-max band of per-run values ``(n,)``: ``max - min`` (F3's spread)."""
+    v = np.asarray(values, float)
+    return float(v.max() - v.min())
+
+
+def band_reduction_pct(values, baseline):
+    """How much narrower the min-max band (:func:`band`) of ``values`` is than that of ``baseline``, in % of the
+    latter (positive: narrower; 0: the same; negative: wider)."""
+    return float(100 * (1 - band(values) / band(baseline)))

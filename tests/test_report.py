@@ -70,7 +70,7 @@ def test_only_seeds_of_one_setup_are_pooled_and_the_others_are_named():
 
 def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is_labelled(tmp_path):
     from kmpc.study import sensitivity, stages
-    from kmpc.study.reproduce import seed_provenance
+    from kmpc.study.seeds import seed_provenance
     prof = get_profile("paper", 3)
     for name in sensitivity.SYSTEMS:  # the same keys: the headline variant reads the claims' cached stages
         assert stages.provenance(sensitivity.variant_system(name, "headline"), prof) == seed_provenance(prof)[name]
@@ -110,7 +110,7 @@ def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is
 
 def test_every_claim_and_baseline_is_defined_once_and_read_from_the_results():
     assert len({q.id for q in REGISTRY}) == len(REGISTRY) == len(CLAIMS) + len(BASELINES)
-    assert all(c.kind in ("reduction", "share", "yes/no") and c.paper is not None for c in CLAIMS.values())
+    assert all(c.kind in ("reduction", "share", "lower", "yes/no") and c.paper is not None for c in CLAIMS.values())
     assert all(b.paper is None for b in BASELINES)
     labels = [q.sensitivity.label for q in REGISTRY if q.sensitivity]
     assert len(set(labels)) == len(labels) == len(PREDICTION_COLUMNS) + len(CLOSED_LOOP_COLUMNS)

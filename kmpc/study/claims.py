@@ -9,10 +9,13 @@ this registry; the order of :data:`REGISTRY` is the order of every table.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Callable
 
-from ..metrics import ensembles_below_singles
+from ..metrics import band_reduction_pct, ensembles_below_singles, median_reduction_pct, pool
+
+SINGLE = re.compile(r"KNODE \d")  # a single model's row in a per-run table ("KNODE 3 (w=192)")
 
 
 @dataclass(frozen=True)
@@ -29,16 +32,19 @@ class InSensitivity:
 class PerRun:
     """Where the per-run values behind a claim are: ``table`` is a key path in a seed's results to
     ``{controller: [value per run]}``; ``name`` the controller the claim is about, compared with the
-    single models (a reduction) or with ``against`` (a share of runs); ``text`` the row's label."""
+    single models (a reduction) or with ``against`` (a share of runs); ``text`` the row's label; ``measure`` what a
+    reduction compares: the ``'median'`` of the runs, or their min-max ``'band'``."""
     table: tuple
     name: str
     text: str
     against: str | None = None
+    measure: str = "median"
 
 
 @dataclass(frozen=True)
 class Claim:
-    """One claim of the paper. ``kind``: ``'reduction'`` or ``'share'`` (in %), or ``'yes/no'``."""
+    """One claim of the paper. ``kind``: ``'reduction'`` or ``'share'`` (in %), ``'lower'`` (a reduction in % the
+    paper claims without a size: ``paper`` is ``True``, "above 0"), or ``'yes/no'``."""
     id: str
     figure: str
     text: str
@@ -66,6 +72,27 @@ def _f4_single_case(results):
     return None if single is None else ensembles_below_singles(single)
 
 
+def _f3_gain(name, measure):
+    """One seed's reduction of ``name``'s median (``measure='median'``, as the sensitivity study's
+    ``equal_ss_reduction_pct``) or min-max band (``'band'``) of steady-state error below the single models' pooled."""
+    reduction = median_reduction_pct if measure == "median" else band_reduction_pct
+
+    def ours(results):
+        table = lookup(results, F3_RUNS)
+        if not isinstance(table, dict) or name not in table:
+            return None
+        return reduction(table[name], pool(table, [k for k in table if SINGLE.match(k)]))
+    return ours
+
+
+def _f3_claim(name, short, measure):
+    what = "median steady-state error" if measure == "median" else "min-max band of steady-state error"
+    below = "below the single models' median" if measure == "median" else "narrower than the single models' band"
+    return Claim(f"F3_{short}_vs_individual_{measure}_steady_state_reduction_pct", F3, f"{what} of {short.title()} "
+                 f"{below}, by", "lower", True, _f3_gain(name, measure),
+                 PerRun(F3_RUNS, name, f"{what} of {short.title()} {below} [%]", measure=measure))
+
+
 def _pen(label, key):
     return InSensitivity(label, "pendulum", ("summary_one_step", key))
 
@@ -80,6 +107,7 @@ def _closed(label, system, key):
 
 F1, F2, F3, F4 = "F1 stats_pen", "F2 stats_quad", "F3 cl_plots", "F4 cl_quad"
 F1_RUNS, F2_RUNS = ("F1_stats_pen", "per_trajectory_one_step"), ("F2_stats_quad", "per_trajectory_one_step")
+F3_RUNS = ("F3_cl_plots", "per_run_steady_state")
 EQUAL, DIFFERENT = "EnKNODE Equal", "EnKNODE Different"
 
 REGISTRY = (
@@ -125,6 +153,11 @@ REGISTRY = (
           "yes/no", True, ("F3_cl_plots", "verdict", "ensembles_lower_median")),
     Claim("F3_ensembles_lower_spread", F3, "both ensembles: narrower min-max band of steady-state error",
           "yes/no", True, ("F3_cl_plots", "verdict", "ensembles_lower_spread")),
+    # the same two claims by their size, seed by seed (the paper gives none: "> 0")
+    _f3_claim(EQUAL, "equal", "median"),
+    _f3_claim(DIFFERENT, "different", "median"),
+    _f3_claim(EQUAL, "equal", "band"),
+    _f3_claim(DIFFERENT, "different", "band"),
     Baseline("F3_equal_steady_state_reduction_pct", F3, "median steady-state error of Equal below the single models' [%]",
              sensitivity=_closed("F3 Equal below singles, median steady-state error [%]", "pendulum",
                                  "equal_ss_reduction_pct")),

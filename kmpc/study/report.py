@@ -10,7 +10,9 @@ a test checks that the committed file is what :func:`render` makes from the comm
 Verdicts come from a 95 % interval over seeds (:mod:`kmpc.study.verdicts`). Seeds are pooled only when their
 results were made by the same code, parameters and sizes (the stages' ``setup`` in each results file's
 ``provenance``): the largest such group is reported, and every other seed is named with the reason. The
-sensitivity study is set beside the claims only where its entries were made by the same code.
+sensitivity study is set beside the claims only where its entries were made by the same code. Beside the median's
+verdicts the report gives every number by its mean and interquartile mean too, and how many seeds a study would need to
+tell the paper's value from no effect (:func:`kmpc.study.verdicts.seeds_needed`).
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ from ..results import write_atomic
 from ..stats import binomial_two_sided_p
 from .claims import BASELINES, CLAIMS, lookup
 from .sensitivity_report import sensitivity_lines
-from .verdicts import summaries
+from .verdicts import LARGER_STUDIES, NO_EFFECT, N_STUDIES, STUDY_SIZES, seeds_needed, summaries
 
 PAPER_RUNS = 30  # test runs behind each of the paper's shares
 
@@ -119,8 +121,75 @@ def claim_lines(results, summary=None):
             ours = "-" if q["median"] is None else f"holds in {q['held']} of {q['seeds']} seeds"
             unit, lo_hi = "", "-" if q["interval"] is None else lo_hi + " % of seeds"
         else:
-            p, ours, unit = f"{c.paper:.1f}", _pct(q["median"]), " [%]"
+            p, ours, unit = _paper(c), _pct(q["median"]), " [%]"
         lines.append(f"| {c.figure} | {c.text}{unit} | {p} | {ours} | {lo_hi} | {q['seeds']} | {q['verdict']} |")
+    return lines
+
+
+def _paper(c):
+    """The paper's value of a claim as the tables show it (a claim without a size: "> 0")."""
+    return ("yes" if c.paper else "no") if c.kind == "yes/no" else "> 0" if c.kind == "lower" else f"{c.paper:.1f}"
+
+
+def _with_interval(b):
+    return f"{b['value']:.1f} ({b['interval'][0]:.1f} .. {b['interval'][1]:.1f})"
+
+
+def statistic_lines(summary):
+    """Every numeric claim by the median over seeds (its verdict's statistic), the mean and the IQM, each with its
+    interval, and the verdict of the mean or the IQM where it differs from the median's."""
+    lines = ["| figure | claim | paper | median (95 % interval) | mean (95 % interval) | IQM (95 % interval) | seeds | "
+             "verdict (by the median) | verdict by the mean / IQM, where it differs |", "|---|---|---|---|---|---|---|---|---|"]
+    for c in CLAIMS.values():
+        q = summary[c.id]
+        if c.kind == "yes/no":
+            continue
+        if "by" not in q:
+            cells, differs = ["-", "-", "-"], "-"
+        else:
+            cells = [_with_interval(b) for b in q["by"].values()]
+            differs = "; ".join(f"{m}: {b['verdict']}" for m, b in q["by"].items()
+                                if m != "median" and b["verdict"] != q["verdict"]) or "the same"
+        lines.append(f"| {c.figure} | {c.text} [%] | {_paper(c)} | " + " | ".join(cells)
+                     + f" | {q['seeds']} | {q['verdict']} | {differs} |")
+    return lines
+
+
+def _needed(r):
+    n, last = r["needed"], STUDY_SIZES[-1]
+    if n is None:
+        return "no affordable study" + (" (P = Z)" if r["against"] is None else f" (not by {LARGER_STUDIES[-1]})")
+    return f"≤ {n}" if n == STUDY_SIZES[0] else str(n) if n <= last else f"> {last} (reached at {n})"
+
+
+def _against(c, against):
+    """Which of P and Z a study must leave out (:func:`kmpc.study.verdicts.seeds_needed`'s ``against``), in words."""
+    if against is None:
+        return "-"
+    if c.kind == "yes/no":
+        return "50 % of seeds"
+    return f"{'Z' if against[0] == NO_EFFECT[c.kind] else 'P'} ({against[0]:.1f})"
+
+
+def needed_lines(summary):
+    """Per claim, how many seeds a study would need to tell P from Z (:func:`kmpc.study.verdicts.seeds_needed`)."""
+    sizes = " / ".join(map(str, STUDY_SIZES))
+    lines = [f"| figure | claim | paper (P) | ours (median) | speaks against | resampled | seeds now | studies deciding "
+             f"at {sizes} seeds, by the median [%] | seeds needed, by the median (yes/no: the share of seeds) | "
+             "by the mean | by the IQM |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in CLAIMS.values():
+        q = summary[c.id]
+        if q["interval"] is None:
+            lines.append(f"| {c.figure} | {c.id} | {_paper(c)} | - | - | - | {q['seeds']} | - | - | - | - |")
+            continue
+        by = {m: seeds_needed(c, q, m) for m in (["median"] if c.kind == "yes/no" else q["by"])}
+        first = by["median"]
+        cells = [_needed(r) + ("" if r["against"] == first["against"] else f", against {_against(c, r['against'])}")
+                 for r in by.values()] + ["-"] * (3 - len(by))
+        ours = f"holds in {q['held']} of {q['seeds']}" if c.kind == "yes/no" else _pct(q["median"])
+        shares = " / ".join(f"{100 * first['shares'][n]:.0f}" for n in STUDY_SIZES) if first["shares"] else "-"
+        lines.append(f"| {c.figure} | {c.id} | {_paper(c)} | {ours} | {_against(c, first['against'])} | "
+                     f"{q['resampled'] or 'the share of seeds'} | {q['seeds']} | {shares} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -196,6 +265,21 @@ RULES = ("Verdicts (`kmpc.study.verdicts`), with I our 95 % interval, Z no effec
          "of Z; *inconclusive*: both in I; *disagrees*: Z in I and P not (no effect found), or I on the other side of Z "
          "(the opposite effect). A yes/no claim: the share of seeds where it holds, with its Wilson interval; it agrees "
          "when the interval lies above 50 %, disagrees below, is inconclusive otherwise.")
+LOWER = ("A claim the paper makes without a size (paper \"> 0\": lower, by how much not said): it agrees when I lies "
+         "above 0, disagrees (the opposite effect) when below, is inconclusive when I holds 0.")
+STATISTICS_TEXT = ("Every number's verdict above is the median's over seeds. Here each number also by the mean and the "
+                   "interquartile mean (IQM: the mean of the middle half of the seeds' values, `int(n / 4)` cut at each "
+                   "end, rliable's recommendation when runs are few), each with its 95 % interval from the same "
+                   "stratified bootstrap (the same resamples); the last column gives the verdict by the mean or the IQM "
+                   "where it differs from the median's.")
+NEEDED_TEXT = (f"The smallest study (of {', '.join(map(str, STUDY_SIZES))}, then {', '.join(map(str, LARGER_STUDIES))} "
+               "seeds) whose 95 % interval leaves out the one of P and Z our number speaks against (the farther from "
+               "it; for a claim without a size, Z) in at least 80 % of studies: "
+               f"{N_STUDIES} studies of each size are drawn from our seeds with replacement, each drawn seed with its "
+               "runs resampled as the bootstrap does (else, without per-run values, from the per-seed values alone), "
+               "each study's interval being its estimate plus the 2.5 .. 97.5 % spread of all the studies' estimates "
+               "about their median (fixed RNG seed); a yes/no claim: n seeds that each hold with our share, judged by "
+               "their Wilson interval against 50 %.")
 
 
 def render(results, folder=None):
@@ -210,9 +294,11 @@ def render(results, folder=None):
              "bootstrap (the seeds resampled, and the runs inside each where a claim has per-run values)."]
     if excluded:
         lines += ["", "Not pooled: " + "; ".join(f"seed {k}, {why}" for k, why in excluded.items()) + "."]
-    lines += ["", "## The paper's claims", ""] + claim_lines(keep, summary) + ["", RULES, ""]
+    lines += ["", "## The paper's claims", ""] + claim_lines(keep, summary) + ["", RULES, "", LOWER, ""]
     lines += ["## Per seed", "", "The value of each claim in each pooled seed, and what the bootstrap resampled.", ""]
     lines += per_seed_lines(keep, summary)
+    lines += ["", "## Median, mean and interquartile mean over seeds", "", STATISTICS_TEXT, ""] + statistic_lines(summary)
+    lines += ["", "## Seeds needed to tell the paper's value from no effect", "", NEEDED_TEXT, ""] + needed_lines(summary)
     lines += ["", "## The paper's own noise", "",
               "What the paper's n = 30 runs allow for its shares of runs: a two-sided binomial test against a coin flip. "
               "The paper gives no per-run values, so the noise of its reductions cannot be computed.", "",
