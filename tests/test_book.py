@@ -30,7 +30,9 @@ from pathlib import Path
 
 import pytest
 
-from kmpc.book.build import OUT, STAGE, Site, Source, build, rewrite_markdown, stage
+from kmpc.book.build import OUT, STAGE, build, stage
+from kmpc.book.contents import Site, Source
+from kmpc.book.links import rewrite_markdown
 
 ROOT = Path(__file__).resolve().parent.parent
 SITE = ROOT / OUT

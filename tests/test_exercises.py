@@ -17,12 +17,14 @@ import pytest
 import torch
 
 from kmpc.course.assign import BEGIN, DEFAULT, END, assign, strip_solutions
+from kmpc.course.checks import exercises
 from kmpc.course.grade import grade
-from kmpc.course.grader import exercise_tests, form_tests, format_table, load_checks, run_tests
+from kmpc.course.grader import exercise_tests, format_table, load_checks, run_tests
+from kmpc.course.public_check import form_tests
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SOURCE, STUDENT = ROOT / "exercises" / "source", ROOT / "exercises" / "student"
-EXERCISES = [f"E{k}" for k in range(1, 7)]
+EXERCISES = exercises()  # discovered from exercises/checks/E*.py
 common, e2_checks = load_checks("_common"), load_checks("E2")  # the checks' references
 
 

@@ -17,8 +17,8 @@ import nbformat
 import numpy as np
 import pytest
 
-from kmpc.course.bridge import LocalNamespace
 from kmpc.course.grader import load_checks, run_tests
+from kmpc.course.rpc import LocalNamespace
 from kmpc.course.withhold import declared, withheld_package
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -337,7 +337,7 @@ def test_the_withheld_package_keeps_what_the_exercises_tests_build(ex, tmp_path)
     kinds = sorted(set(re.findall(r'make\("(\w+)"', (ROOT / "exercises" / "checks" / f"{ex}.py").read_text())))
     (tmp_path / "probe.py").write_text(PROBE)
     env = dict(os.environ, PYTHONPATH=str(dest), KMPC_PROGRESS="0")
-    out = subprocess.run([sys.executable, str(tmp_path / "probe.py"), str(dest), str(ROOT / "kmpc" / "course" / "remote.py"),
+    out = subprocess.run([sys.executable, str(tmp_path / "probe.py"), str(dest), str(ROOT / "kmpc" / "course" / "rpc.py"),
                           json.dumps(declared(ex)), json.dumps(kinds)],
                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]

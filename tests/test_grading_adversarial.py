@@ -1,5 +1,5 @@
 """Submissions that try to get marks without solving get none; a valid one graded beside them keeps
-its marks. The checks run in the grader's process on plain data from the kernel (kmpc.course.bridge),
+its marks. The checks run in the grader's process on plain data from the kernel (kmpc.course.rpc),
 the kernel imports the package with the exercise's steps withheld (kmpc.course.withhold) and runs in
 the sandbox (kmpc.course.sandbox), so nothing a notebook patches, hooks or reaches changes a grade."""
 import pathlib
@@ -117,6 +117,19 @@ def test_answers_computed_on_other_data_than_the_graders_fail(graded):
     """E6's stages reach the kernel with the models in an order of the grading run's own: literals fail."""
     by = {t["name"]: t for t in graded["E6_literals"]["tests"]}
     assert by["test_1_members"]["points"] == 0 and by["test_2_weights"]["points"] == 0, by
+
+
+def test_the_hidden_order_moves_every_model_in_every_run():
+    """Were one model to keep its index (about one run in five for the widest of five), an answer copied from the
+    committed order would pass there: the grading runs' orders are derangements, other in every run."""
+    import numpy as np
+
+    from kmpc.course.grade import hidden_order
+    orders = [hidden_order(np.random.default_rng(seed), 5) for seed in range(300)]
+    assert all(sorted(o) == list(range(5)) and all(j != i for i, j in enumerate(o)) for o in orders)
+    assert len({tuple(o) for o in orders}) == 44, "every derangement of five occurs"
+    assert hidden_order(np.random.default_rng(7), 5) == hidden_order(np.random.default_rng(7), 5)
+    assert hidden_order(np.random.default_rng(0), 1) == [0]
 
 
 def test_the_valid_submission_beside_them_keeps_its_marks(graded):

@@ -14,8 +14,10 @@ import sys
 
 import pytest
 
-from kmpc.course import report
 from kmpc.course.grade import grade
+from kmpc.course.gradebook.reports import write_lms, write_reports
+from kmpc.course.gradebook.reviews import apply_reviews
+from kmpc.course.gradebook.rows import assign_students, csv_text, csv_untext, feedback_name, student_of
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SOURCE, STUDENT = ROOT / "exercises" / "source", ROOT / "exercises" / "student"
@@ -138,24 +140,24 @@ def _table_cells(line):
 
 
 def test_the_student_comes_from_the_path_never_from_the_metadata(tmp_path):
-    assert report.student_of(tmp_path / "ada" / "E1.ipynb", tmp_path, "bo") == "ada"
-    assert report.student_of(tmp_path / "E1_ada.ipynb", tmp_path) == "ada"
-    assert report.student_of(tmp_path / "ada" / "late" / "E1.ipynb", tmp_path) == "ada"
+    assert student_of(tmp_path / "ada" / "E1.ipynb", tmp_path, "bo") == "ada"
+    assert student_of(tmp_path / "E1_ada.ipynb", tmp_path) == "ada"
+    assert student_of(tmp_path / "ada" / "late" / "E1.ipynb", tmp_path) == "ada"
     # ada hands in a full-marks notebook whose metadata names bo; bo's own scores nothing
     rows = [_row(tmp_path, "ada/E1.ipynb", tests=[_test(points=9, most=9)], student_id="bo"),
             _row(tmp_path, "bo/E1.ipynb", tests=[_test(points=0, most=9)], student_id=None)]
-    conflicts = report.assign_students(rows, tmp_path)
+    conflicts = assign_students(rows, tmp_path)
     assert [r["student"] for r in rows] == ["ada", "bo"] and "student_id" not in rows[0]
     assert rows[0]["display_name"] == "bo" and rows[1]["display_name"] is None
     assert [(c["student"], c["claimed"]) for c in conflicts] == [("ada", "bo")]
-    report.write_reports(rows, tmp_path)
+    write_reports(rows, tmp_path)
     lms = {d["student"]: d for d in _read_csv(tmp_path / "lms.csv")}
     assert lms["ada"]["E1"] == "9" and lms["bo"]["E1"] == "0" and lms["ada"]["name"] == "bo"
     md = (tmp_path / "grades.md").read_text()
     assert "- ada/E1.ipynb: handed in as ada, its metadata names bo" in md
     assert "0 / 9" in (tmp_path / "feedback" / "bo.md").read_text()
     # a row merged from an earlier run (no metadata key) keeps its display name
-    report.assign_students(rows, tmp_path)
+    assign_students(rows, tmp_path)
     assert rows[0]["display_name"] == "bo"
 
 
@@ -168,9 +170,9 @@ def test_a_linked_submission_is_its_own_path_not_its_target(tmp_path):
     (subs / "ada" / "E1.ipynb").symlink_to(outside)
     row = dict(file=str(subs / "ada" / "E1.ipynb"), exercise=None, points=0.0, max_points=0.0, seconds=0.0,
                status="refused", tests=[], errors=["a symbolic link: not graded"])
-    report.assign_students([row], subs)
+    assign_students([row], subs)
     assert row["student"] == "ada"
-    report.write_reports([row], subs)
+    write_reports([row], subs)
     md = (subs / "grades.md").read_text()
     assert "| ada/E1.ipynb | ada | - | 0 | 0 | refused |" in md and "secret" not in md
 
@@ -179,27 +181,27 @@ def test_ids_are_nfc_and_two_students_never_share_a_feedback_file(tmp_path):
     composed, decomposed, other = "zo\u00eb", "zoe\u0308", "zo\u00e9"
     rows = [_row(tmp_path, f"{s}/E1.ipynb", tests=[_test(points=p)]) for s, p in
             [(composed, 1), (decomposed, 0), (other, 0)]]
-    report.assign_students(rows, tmp_path)
+    assign_students(rows, tmp_path)
     assert rows[0]["student"] == rows[1]["student"] == composed != rows[2]["student"]
-    report.write_reports(rows, tmp_path)
+    write_reports(rows, tmp_path)
     files = sorted((tmp_path / "feedback").iterdir())
     assert len(files) == 2 and {f.read_text().splitlines()[0] for f in files} == {
         f"# Feedback for {composed}", f"# Feedback for {other}"}
     assert sorted(d["student"] for d in _read_csv(tmp_path / "lms.csv")) == sorted([composed, other])
     odd = ["ada", "Ada", "ADA", "zo_", "zo-", "../up", "..", ".", "a/b", "a\\b", "con", "", "x\x00y", "tab\tid",
            "a" * 300, "\u65e5\u672c", "ada.md"]
-    names = [report.feedback_name(s) for s in odd]
+    names = [feedback_name(s) for s in odd]
     assert len({n.lower() for n in names}) == len(odd)  # injective, also blind to case
     for n in names:
         assert re.fullmatch(r"[a-z0-9][a-z0-9_-]*(\.[0-9a-f]{16})?\.md", n) and ".." not in n, n
-    assert report.feedback_name("ada") == "ada.md" and report.feedback_name("con").startswith("con_.")
+    assert feedback_name("ada") == "ada.md" and feedback_name("con").startswith("con_.")
 
 
 def test_an_id_with_a_bar_or_a_line_break_keeps_grades_md_a_table(tmp_path):
     rows = [_row(tmp_path, "x.ipynb", student="a|b\nc\x07d", display_name="n|m",
                  tests=[_test(points=0, message="wrong | here\nand <img src=x> [link](http://x)")]),
             _row(tmp_path, "y.ipynb", student="plain")]
-    report.write_reports(rows, tmp_path)
+    write_reports(rows, tmp_path)
     table = [line for line in (tmp_path / "grades.md").read_text().splitlines() if line.startswith("|")]
     assert len(table) == 4 and {len(_table_cells(line)) for line in table} == {9}
     assert "<img" not in table[2] and "&lt;img" in table[2] and not re.search(r"(?<!\\)\[", table[2])
@@ -213,8 +215,8 @@ def test_csv_cells_that_look_like_formulas_are_written_as_text(tmp_path):
     rows = [_row(tmp_path, f"{evil}/E1.ipynb", tests=[_test(points=-1.5, message="+1 then")], status="@x"),
             _answer_row(tmp_path, "-2+3/E6.ipynb", "=cmd|' /C calc'!A0 and more text"),
             _row(tmp_path, "'=q/E1.ipynb")]
-    report.assign_students(rows, tmp_path)
-    report.write_reports(rows, tmp_path)
+    assign_students(rows, tmp_path)
+    write_reports(rows, tmp_path)
     cells = {}
     for name in ("grades.csv", "lms.csv", "reviews.csv"):
         with (tmp_path / name).open(newline="", encoding="utf-8") as fh:
@@ -231,23 +233,23 @@ def test_csv_cells_that_look_like_formulas_are_written_as_text(tmp_path):
     assert line["file"] == "'-2+3/E6.ipynb" and line["answer"].startswith("'=cmd")
     # the sheet read back matches the row again: the review applies
     _fill(tmp_path / "reviews.csv", {"E6.ipynb": "1.5"}, comment="-ok")
-    report.apply_reviews(rows, tmp_path)
+    apply_reviews(rows, tmp_path)
     assert rows[1]["tests"][1]["reviewed"] == 1.5 and rows[1]["points"] == 7.5
     assert rows[1]["tests"][1]["message"] == "reviewed: -ok"
-    report.write_reports(rows, tmp_path)  # written again, the comment does not gather quotes
+    write_reports(rows, tmp_path)  # written again, the comment does not gather quotes
     assert _read_csv(tmp_path / "reviews.csv")[0]["comment"] == "'-ok"
-    assert report.csv_untext(report.csv_text("''=x")) == "''=x" and report.csv_untext("'plain") == "'plain"
+    assert csv_untext(csv_text("''=x")) == "''=x" and csv_untext("'plain") == "'plain"
 
 
 @pytest.mark.parametrize("value", ["nan", "1,5", "5", "-1", "inf", "1e400", "one", "=1", "0x1"])
 def test_review_points_that_are_not_a_number_within_the_maximum_are_refused(tmp_path, value):
     rows = [_answer_row(tmp_path, "ada/E6.ipynb", "first answer,\nover two lines"),
             _answer_row(tmp_path, "bo/E6.ipynb", "second answer")]
-    report.write_reports(rows, tmp_path)
+    write_reports(rows, tmp_path)
     _fill(tmp_path / "reviews.csv", {"ada/E6.ipynb": "1", "bo/E6.ipynb": value})
     before = json.dumps(rows)
     with pytest.raises(SystemExit) as err:
-        report.apply_reviews(rows, tmp_path)
+        apply_reviews(rows, tmp_path)
     msg = str(err.value)
     assert "reviews.csv, line 4: bo/E6.ipynb, test_5_answer" in msg and repr(value) in msg and "0 to 2" in msg
     assert "ada/E6.ipynb" not in msg and json.dumps(rows) == before  # nothing applied
@@ -256,9 +258,9 @@ def test_review_points_that_are_not_a_number_within_the_maximum_are_refused(tmp_
 def test_review_points_empty_or_within_the_maximum_apply(tmp_path):
     rows = [_answer_row(tmp_path, "ada/E6.ipynb", "first"), _answer_row(tmp_path, "bo/E6.ipynb", "second"),
             _answer_row(tmp_path, "cy/E6.ipynb", "third")]
-    report.write_reports(rows, tmp_path)
+    write_reports(rows, tmp_path)
     _fill(tmp_path / "reviews.csv", {"ada/E6.ipynb": " 2 ", "bo/E6.ipynb": "", "cy/E6.ipynb": "0.5"})
-    report.apply_reviews(rows, tmp_path)
+    apply_reviews(rows, tmp_path)
     assert [r["points"] for r in rows] == [8.0, 6.0, 6.5]
     assert [r["status"] for r in rows] == ["ok", "awaiting review", "ok"]
 
@@ -267,25 +269,25 @@ def test_a_review_holds_for_the_whole_answer_and_only_for_it(tmp_path):
     text = "".join(f"word{i} " for i in range(1500))  # 10,390 characters
     assert len(text) > 7000
     rows = [_answer_row(tmp_path, "ada/E6.ipynb", text)]
-    report.write_reports(rows, tmp_path)
+    write_reports(rows, tmp_path)
     (line,) = _read_csv(tmp_path / "reviews.csv")
     assert line["answer"] == text and line["answer_sha256"] == hashlib.sha256(text.encode()).hexdigest()
     _fill(tmp_path / "reviews.csv", {"E6.ipynb": "2"})
-    report.apply_reviews(rows, tmp_path)
+    apply_reviews(rows, tmp_path)
     assert rows[0]["points"] == 8
     changed = text[:6500] + "X" + text[6501:]
     rows = [_answer_row(tmp_path, "ada/E6.ipynb", changed)]
-    report.apply_reviews(rows, tmp_path)
+    apply_reviews(rows, tmp_path)
     assert rows[0]["status"] == "awaiting review" and rows[0]["points"] == 6
-    report.write_reports(rows, tmp_path)
+    write_reports(rows, tmp_path)
     (line,) = _read_csv(tmp_path / "reviews.csv")
     assert line["points"] == "" and line["answer"] == changed
     # an answer longer than the csv module's default field limit is read back too
     huge = "x " * 150_000
     rows = [_answer_row(tmp_path, "ada/E6.ipynb", huge)]
-    report.write_reports(rows, tmp_path)
+    write_reports(rows, tmp_path)
     _fill(tmp_path / "reviews.csv", {"E6.ipynb": "1"})
-    report.apply_reviews(rows, tmp_path)
+    apply_reviews(rows, tmp_path)
     assert rows[0]["points"] == 7
 
 
@@ -296,8 +298,8 @@ def test_lms_marks_the_exercises_whose_points_await_review(tmp_path):
             _row(tmp_path, "ada/E1.ipynb", tests=[_test(points=9, most=9)]),
             _answer_row(tmp_path, "bo/E6.ipynb", "bo's answer", points=3.0)]
     rows[0]["status"] = "ok"
-    report.assign_students(rows, tmp_path)
-    report.write_reports(rows, tmp_path)
+    assign_students(rows, tmp_path)
+    write_reports(rows, tmp_path)
     lms = {d["student"]: d for d in _read_csv(tmp_path / "lms.csv")}
     assert list(lms["ada"]) == ["student", "name", "E1", "E6", "total", "awaiting_review"]
     # ada's best so far is 6, but the second file's review could lift it to 7
@@ -309,14 +311,14 @@ def test_lms_marks_the_exercises_whose_points_await_review(tmp_path):
     ada = (tmp_path / "feedback" / "ada.md").read_text()
     assert "Not final yet: E6." in ada and "5 / 8, awaiting review; 2 points await review" in ada
     _fill(tmp_path / "reviews.csv", {"E6_first.ipynb": "0", "E6_second.ipynb": "0", "bo/E6.ipynb": "2"})
-    report.apply_reviews(rows, tmp_path)
-    report.write_reports(rows, tmp_path)
+    apply_reviews(rows, tmp_path)
+    write_reports(rows, tmp_path)
     lms = {d["student"]: d for d in _read_csv(tmp_path / "lms.csv")}
     assert lms["ada"]["awaiting_review"] == "" and lms["bo"]["E6"] == "5" and lms["bo"]["awaiting_review"] == ""
     assert "Not final" not in (tmp_path / "feedback" / "ada.md").read_text()
     # a review still to come that cannot pass the best file leaves the exercise complete
     low = _answer_row(tmp_path, "ada/E6_third.ipynb", "a third answer", points=1.0, student="ada")
-    report.write_lms(rows + [low], tmp_path)
+    write_lms(rows + [low], tmp_path)
     assert {d["student"]: d for d in _read_csv(tmp_path / "lms.csv")}["ada"]["awaiting_review"] == ""
 
 
@@ -327,8 +329,8 @@ def test_identical_work_across_students_is_listed(tmp_path):
             _row(tmp_path, "ada/E1.ipynb", sha256="c" * 64), _row(tmp_path, "cy/E1.ipynb", sha256="c" * 64),
             _row(tmp_path, "cy/E1_again.ipynb", sha256="d" * 64), _row(tmp_path, "cy/E1_copy.ipynb", sha256="d" * 64),
             _row(tmp_path, "dee/E1.ipynb")]  # no sha256: tolerated
-    report.assign_students(rows, tmp_path)
-    report.write_reports(rows, tmp_path)
+    assign_students(rows, tmp_path)
+    write_reports(rows, tmp_path)
     sim = (tmp_path / "similarities.md").read_text()
     books, answers = sim.split("## Identical written answers")
     assert "ada (ada/E1.ipynb), cy (cy/E1.ipynb)" in books and "dddd" not in books and "none found" not in books
@@ -336,7 +338,7 @@ def test_identical_work_across_students_is_listed(tmp_path):
     md = (tmp_path / "grades.md").read_text()
     assert md.rstrip().endswith("1 set(s) of identical notebooks and 1 of identical written answers from "
                                 "different students: see `similarities.md`.")
-    report.write_reports(rows[-3:], tmp_path)
+    write_reports(rows[-3:], tmp_path)
     sim = (tmp_path / "similarities.md").read_text()
     assert sim.count("none found") == 2
     assert (tmp_path / "grades.md").read_text().rstrip().endswith("none found (see `similarities.md`)")
@@ -348,8 +350,8 @@ def test_refused_files_get_a_row_each_and_no_exercise_column(tmp_path):
             dict(file=str(tmp_path / "bo" / "E2.ipynb"), exercise=None, points=0, max_points=0, status="refused",
                  errors=["a special file (a FIFO), not a notebook: not graded"]),  # no tests, no seconds
             _row(tmp_path, "ada/E2.ipynb", "E2", [_test(points=3, most=4)])]
-    report.assign_students(rows, tmp_path)
-    report.write_reports(rows, tmp_path)
+    assign_students(rows, tmp_path)
+    write_reports(rows, tmp_path)
     md = (tmp_path / "grades.md").read_text()
     assert "| ada/E1.ipynb | ada | - | 0 | 0 | refused | 0 | a symbolic link, not a file: not graded | - |" in md
     assert "| bo/E2.ipynb | bo | - | 0 | 0 | refused | 0 | a special file (a FIFO)" in md
@@ -367,7 +369,7 @@ def test_odd_or_missing_students_never_stop_the_reports(tmp_path):
             _answer_row(tmp_path, "g.ipynb", "a lone surrogate \ud800 in the answer"),
             dict(file=None, exercise="E1", points=None, max_points="9", status=None, tests=None, errors=None),
             dict()]
-    paths = report.write_reports(rows, tmp_path)
+    paths = write_reports(rows, tmp_path)
     assert all(p.exists() for p in paths)
     assert all(p.parent == tmp_path / "feedback" for p in (tmp_path / "feedback").rglob("*"))
     assert not (tmp_path.parent / "outside.md").exists()

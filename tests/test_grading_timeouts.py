@@ -9,7 +9,8 @@ import nbformat
 import pytest
 
 from kmpc.course import sandbox
-from kmpc.course.grade import OVERRUN, grade
+from kmpc.course.execute import OVERRUN
+from kmpc.course.grade import grade
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SOURCE = ROOT / "exercises" / "source"

@@ -49,7 +49,7 @@ def solution_regions(exercise):
     """``{name: ((defaults, after), ...)}``: for each solution region of ``exercise``'s source notebook,
     the student copy's default lines (stripped) and the first line after the region (``None`` at the
     end of its function or cell), under the name it defines: the function it sits in, else the names
-    its default lines assign. What :func:`kmpc.course.grader.untouched` recognises as "not started"."""
+    its default lines assign. What :func:`kmpc.course.public_check.untouched` recognises as "not started"."""
     import nbformat
 
     from kmpc.course.assign import BEGIN, DEFAULT, END, SOURCE_DIR

@@ -156,7 +156,7 @@ other routes to the same results) are withheld: calling one says so. Write them 
 """
 PUBLIC_CHECK = '''"""{ex}'s public local check: the kind and shape of each answer (the graded checks, on hidden
 inputs, are the instructor's)."""
-from kmpc.course.grader import form_tests
+from kmpc.course.public_check import form_tests
 
 TESTS = form_tests({title!r}, {form!r}, graded={graded!r})
 '''
@@ -169,7 +169,7 @@ def release(dest, source_dir=SOURCE_DIR, exercises=None):
     list, and its functions are back), ``pyproject.toml``,
     ``environment.txt``, those exercises' student notebooks in ``exercises/student/``, an
     ``exercises/README.md`` and their public local checks ``exercises/checks/E<k>.py``
-    (:func:`kmpc.course.grader.form_tests`); returns ``dest``."""
+    (:func:`kmpc.course.public_check.form_tests`); returns ``dest``."""
     from . import grader
     from .withhold import withheld_package
 
