@@ -56,7 +56,7 @@ def record(section: str, values: dict, profile=None) -> None:
 
 
 # what differs between two runs of one seed by the clock or the machine alone: left out when results are compared
-META_SECTIONS = ("run", "run_partial", "machine", "versions", "provenance", "profile", "seed")
+META_SECTIONS = ("run", "run_partial", "machine", "versions", "provenance", "code_digests", "profile", "seed")
 TIMING_LEAVES = ("ratio_of_medians", "over_period_pct")  # besides every leaf named *_ms: solve times
 
 

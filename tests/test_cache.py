@@ -31,14 +31,16 @@ stages.trained_ensemble(pendulum, prof)
 stages.ensemble_weights(pendulum, prof)
 stages.test_trajectories(pendulum, prof)
 stages.closed_loop_runs(pendulum, ["nominal"], prof, processes=1)
-stale = stages.clean_stale(prof, dry_run=True)
+from kmpc.study import clean
+stale = clean.clean_stale(prof, dry_run=True)
 print(json.dumps(dict(computed=[s for _, s in stages.COMPUTED], stale=[p.name for p in stale])))
 """
 # removes the stale entries of the copy's cache and lists what is left
 CLEAN = PROFILE + """
-removed = stages.clean_stale(prof)
+from kmpc.study import clean
+removed = clean.clean_stale(prof)
 print(json.dumps(dict(removed=[p.name for p in removed], kept=sorted(p.name for p in prof.cache_dir.iterdir()),
-                      keys=stages.current_cache_keys(prof))))
+                      keys=clean.current_cache_keys(prof))))
 """
 ALL = ["data", "ensemble", "weights", "test", "closed_loop"]
 

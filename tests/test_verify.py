@@ -28,6 +28,7 @@ print(json.dumps({st: stages.stage_key(make_system("pendulum"), st, get_profile(
 @pytest.fixture
 def repo(tmp_path):
     shutil.copytree(REPO / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(REPO / "tests" / "data", tmp_path / "tests" / "data")  # the regression chain's references
     (tmp_path / "notebooks").mkdir()
     nb = new_notebook(cells=[new_code_cell(DATA_NOTEBOOK)], metadata={"kmpc": {"study_part": "prediction"}})
     nbformat.write(nb, tmp_path / "notebooks" / "01_data.ipynb")
@@ -82,10 +83,18 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     run = kmpc(repo, "verify", "--profile", "quick", "--closed-loop")
     assert run.returncode != 0 and "no notebook declares the study's closed_loop part" in run.stderr, run.stderr
 
-    # a change that moves numbers: named, with both values, and nothing recorded
+    # a change that moves the data stage's numbers (not the regression chain's): the leaves named, with both
+    # values, and nothing recorded
     recorded = (repo / "build" / "quick" / "equivalent_code.json").read_bytes()
-    edit(plant, "\nRTOL, ATOL = 1e-10, 1e-12", "\nRTOL, ATOL = 1e-5, 1e-7")
+    edit(repo / "kmpc" / "study" / "stages.py", "duration = c.duration * prof.data_duration_scale / c.runs",
+         "duration = 0.9 * c.duration * prof.data_duration_scale / c.runs")
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode != 0 and "result leaves of seed 0 moved" in run.stderr, run.stdout + run.stderr
-    assert "  D/total: " in run.stderr and "reproduce --next" in run.stderr
+    assert "  D/total: " in run.stderr and "  D/n: " in run.stderr and "reproduce --next" in run.stderr
     assert (repo / "build" / "quick" / "equivalent_code.json").read_bytes() == recorded
+
+    # a change that moves the regression chain stops there, before re-making anything
+    edit(plant, "\nRTOL, ATOL = 1e-10, 1e-12", "\nRTOL, ATOL = 1e-5, 1e-7")
+    run = kmpc(repo, "verify", "--profile", "quick")
+    assert run.returncode != 0 and "verify: the regression chain moved" in run.stderr, run.stdout + run.stderr
+    assert "moved beyond its tolerance" in run.stdout and "re-making seed 0" not in run.stdout

@@ -56,8 +56,12 @@ def chain(system_name, seed=0):
 def compare(system_name):
     """``(bitwise, moved)``: whether the chain's numbers now are bitwise the stored references, and the quantities
     that moved beyond ``RTOL`` (each a line: stored, now)."""
+    path = DATA / f"regression_{system_name}.json"
+    if not path.exists():
+        return False, [f"no references at {path}: make them with KMPC_UPDATE_REFERENCES=1 python -m pytest "
+                       "tests/test_regression.py"]
     got = {k: np.asarray(v, float).ravel() for k, v in chain(system_name).items()}
-    want = {k: np.asarray(v, float) for k, v in json.loads((DATA / f"regression_{system_name}.json").read_text()).items()}
+    want = {k: np.asarray(v, float) for k, v in json.loads(path.read_text()).items()}
     if set(got) != set(want):
         return False, [f"the chain's quantities changed: {sorted(set(got) ^ set(want))}"]
     bitwise = all(got[k].shape == want[k].shape and np.array_equal(got[k], want[k]) for k in want)

@@ -9,8 +9,8 @@ case study's settings the stage reads (``system.config``: plant, task, data, tra
 mpc); what the kmpc modules and sub-packages and the stage functions it runs do (their meaning,
 :mod:`kmpc.study.code_keys`: a comment or a docstring moves no key); and the keys of the stages it reads. Edit a
 parameter or a function and exactly the stages that depend on it recompute; an old entry is never served for new
-code unless ``python -m kmpc verify`` showed that the new code computes the same. ``python -m kmpc clean`` removes entries no key
-points to.
+code unless ``python -m kmpc verify`` showed that the new code computes the same. ``python -m kmpc clean`` (:mod:`kmpc.study.clean`) removes entries no
+key points to.
 """
 from __future__ import annotations
 
@@ -29,10 +29,10 @@ from ..ensemble import adam_weights, exact_weights, gram
 from ..knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
 from ..metrics import prediction_mse, single_names
 from ..nmpc import PredictionModel
-from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, STUDY_DEFAULT, get_profile, study_profile
+from ..profiles import get_profile
 from ..progress import progress
 from ..simulation import controller, run_task
-from ..systems import SYSTEMS, make_system
+from ..systems import make_system
 from . import code_keys
 from .cluster import run_tasks
 
@@ -194,25 +194,6 @@ def cache_path(system, stage, profile, extra=()):
     if extra:
         key += "." + hashlib.sha256(repr(_canon(extra)).encode()).hexdigest()[:8]
     return profile.cache_dir / f"{system.name}_{stage}.{key}.pkl"
-
-
-def current_cache_keys(profile):
-    """``{'<system>_<stage>': key}`` that the current code, parameters and profile point to."""
-    return {f"{s}_{st}": stage_key(make_system(s), st, profile) for s in SYSTEMS for st in STAGES}
-
-
-def clean_stale(profile, dry_run=False):
-    """Remove (or with ``dry_run`` only list) the files in ``profile``'s cache that no current key names."""
-    folder = profile.cache_dir
-    if not folder.exists():
-        return []
-    keep = current_cache_keys(profile)
-    name_key = lambda p: p.name.split(".")[:2] if p.name.endswith(".pkl") else [None, None]
-    stale = sorted(p for p in folder.iterdir() if p.is_file() and keep.get(name_key(p)[0]) != name_key(p)[1])
-    if not dry_run:
-        for p in stale:
-            p.unlink()
-    return stale
 
 
 def training_data(system, profile=None):
@@ -412,34 +393,6 @@ def _prediction_mse(args):
     system_name, config, model, tests = args
     system = make_system(system_name, config)
     return np.array([prediction_mse(system, model, tr, system.config.mpc.N) for tr in tests])
-
-
-# ---------------- the command: python -m kmpc clean ----------------
-
-def cached_seeds(name):
-    """The seeds of profile ``name`` that have a stage cache."""
-    base = ROOT / "build" / name
-    return [0] + sorted(int(p.parent.name[4:]) for p in base.glob("seed*/cache") if p.parent.name[4:].isdigit())
-
-
-def add_parser(subparsers):
-    c = subparsers.add_parser("clean", help="remove stage-cache entries whose inputs (code, parameters, profile, "
-                                            "seed) changed")
-    c.add_argument("--profile", choices=sorted(PROFILES), help=f"default ${ENV_VAR}, else {STUDY_DEFAULT}")
-    c.add_argument("--all-seeds", action="store_true", help=f"every seed with a cache (default: ${SEED_VAR}, else 0)")
-    c.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
-    c.set_defaults(main=main)
-
-
-def main(args):
-    """Remove (or with ``--dry-run`` list) the stage-cache entries whose key no longer matches their inputs."""
-    name = study_profile(args.profile).name
-    seeds = cached_seeds(name) if args.all_seeds else [get_profile(name).seed]
-    removed = [p for seed in seeds for p in clean_stale(get_profile(name, seed), dry_run=args.dry_run)]
-    verb = "would remove" if args.dry_run else "removed"
-    for p in removed:
-        print(f"{verb} {p}")
-    print(f"{verb} {len(removed)} stale cache entries ({name}, seeds {', '.join(map(str, seeds))})")
 
 
 for _spec in STAGES.values():  # the code as loaded (see _LOADED)

@@ -22,22 +22,24 @@ from ..cpu import machine
 from ..profiles import PROFILES, ROOT, STUDY_DEFAULT, get_profile
 from ..results import compare_results, describe_moved, load
 from . import code_keys
-from .reproduce import (CELL_TIMEOUT, NOTEBOOKS, execute_all, kernel_environment, notebook_metadata, prefetch,
-                        recorded_sections, stage)
+from .reproduce import stage
+from .runner import CELL_TIMEOUT, execute_all, kernel_environment, notebook_metadata, prefetch, recorded_sections
+from .seeds import NOTEBOOKS
 
 FOLDER = ROOT / "build" / "verify"
 PREDICTION_STAGES = ("data", "ensemble", "weights", "test")  # what the study's prediction part computes
 
 
-def study_digests(recorded, stages, table):
+def study_digests(recorded, stages, table, made_by=()):
     """``{stage: digest}``: for each stage, the digest the study's recorded code keys (``recorded``, one system's
     ``{stage: {"code": ...}}``) were made of, among the digests the equivalences know and this code's own; a stage
-    whose key matches none is left out (its maker cannot be named). ``table``: the equivalences that hold."""
+    whose key matches none is left out (its maker cannot be named). ``table``: the equivalences that hold;
+    ``made_by``: the digests the results record having been made by (``code_digests``, where they do)."""
     out = {}
     for st, spec in stages.STAGES.items():  # upstream first (the table's order)
         own = stages._source_digest(spec)
-        candidates = {own, code_keys.canonical(st, own)} | set(table.get(st, {})) | \
-            {r["same_as"] for r in table.get(st, {}).values()}
+        candidates = {own, code_keys.canonical(st, own, table)} | set(table.get(st, {})) | \
+            {r["same_as"] for r in table.get(st, {}).values()} | ({made_by[st]} if st in made_by else set())
         upstream = [recorded.get(u, {}).get("code") for u in spec.upstream]
         for c in sorted(candidates):
             if stages.code_key(st, c, upstream) == recorded.get(st, {}).get("code"):
@@ -51,13 +53,14 @@ def changed_stages(prof):
     that made ``prof``'s committed results, and those whose maker the records cannot name."""
     from ..systems import SYSTEMS
     from . import stages
-    recorded = load(prof).get("provenance", {})
+    done = load(prof)
+    recorded, made_by = done.get("provenance", {}), done.get("code_digests", {})
     if not recorded:
         raise SystemExit(f"verify: seed {prof.seed}'s committed results record no provenance; nothing to compare with")
     changed, unknown = set(), set()
     table = code_keys.equivalences(prof.name)
     for system in SYSTEMS:
-        made = study_digests(recorded.get(system, {}), stages, table)
+        made = study_digests(recorded.get(system, {}), stages, table, made_by)
         for st in stages.STAGES:
             if st not in made:
                 unknown.add(st)

@@ -1,0 +1,52 @@
+"""``python -m kmpc clean``: remove the stage-cache entries (:mod:`kmpc.study.stages`) that no current key names:
+those of code, parameters, profiles or seeds that changed."""
+from __future__ import annotations
+
+from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, STUDY_DEFAULT, get_profile, study_profile
+from ..systems import SYSTEMS, make_system
+from .stages import STAGES, stage_key
+
+
+def current_cache_keys(profile):
+    """``{'<system>_<stage>': key}`` that the current code, parameters and profile point to."""
+    return {f"{s}_{st}": stage_key(make_system(s), st, profile) for s in SYSTEMS for st in STAGES}
+
+
+def clean_stale(profile, dry_run=False):
+    """Remove (or with ``dry_run`` only list) the files in ``profile``'s cache that no current key names."""
+    folder = profile.cache_dir
+    if not folder.exists():
+        return []
+    keep = current_cache_keys(profile)
+    name_key = lambda p: p.name.split(".")[:2] if p.name.endswith(".pkl") else [None, None]
+    stale = sorted(p for p in folder.iterdir() if p.is_file() and keep.get(name_key(p)[0]) != name_key(p)[1])
+    if not dry_run:
+        for p in stale:
+            p.unlink()
+    return stale
+
+
+def cached_seeds(name):
+    """The seeds of profile ``name`` that have a stage cache."""
+    base = ROOT / "build" / name
+    return [0] + sorted(int(p.parent.name[4:]) for p in base.glob("seed*/cache") if p.parent.name[4:].isdigit())
+
+
+def add_parser(subparsers):
+    c = subparsers.add_parser("clean", help="remove stage-cache entries whose inputs (code, parameters, profile, "
+                                            "seed) changed")
+    c.add_argument("--profile", choices=sorted(PROFILES), help=f"default ${ENV_VAR}, else {STUDY_DEFAULT}")
+    c.add_argument("--all-seeds", action="store_true", help=f"every seed with a cache (default: ${SEED_VAR}, else 0)")
+    c.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+    c.set_defaults(main=main)
+
+
+def main(args):
+    """Remove (or with ``--dry-run`` list) the stage-cache entries whose key no longer matches their inputs."""
+    name = study_profile(args.profile).name
+    seeds = cached_seeds(name) if args.all_seeds else [get_profile(name).seed]
+    removed = [p for seed in seeds for p in clean_stale(get_profile(name, seed), dry_run=args.dry_run)]
+    verb = "would remove" if args.dry_run else "removed"
+    for p in removed:
+        print(f"{verb} {p}")
+    print(f"{verb} {len(removed)} stale cache entries ({name}, seeds {', '.join(map(str, seeds))})")
