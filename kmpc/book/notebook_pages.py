@@ -8,7 +8,7 @@ import json
 import re
 from pathlib import Path
 
-from .contents import EXERCISE, NOTEBOOK
+from .contents import EXERCISE, NOTEBOOK, ROOT
 from .links import rewrite_markdown
 
 WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
@@ -81,6 +81,14 @@ def figure_alt(cells, index, where):
     return alt[:600]
 
 
+def _is_template(site, repo):
+    """Whether the notebook ``repo`` (a path in the repository) is a template outside the study (its metadata
+    ``"kmpc": {"study_part": "template"}``)."""
+    path = ROOT / repo
+    return path.exists() and json.loads(path.read_text()).get("metadata", {}).get("kmpc", {}).get(
+        "study_part") == "template"
+
+
 def info_box(repo, site, first_cell):
     """The box under a notebook's title: which notebook, the paper's section, how to run it, where to go next."""
     staged = site.docs[repo]
@@ -88,9 +96,14 @@ def info_box(repo, site, first_cell):
     if m:
         group, label = site.notebooks, f"Notebook {m.group(1)}"
         count = f" of {len(group):02d}"
-        run = (f"**Run it:** {HOW_TO_RUN} and open `{Path(repo).name}`; it runs the `quick` profile by default "
-               f"(minutes). The outputs on this page are the `paper` profile's, made by "
-               f"`python -m kmpc reproduce` (this notebook alone: `python -m kmpc reproduce --only {m.group(1)}`).")
+        if _is_template(site, repo):  # a case outside the paper, run with its own sizes
+            run = (f"**Run it:** {HOW_TO_RUN} and open `{Path(repo).name}`; it runs with its case study's own "
+                   "small sizes whatever the profile (minutes), and the outputs on this page are those. Copy its "
+                   "case folder to start your own system.")
+        else:
+            run = (f"**Run it:** {HOW_TO_RUN} and open `{Path(repo).name}`; it runs the `quick` profile by default "
+                   f"(minutes). The outputs on this page are the `paper` profile's, made by "
+                   f"`python -m kmpc reproduce` (this notebook alone: `python -m kmpc reproduce --only {m.group(1)}`).")
         home = ("the report", site.docs.get("figures/REPORT.md"))
     else:
         group = site.exercises

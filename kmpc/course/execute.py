@@ -220,6 +220,13 @@ def _run_cells(cells, work, timeout, t0, row, start):
         try:
             kernel = Kernel(work, **start, start_timeout=min(START_TIMEOUT, max(1.0, end - time.time())))
         except Exception as err:  # the kernel could not start
+            if rerun:  # a re-run after a time-out, with too little time left to start a kernel: still a time-out
+                notes = {i: note for i, note in notes.items() if i in skipped}
+                _note(row, notes)
+                row["errors"].append(f"the notebook's time-out of {timeout} s ran out before it could run again "
+                                     f"without the skipped cells ({type(err).__name__})")
+                row["status"] = "time-out"
+                return None
             row["errors"].append(f"the kernel stopped: {type(err).__name__}: {str(err)[:300]}")
             row["status"] = "kernel died"
             return None

@@ -18,7 +18,15 @@ from ..profiles import ROOT, STUDY_VAR, get_profile
 from ..results import load
 from .report import figures_dir, load_results, setup_of, write_report
 
-NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+
+def in_study(path):
+    """Whether the notebook at ``path`` is part of the study: every numbered notebook but a template (its metadata
+    ``"kmpc": {"study_part": "template"}``, notebook 09: a case outside the paper, run with its own sizes, recording
+    under ``build/`` only), which ``reproduce``, ``verify`` and ``--promote`` leave alone."""
+    return json.loads(path.read_text()).get("metadata", {}).get("kmpc", {}).get("study_part") != "template"
+
+
+NOTEBOOKS = sorted(p for p in (ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb") if in_study(p))
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # a run ends on them; moving a study's files holds them off
 
 
