@@ -1,5 +1,7 @@
 from dataclasses import replace
 
+import re
+
 import numpy as np
 import pytest
 
@@ -137,7 +139,7 @@ def test_bad_solver_inputs_raise(pendulum):
         make_nmpc(pendulum, nominal, method="magic")
     with pytest.raises(ValueError, match="unknown Hessian"):
         CompiledNmpc(pendulum, nominal, replace(C, hessian="bfgs"))
-    with pytest.raises(ValueError, match=r"unknown QP solver 'snopt': use one of \['hpipm', 'qrqp'\]"):
+    with pytest.raises(ValueError, match=f"unknown QP solver 'snopt': use one of {re.escape(str(sorted(qp.QP_SOLVERS)))}"):
         CompiledNmpc(pendulum, nominal, replace(C, solver="snopt"))
     with pytest.raises(ValueError, match="Q must be"):
         CompiledNmpc(pendulum, nominal, replace(C, Q=np.eye(3)))
@@ -222,23 +224,27 @@ class CountingQrqp(qp.Qrqp):
     """A QP solver plugged in through the registry: qrqp, counting its calls."""
     calls = 0
 
-    def solve(self, d, start):
+    RETRY = "counting"  # the retries (convexified, proximal) through it too
+
+    def solve(self, d, start, warm=True):
         CountingQrqp.calls += 1
-        return super().solve(d, start)
+        return super().solve(d, start, warm)
 
 
 def test_a_qp_solver_registered_in_the_seam_is_the_one_used(pendulum, monkeypatch):
     """A new QP solver is a class and a registry entry: chosen by MpcConfig.solver, it solves every QP
-    of the SQP (the same first inputs, bit for bit, as the qrqp it wraps), and the error for an
-    unknown name lists it."""
+    of the SQP, the retries too when its RETRY names it (the same first inputs, bit for bit, as the qrqp it
+    wraps), and the error for an unknown name lists the registry."""
     monkeypatch.setitem(qp.QP_SOLVERS, "counting", CountingQrqp)
     monkeypatch.setattr(CountingQrqp, "calls", 0)
     model = PredictionModel("nominal", "nominal")
     a, b = TrackingController(pendulum, model), TrackingController(pendulum, model, replace(C, solver="counting"))
     assert isinstance(b.nmpc.qp, CountingQrqp) and type(a.nmpc.qp) is qp.Qrqp
+    assert isinstance(b.nmpc.proximal.qp, CountingQrqp) and isinstance(b.nmpc.convexifier.qp, CountingQrqp)
+    assert type(a.nmpc.proximal.qp) is qp.Qrqp and type(a.nmpc.convexifier.qp) is qp.Qrqp
     assert_same_first_inputs(pendulum, a, b, 5, 0.0)
-    assert CountingQrqp.calls == sum(b.nmpc.stats["iterations"]) > 0
-    with pytest.raises(ValueError, match=r"unknown QP solver 'osqp': use one of \['counting', 'hpipm', 'qrqp'\]"):
+    assert CountingQrqp.calls >= sum(b.nmpc.stats["iterations"]) > 0
+    with pytest.raises(ValueError, match=f"unknown QP solver 'osqp': use one of {re.escape(str(sorted(qp.QP_SOLVERS)))}"):
         CompiledNmpc(pendulum, model, replace(C, solver="osqp"))
 
 
@@ -259,3 +265,18 @@ def test_theorem_1_cases_in_two_processes_are_bitwise_those_of_one_loop(pendulum
         terminal_cases(pendulum, [(cases[1][0], np.zeros(3))], n_check=10, n_gamma=10)
     with pytest.raises(ValueError, match="n_check must be a positive whole number"):
         terminal_cases(pendulum, cases, n_check=0, n_gamma=10)
+
+
+def test_a_qp_that_raises_is_a_failed_attempt_not_an_escape(pendulum):
+    """qrqp raises on some ill-posed QPs ("Ill-posed problem detected"): the solver counts a failed attempt and
+    returns None, so the SQP's retries and its fallback handle the step (reported in its stats), never a crash."""
+    ctl = TrackingController(pendulum, PredictionModel("nominal", "nominal"))
+    solver = ctl.nmpc.qp
+
+    def ill_posed(**kwargs):
+        raise RuntimeError("Ill-posed problem detected")
+    solver.qrqp = ill_posed
+    before = solver.failures
+    start = qp.QpStart(lam_a=None, lam_x=None, steady=False)
+    assert solver.solve([None] * 7, start) is None and solver.failures == before + 2  # warm, then cold
+    assert solver.solve([None] * 7, start, warm=False) is None and solver.failures == before + 3

@@ -211,16 +211,23 @@ class Qrqp:
     OPTIONS = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
                "max_iter": QP_MAX_ITER}
 
+    RETRY = "qrqp"  # the registered solver of the retries (convexified, proximal) when this one is the SQP's
+
     def __init__(self, layout, sparsity=None):
         """``sparsity``: of the QPs it solves, default ``layout.sparsity``."""
         self.qrqp = ca.conic("nmpc_qp", "qrqp", layout.sparsity if sparsity is None else sparsity, self.OPTIONS)
         self.failures = 0
 
-    def solve(self, d, start):
-        """The solution (``x``, ``lam_a``, ``lam_x``) of the QP ``d``, or ``None`` (see the module)."""
-        for warm in (dict(lam_a0=start.lam_a, lam_x0=start.lam_x), {}):
-            sol = self.qrqp(h=d[0], g=d[1], a=d[2], lba=d[3], uba=d[4], lbx=d[5], ubx=d[6], **warm)
-            if _solved(self.qrqp, sol):
+    def solve(self, d, start, warm=True):
+        """The solution (``x``, ``lam_a``, ``lam_x``) of the QP ``d``, or ``None`` (see the module); ``warm``:
+        first from ``start``'s multipliers, then cold (else cold only)."""
+        starts = (dict(lam_a0=start.lam_a, lam_x0=start.lam_x), {}) if warm else ({},)
+        for warm in starts:
+            try:
+                sol = self.qrqp(h=d[0], g=d[1], a=d[2], lba=d[3], uba=d[4], lbx=d[5], ubx=d[6], **warm)
+            except RuntimeError:  # qrqp raises on some ill-posed QPs ("Ill-posed problem detected"): a failed try
+                sol = None
+            if sol is not None and _solved(self.qrqp, sol):
                 return sol
             self.failures += 1
         return None
@@ -231,39 +238,40 @@ class HpipmFirst(Qrqp):
     Hessian can be indefinite); qrqp (:class:`Qrqp`) is its retry and the rest of the time.
     Why: docs/decisions/2026-12-15-hpipm-in-steady-tracking.md."""
 
-    def __init__(self, layout):
+    def __init__(self, layout, sparsity=None):
+        if sparsity is not None:
+            raise ValueError("HPIPM solves the SQP's own QP layout only: it cannot be a retry solver (RETRY)")
         super().__init__(layout)
         N, nx = layout.config.N, layout.system.nx
         self.hpipm = ca.conic("nmpc_hpipm", "hpipm", layout.sparsity, {
             "N": N, "nx": [nx] * (N + 1), "nu": layout.nus, "ng": [0] * (N - 1) + [1, 0], "error_on_fail": False,
             "hpipm": {"mode": "balance", "iter_max": HPIPM_MAX_ITER, "warm_start": 0}})
 
-    def solve(self, d, start):
+    def solve(self, d, start, warm=True):
         if start.steady:  # its interior point needs finite bounds: HPIPM_INF stands for none
             sol = self.hpipm(h=d[0], g=d[1], a=d[2], lba=ca.fmax(d[3], -HPIPM_INF), uba=d[4],
                              lbx=ca.fmax(d[5], -HPIPM_INF), ubx=ca.fmin(d[6], HPIPM_INF))
             if _solved(self.hpipm, sol):
                 return sol
             self.failures += 1
-        return super().solve(d, start)
+        return super().solve(d, start, warm)
 
 
 class ProximalGaussNewton:
     """The last retry of an SQP step: the Gauss-Newton QP (the caller passes its data) with a
-    proximal term ``PROXIMAL * I``, by qrqp from a cold start."""
+    proximal term ``PROXIMAL * I``, by the retry solver ``solver`` (a class of :data:`QP_SOLVERS`, built with
+    this sparsity) from a cold start."""
 
-    def __init__(self, layout):
+    def __init__(self, layout, solver):
         self.prox = PROXIMAL * ca.DM.eye(layout.nw)
-        sparsity = {"h": layout.sparsity["h"] + self.prox.sparsity(), "a": layout.sparsity["a"]}
-        self.qrqp = ca.conic("nmpc_qp_prox", "qrqp", sparsity, Qrqp.OPTIONS)
-        self.failures = 0
+        self.qp = solver(layout, {"h": layout.sparsity["h"] + self.prox.sparsity(), "a": layout.sparsity["a"]})
+
+    @property
+    def failures(self):
+        return self.qp.failures
 
     def solve(self, d, start):
-        sol = self.qrqp(h=d[0] + self.prox, g=d[1], a=d[2], lba=d[3], uba=d[4], lbx=d[5], ubx=d[6])
-        if _solved(self.qrqp, sol):
-            return sol
-        self.failures += 1
-        return None
+        return self.qp.solve((d[0] + self.prox,) + tuple(d[1:]), start, warm=False)
 
 
 def _vector(v):
@@ -283,10 +291,11 @@ class Convexifier:
     for its Newton steps: the Hessian reduced to the null space of the linearised dynamics (``x_0``
     fixed, the states eliminated: ``(N nu, N nu)`` in the inputs), when it has negative eigenvalues,
     has them replaced by their absolute values (at least ``CONVEX_FLOOR`` times the largest), by a
-    change of the inputs' block alone. That block is dense over the horizon, so ``qp`` (qrqp of that
-    sparsity) solves the convexified QPs. The slack has no curvature and is not in the dynamics."""
+    change of the inputs' block alone. That block is dense over the horizon, so ``qp`` (the retry solver
+    ``solver``, a class of :data:`QP_SOLVERS`, built with that sparsity) solves the convexified QPs. The slack has
+    no curvature and is not in the dynamics."""
 
-    def __init__(self, layout):
+    def __init__(self, layout, solver):
         self.layout = layout
         nx, nu, N, nw = layout.system.nx, layout.system.nu, layout.config.N, layout.nw
         iu = layout.iu.ravel()
@@ -304,7 +313,7 @@ class Convexifier:
         jc = [layout.off[k] + j for k in range(N) for _ in range(nx) for j in range(nx + nu)]
         self._jacobians = _nonzeros(a, jr, jc).reshape(N, nx, nx + nu)  # the dynamics rows' [A_k B_k]
         self._jacobians[self._jacobians < 0] = a.nnz()  # a structural zero reads the 0 appended to A's nonzeros
-        self.qp = Qrqp(layout, {"h": self.sparsity, "a": a})
+        self.qp = solver(layout, {"h": self.sparsity, "a": a})
         self._tol = 1e-6 * layout.scale  # of keeps_bounds
 
     def reduced_hessian(self, d):
@@ -328,7 +337,7 @@ class Convexifier:
 
     def solve(self, qp, d, start, convexify):
         """``(solution, convexified)`` of the QP data ``d`` (solution ``None``: failed): by the QP solver
-        ``qp``; the convexified QP's by qrqp instead with ``convexify``, or, out of steady tracking, once
+        ``qp``; the convexified QP's by the retry solver instead with ``convexify``, or, out of steady tracking, once
         ``qp`` failed or stepped outside the bounds (a nonconvex QP it could not solve), should the
         Hessian not be convex."""
         convex = self.data(d) if convexify else None
@@ -371,7 +380,15 @@ QP_SOLVERS = {"qrqp": Qrqp, "hpipm": HpipmFirst}  # MpcConfig.solver -> QP solve
 
 
 def qp_solver_class(name):
-    """The QP solver class registered as ``name`` (``MpcConfig.solver``); a clear error for any other."""
+    """The QP solver class registered as ``name`` (``MpcConfig.solver``; its ``RETRY`` names the retries' solver,
+    also a registered one); a clear error for any other."""
     if name not in QP_SOLVERS:
         raise ValueError(f"unknown QP solver {name!r}: use one of {sorted(QP_SOLVERS)}")
     return QP_SOLVERS[name]
+
+
+def qp_solvers(name):
+    """``(solver, retry)``: the QP solver classes of the SQP registered as ``name`` and of its retries (its
+    ``RETRY``): every QP goes through the registry."""
+    solver = qp_solver_class(name)
+    return solver, qp_solver_class(solver.RETRY)

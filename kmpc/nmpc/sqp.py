@@ -36,7 +36,7 @@ import numpy as np
 from .base import Nmpc
 from .codegen import compiled
 from .derivatives import step_function
-from .qp import Convexifier, ProximalGaussNewton, QpStart, StructuredQp, _vector, qp_solver_class
+from .qp import Convexifier, ProximalGaussNewton, QpStart, StructuredQp, _vector, qp_solvers
 from .second_opinion import second_opinion
 
 C_REUSE = 4        # solves in a row that may stop on the last solve's measured contraction (keeps C current)
@@ -123,11 +123,11 @@ class CompiledNmpc(Nmpc, method="fast"):
     (:class:`kmpc.nmpc.second_opinion.SecondOpinion`)."""
 
     def _build(self):
-        solver = qp_solver_class(self.config.solver)  # an unknown name fails before anything is compiled
+        solver, retry = qp_solvers(self.config.solver)  # an unknown name fails before anything is compiled
         exact = self.config.hessian == "exact"
         self.layout = StructuredQp(self.system, self.config).build(self.model, self.dt, exact)
-        self.qp, self.proximal = solver(self.layout), ProximalGaussNewton(self.layout)
-        self.convexifier = Convexifier(self.layout) if exact else None
+        self.qp, self.proximal = solver(self.layout), ProximalGaussNewton(self.layout, retry)
+        self.convexifier = Convexifier(self.layout, retry) if exact else None
         self.sim = compiled(step_function(self.system, self.model, self.dt), self.model.name)
         # built now (once per model and process), so that a step that hands over pays no set-up
         self.second = second_opinion(self.layout, self.model, self.dt, SECOND_OPINION_ITER)
