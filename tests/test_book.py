@@ -130,11 +130,14 @@ def test_notebook_pages_say_which_what_and_how(book):
         nn = page.name[:2]
         raw = page.read_text()
         text = " ".join(text_of(raw).split())
-        first = next(c for c in json.loads((ROOT / "notebooks" / (page.stem + ".ipynb")).read_text())["cells"]
-                     if c["cell_type"] == "markdown")
+        nb = json.loads((ROOT / "notebooks" / (page.stem + ".ipynb")).read_text())
+        first = next(c for c in nb["cells"] if c["cell_type"] == "markdown")
         section = re.search(r"\*\*Paper:\*\*\s*(.+?)(?:\(|,|\n)", "".join(first["source"])).group(1).strip()
+        # a template (a case outside the paper) runs with its own sizes: reproduce does not make its outputs
+        template = nb.get("metadata", {}).get("kmpc", {}).get("study_part") == "template"
+        made_by = "own small sizes" if template else "python -m kmpc reproduce"
         for words in [f"Notebook {nn} of {len(pages):02d}", f"notebooks/{page.stem}.ipynb", section,
-                      "jupyter lab notebooks/", "quick", "python -m kmpc reproduce"]:
+                      "jupyter lab notebooks/", "quick", made_by]:
             assert words in text, (page.name, words)
         hrefs = set(re.findall(r'href="([^"#]+)(?:#[^"]*)?"', raw))
         assert "../figures/REPORT.html" in hrefs, page.name
@@ -250,7 +253,11 @@ def crawl(server, tmp_path_factory):
         log = []
         page.on("console", lambda m: log.append(f"console {m.type}: {m.text}") if m.type in ("error", "warning") else None)
         page.on("pageerror", lambda e: log.append(f"page error: {e}"))
-        page.on("requestfailed", lambda r: log.append(f"request failed: {r.url} {r.failure}"))
+        # a favicon's fetch that Chromium abandons (ERR_ABORTED, seen on a loaded machine) is the browser's, not the
+        # page's: the file is in the site (test_the_site_is_self_contained_and_speaks_of_the_project)
+        page.on("requestfailed", lambda r: None if (r.failure == "net::ERR_ABORTED" and r.url.startswith(server)
+                                                    and r.url.endswith("favicon.svg"))
+                else log.append(f"request failed: {r.url} {r.failure}"))
         page.on("response", lambda r: log.append(f"HTTP {r.status}: {r.url}") if r.status >= 400 else None)
         for p in html_pages():
             rel = p.relative_to(SITE).as_posix()

@@ -98,8 +98,8 @@ def info_box(repo, site, first_cell):
         count = f" of {len(group):02d}"
         if _is_template(site, repo):  # a case outside the paper, run with its own sizes
             run = (f"**Run it:** {HOW_TO_RUN} and open `{Path(repo).name}`; it runs with its case study's own "
-                   "small sizes whatever the profile (minutes), and the outputs on this page are those. Copy its "
-                   "case folder to start your own system.")
+                   "small sizes whatever the profile (`quick` or `paper`: minutes), and the outputs on this page are "
+                   "those. Copy its case folder to start your own system.")
         else:
             run = (f"**Run it:** {HOW_TO_RUN} and open `{Path(repo).name}`; it runs the `quick` profile by default "
                    f"(minutes). The outputs on this page are the `paper` profile's, made by "
