@@ -40,7 +40,7 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None, each=None):
     scheduler = scheduler_address() if scheduler is None else scheduler
     if scheduler is None:
         out = [None] * len(tasks)
-        with _environment(ONE_THREAD), mp.get_context("spawn").Pool(processes) as pool:
+        with environment(ONE_THREAD), mp.get_context("spawn").Pool(processes) as pool:
             for i, value in progress(pool.imap_unordered(_indexed, [(fn, i, t) for i, t in enumerate(tasks)]),
                                      total=len(tasks), desc=desc):
                 out[i] = value
@@ -65,8 +65,8 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None, each=None):
 
 
 @contextmanager
-def _environment(values):
-    """``os.environ`` with ``values`` set while the workers are spawned (they read it at start), then as it was."""
+def environment(values):
+    """``os.environ`` with ``values`` set meanwhile (workers and kernels read it at start), then as it was."""
     before = {k: os.environ.get(k) for k in values}
     os.environ.update(values)
     try:

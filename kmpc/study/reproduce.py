@@ -132,20 +132,28 @@ def held_by_study(prof, notebooks):
     return prof.name == "paper" and bool(ran & {p.name for p in notebooks})
 
 
-def compare_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
-    """Run ``notebooks`` for a seed the study holds, in staging, and compare its results with the committed ones,
-    leaf by leaf, bitwise, times aside; print whether it reproduced them and change nothing committed. Returns
-    whether every leaf was equal."""
-    from ..results import compare_results, describe_moved
+def remake_and_compare(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT, root=STAGING):
+    """Run ``notebooks`` for ``prof`` in a fresh staging folder under ``root`` and compare the results they record
+    with the committed ones (:func:`kmpc.results.compare_results`): ``(staging, (n, moved, missing, added))``."""
+    from ..results import compare_results
 
-    staging, _ = stage(prof, partial)
+    staging, _ = stage(prof, partial, root)
     with kernel_environment(prof, staging):
         prefetch(prof, notebooks, staging)
         execute_all(prof, notebooks, staging, cell_timeout)
     new_path = prof.output_dir(staging) / "results.json"
     new = json.loads(new_path.read_text()) if new_path.exists() else {}
     sections = sorted({s for p in notebooks for s in recorded_sections(p)})
-    n, moved, missing, added = compare_results(load(prof), new, sections)
+    return staging, compare_results(load(prof), new, sections)
+
+
+def compare_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
+    """Run ``notebooks`` for a seed the study holds, in staging, and compare its results with the committed ones,
+    leaf by leaf, bitwise, times aside; print whether it reproduced them and change nothing committed. Returns
+    whether every leaf was equal."""
+    from ..results import describe_moved
+
+    staging, (n, moved, missing, added) = remake_and_compare(prof, notebooks, partial, cell_timeout)
     shutil.rmtree(staging)
     with contextlib.suppress(OSError):
         STAGING.rmdir()

@@ -24,8 +24,8 @@ from jupyter_client.manager import AsyncKernelManager
 from tqdm import tqdm
 
 from ..profiles import ENV_VAR, OUTPUT_ROOT_VAR, SEED_VAR, STUDY_VAR, get_profile
-from .cluster import scheduler_address
-from .seeds import STOP_SIGNALS
+from .cluster import environment, scheduler_address
+from .seeds import STOP_SIGNALS, notebook_metadata
 
 # the stages ``prefetch`` computes (with what they depend on: the data, the ensemble) for the systems whose
 # prediction stages a notebook uses (its metadata: "kmpc": {"prediction_stages_of": [...]})
@@ -42,32 +42,16 @@ def recorded_sections(path):
     return set(re.findall(r"record\(\s*[\"'](\w+)[\"']", code))
 
 
-@contextlib.contextmanager
 def kernel_environment(prof, staging):
     """The environment the kernels inherit: profile, seed, outputs into ``staging``, no progress bars, no display."""
-    values = {ENV_VAR: prof.name, SEED_VAR: str(prof.seed), STUDY_VAR: prof.study, OUTPUT_ROOT_VAR: str(staging),
-              "KMPC_PROGRESS": "0", "MPLBACKEND": "Agg"}
-    saved = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k)
-            else:
-                os.environ[k] = v
+    return environment({ENV_VAR: prof.name, SEED_VAR: str(prof.seed), STUDY_VAR: prof.study,
+                        OUTPUT_ROOT_VAR: str(staging), "KMPC_PROGRESS": "0", "MPLBACKEND": "Agg"})
 
 
 def prefetch_systems(notebooks):
     """The systems whose prediction stages the notebooks use, as their metadata declare them
     (``"kmpc": {"prediction_stages_of": ["pendulum"]}``)."""
     return sorted({s for path in notebooks for s in notebook_metadata(path).get("prediction_stages_of", [])})
-
-
-def notebook_metadata(path):
-    """The ``kmpc`` part of the notebook's metadata (``{}`` if none)."""
-    return json.loads(path.read_text()).get("metadata", {}).get("kmpc", {})
 
 
 def prefetch(prof, notebooks, staging):

@@ -19,11 +19,16 @@ from ..results import load
 from .report import figures_dir, load_results, setup_of, write_report
 
 
+def notebook_metadata(path):
+    """The ``kmpc`` part of the notebook's metadata (``{}`` if none)."""
+    return json.loads(path.read_text()).get("metadata", {}).get("kmpc", {})
+
+
 def in_study(path):
     """Whether the notebook at ``path`` is part of the study: every numbered notebook but a template (its metadata
     ``"kmpc": {"study_part": "template"}``, notebook 09: a case outside the paper, run with its own sizes, recording
     under ``build/`` only), which ``reproduce``, ``verify`` and ``--promote`` leave alone."""
-    return json.loads(path.read_text()).get("metadata", {}).get("kmpc", {}).get("study_part") != "template"
+    return notebook_metadata(path).get("study_part") != "template"
 
 
 NOTEBOOKS = sorted(p for p in (ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb") if in_study(p))
@@ -150,4 +155,4 @@ def reads_every_seed(path):
     its metadata say ``"kmpc": {"reads_every_seed": true}``. Such a notebook runs with seed 0, whose outputs are
     the stored ones; in another seed's run it would only repeat them, and while a study is re-run seed by seed
     (the pool of one code growing), the checks it makes on the whole study do not hold yet."""
-    return bool(json.loads(path.read_text()).get("metadata", {}).get("kmpc", {}).get("reads_every_seed", False))
+    return bool(notebook_metadata(path).get("reads_every_seed", False))

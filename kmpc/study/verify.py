@@ -20,11 +20,11 @@ import time
 
 from ..cpu import machine
 from ..profiles import PROFILES, ROOT, STUDY_DEFAULT, get_profile
-from ..results import compare_results, describe_moved, load
+from ..results import describe_moved, load
 from . import code_keys
-from .reproduce import stage
-from .runner import CELL_TIMEOUT, execute_all, kernel_environment, notebook_metadata, prefetch, recorded_sections
-from .seeds import NOTEBOOKS
+from .reproduce import remake_and_compare
+from .runner import CELL_TIMEOUT
+from .seeds import NOTEBOOKS, notebook_metadata
 
 FOLDER = ROOT / "build" / "verify"
 PREDICTION_STAGES = ("data", "ensemble", "weights", "test")  # what the study's prediction part computes
@@ -115,14 +115,7 @@ def main(args):
     print(f"verify: the code of stages {', '.join(changed)} differs from the study's; re-making seed 0 with notebooks "
           f"{' '.join(p.name[:2] for p in notebooks)} (every stage they need afresh)", flush=True)
     shutil.rmtree(FOLDER, ignore_errors=True)
-    staging, _ = stage(prof, partial=False, root=FOLDER)
-    with kernel_environment(prof, staging):
-        prefetch(prof, notebooks, staging)
-        execute_all(prof, notebooks, staging, args.cell_timeout)
-    new = load_json(prof.output_dir(staging) / "results.json")
-    committed = load(prof)
-    sections = sorted({s for p in notebooks for s in recorded_sections(p)})
-    n, moved, missing, _ = compare_results(committed, new, sections)
+    staging, (n, moved, missing, _) = remake_and_compare(prof, notebooks, cell_timeout=args.cell_timeout, root=FOLDER)
     seconds = time.time() - t0
     if moved or missing:
         raise SystemExit(f"verify: {len(moved)} of {n} result leaves of seed 0 moved ({len(missing)} missing): this "
@@ -144,11 +137,6 @@ def main(args):
           (f". Not verified: {', '.join(left)} (its closed loops: verify --closed-loop)" if left else ""))
     if left:
         raise SystemExit(1)
-
-
-def load_json(path):
-    import json
-    return json.loads(path.read_text()) if path.exists() else {}
 
 
 def add_parser(subparsers):
