@@ -12,11 +12,16 @@ Pendulum (F3): the *steady-state error* of a run is the mean ``|theta - theta_re
 window at the end of every command segment. Quadrotor (F4): the *tracking MSE* of a run is the
 mean over samples of ``|r - r_ref|^2`` [m^2] (position) or ``|v - v_ref|^2`` [m^2/s^2] (velocity),
 and a scheme is compared with KNODE-MPC by the reduction of its median MSE below the median of
-the single models' MSEs pooled.
+the single models' MSEs pooled (:func:`kmpc.stats.median_reduction_pct`; the statistics over runs
+and seeds are :mod:`kmpc.stats`'s).
 """
 from __future__ import annotations
 
 import numpy as np
+
+# the reductions are the statistics module's; band_reduction_pct is imported here only for kmpc.study.claims, whose
+# import of it from here is to move to kmpc.stats
+from .stats import band_reduction_pct, median_reduction_pct  # noqa: F401
 
 POOLED = "KNODE-MPC (pooled)"   # the single models' runs taken together (the paper's "KNODE-MPC")
 EQUAL, DIFFERENT = "EnKNODE Equal", "EnKNODE Different"
@@ -101,12 +106,6 @@ def part_mse_runs(system, runs, part):
     return {n: np.array([part_mse(system, r, part) for r in rs]) for n, rs in runs.items()}
 
 
-def median_reduction_pct(values, baseline):
-    """How far the median of ``values`` lies below the median of ``baseline``, in % of the latter
-    (positive: lower; 0: the same; negative: higher)."""
-    return float(100 * (1 - np.median(values) / np.median(baseline)))
-
-
 def mse_reductions(position, velocity, singles, equal=EQUAL, different=DIFFERENT):
     """F4's four numbers: each ensemble's median position and velocity MSE below KNODE-MPC's (the
     single models ``singles`` pooled), in %; ``position``, ``velocity``: ``{name: (n_runs,)}``.
@@ -172,14 +171,3 @@ def solver_summary(runs, period=None):
             out[n]["over_period_pct"] = 100 * float(np.mean(t > period))
     return out
 
-
-def band(values):
-    """The min-max band of per-run values ``(n,)``: ``max - min`` (F3's spread)."""
-    v = np.asarray(values, float)
-    return float(v.max() - v.min())
-
-
-def band_reduction_pct(values, baseline):
-    """How much narrower the min-max band (:func:`band`) of ``values`` is than that of ``baseline``, in % of the
-    latter (positive: narrower; 0: the same; negative: wider)."""
-    return float(100 * (1 - band(values) / band(baseline)))

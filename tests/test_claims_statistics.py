@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from kmpc import metrics
-from kmpc.stats import STATISTICS, iqm, reduction_pct, wilson_deciding
+from kmpc.stats import STATISTICS, band_reduction_pct, bootstrap_reduction, interval_verdict, iqm, \
+    median_reduction_pct, percentile_interval, pooled_band, pooled_median, reduction_pct, resampled_reduction, \
+    resampled_share, stratified, wilson_deciding
 from kmpc.study.claims import CLAIMS, Claim
 from kmpc.study.report import _needed, claim_lines, load_results, needed_lines, per_seed_lines, render, \
     statistic_lines
-from kmpc.study.verdicts import _pooled_band, _pooled_median, _run_statistic, interval_verdict, seeds_needed, \
-    summaries, summary
+from kmpc.study.verdicts import _run_statistic, seeds_needed, summaries, summary
 
 F3_MEDIAN = {"equal": "F3_equal_vs_individual_median_steady_state_reduction_pct",
              "different": "F3_different_vs_individual_median_steady_state_reduction_pct"}
@@ -66,7 +67,7 @@ def test_f3_by_its_size_on_seeds_whose_answer_is_known():
 
 def test_a_seeds_number_and_its_bootstrap_are_one_definition_the_sensitivity_studys():
     """On the committed seeds: each new claim's value is its bootstrap statistic on the runs as drawn, and the median's
-    is the sensitivity study's ``equal_ss_reduction_pct`` (``metrics.median_reduction_pct`` of the pooled singles)."""
+    is the sensitivity study's ``equal_ss_reduction_pct`` (``stats.median_reduction_pct`` of the pooled singles)."""
     results = load_results()
     checked = 0
     for d in results.values():
@@ -79,8 +80,8 @@ def test_a_seeds_number_and_its_bootstrap_are_one_definition_the_sensitivity_stu
             c = CLAIMS[cid]
             f, n = _run_statistic(c, d)
             assert f(np.arange(n)[None])[0] == pytest.approx(c.ours(d), abs=1e-9)
-        assert CLAIMS[F3_MEDIAN["equal"]].ours(d) == metrics.median_reduction_pct(table[metrics.EQUAL], base)
-        assert CLAIMS[F3_BAND["different"]].ours(d) == metrics.band_reduction_pct(table[metrics.DIFFERENT], base)
+        assert CLAIMS[F3_MEDIAN["equal"]].ours(d) == median_reduction_pct(table[metrics.EQUAL], base)
+        assert CLAIMS[F3_BAND["different"]].ours(d) == band_reduction_pct(table[metrics.DIFFERENT], base)
         checked += 1
     assert checked >= 5
 
@@ -90,8 +91,33 @@ def test_the_bootstraps_pooled_median_and_band_are_numpys_bit_for_bit():
     for L, n in ((5, 30), (1, 30), (3, 7), (1, 1), (2, 5)):
         x = np.round(r.lognormal(size=(L, n)), 1)    # ties too
         J = r.integers(0, n, (50, n))
-        assert np.array_equal(_pooled_median(x, J), [np.median(x[:, j]) for j in J]), (L, n)
-        assert np.array_equal(_pooled_band(x, J), [np.ptp(x[:, j]) for j in J]), (L, n)
+        assert np.array_equal(pooled_median(x, J), [np.median(x[:, j]) for j in J]), (L, n)
+        assert np.array_equal(pooled_band(x, J), [np.ptp(x[:, j]) for j in J]), (L, n)
+
+
+def test_a_resampled_reduction_or_share_is_the_estimator_on_each_row_of_drawn_runs():
+    r = np.random.default_rng(8)
+    singles, mine, other = np.round(r.lognormal(size=(5, 30)), 2), r.lognormal(size=30), r.lognormal(size=30)
+    J = r.integers(0, 30, (40, 30))
+    assert np.array_equal(resampled_reduction(mine, singles, J),
+                          [median_reduction_pct(mine[j], singles[:, j]) for j in J])
+    assert np.array_equal(resampled_reduction(mine, singles, J, "band"),
+                          [band_reduction_pct(mine[j], singles[:, j]) for j in J])
+    assert np.array_equal(resampled_share(mine, other, J), [100 * np.mean(mine[j] < other[j]) for j in J])
+    assert reduction_pct(singles, mine) == median_reduction_pct(mine, singles.ravel())
+    idx = np.random.default_rng(0).integers(0, 30, (300, 30))
+    assert bootstrap_reduction(singles, mine, 300) == percentile_interval(resampled_reduction(mine, singles, idx))
+
+
+def test_a_stratified_draw_picks_seeds_then_one_of_each_picked_seeds_run_resamples():
+    values, draws = np.array([1.0, 2.0, 3.0]), np.arange(12.0).reshape(3, 4)   # seed i's resamples: 4 i .. 4 i + 3
+    assert np.array_equal(stratified(np.random.default_rng(1), values, None, (5, 3)),
+                          values[np.random.default_rng(1).integers(0, 3, (5, 3))])
+    got = stratified(np.random.default_rng(2), values, draws, (500, 7))
+    r = np.random.default_rng(2)
+    pick = r.integers(0, 3, (500, 7))
+    assert np.array_equal(got, draws[pick, r.integers(0, 4, (500, 7))]), "seeds first, then their runs, as drawn"
+    assert np.array_equal(got // 4, pick) and set(np.unique(got % 4)) == {0, 1, 2, 3}
 
 
 def test_the_mean_and_the_iqm_are_numpys_and_scipys():

@@ -1,9 +1,16 @@
 """The closed-loop metrics (kmpc.metrics) on small synthetic runs whose answers are known."""
+import json
+import pathlib
+import re
+
 import numpy as np
 import pytest
 
 from kmpc import metrics as M
+from kmpc.stats import band, band_reduction_pct, median_reduction_pct
 from kmpc.systems import make_system
+
+NOTEBOOKS = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
 
 
 def test_steady_state_error_reads_only_the_window_before_each_command():
@@ -65,8 +72,11 @@ def test_part_mse_is_the_mean_squared_norm_of_the_named_part():
 
 
 def test_reductions_against_the_pooled_single_models():
-    assert M.median_reduction_pct([1.0, 1.0], [2.0, 2.0]) == pytest.approx(50.0)
-    assert M.median_reduction_pct([3.0], [2.0]) == pytest.approx(-50.0)
+    assert median_reduction_pct([1.0, 1.0], [2.0, 2.0]) == pytest.approx(50.0)
+    assert median_reduction_pct([3.0], [2.0]) == pytest.approx(-50.0)
+    assert median_reduction_pct([1.0], [[1.0, 3.0], [2.0, 4.0]]) == pytest.approx(100 * (1 - 1 / 2.5)), "pooled"
+    assert band([3.0, 1.0, 2.0]) == 2.0 and band_reduction_pct([1.0, 2.0], [0.0, 4.0]) == pytest.approx(75.0)
+    assert band_reduction_pct([0.0, 8.0], [0.0, 4.0]) == pytest.approx(-100.0), "wider: negative"
     pos = {"KNODE 1": np.array([4.0, 4.0]), "KNODE 2": np.array([4.0, 4.0]),
            M.EQUAL: np.array([3.0, 3.0]), M.DIFFERENT: np.array([4.0, 4.0])}
     vel = {k: 2 * v for k, v in pos.items()} | {M.DIFFERENT: np.array([1.0, 1.0])}
@@ -85,3 +95,17 @@ def test_single_case_and_disturbance_ratio():
     assert M.ensembles_below_singles(case0) is True
     assert M.ensembles_below_singles(case1) is False     # KNODE 2's 0.5 beats both ensembles here
     assert M.disturbance_ratio(mse) == pytest.approx(3.0)
+
+
+def test_every_metric_a_notebook_calls_is_in_kmpc_metrics():
+    """The notebooks call ``metrics.<name>`` (after ``from kmpc import metrics``) and import from ``kmpc.metrics``: each
+    such name is there, so that moving the statistics out of the module left the notebooks' calls alone."""
+    called = set()
+    for path in sorted(NOTEBOOKS.glob("*.ipynb")):
+        source = "\n".join("".join(c["source"]) for c in json.loads(path.read_text())["cells"]
+                           if c["cell_type"] == "code")
+        called |= set(re.findall(r"\bmetrics\.(\w+)", source))
+        for names in re.findall(r"from kmpc\.metrics import ([\w, ]+)", source):
+            called |= {n.strip() for n in names.split(",")}
+    assert {"spread", "pool", "solver_summary", "prediction_mse", "mse_reductions"} <= called, called
+    assert [n for n in sorted(called) if not hasattr(M, n)] == []

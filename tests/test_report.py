@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from kmpc.profiles import get_profile
+from kmpc.stats import interval_verdict, yes_no_verdict
 from kmpc.study.claims import BASELINES, CLAIMS, CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, REGISTRY
 from kmpc.study.report import README, figures_dir, load_results, pooled, readme_with_table, render
 from kmpc.study.sensitivity_report import sensitivity_lines
-from kmpc.study.verdicts import interval_verdict, summary, yes_no_verdict
+from kmpc.study.verdicts import summary
 
 
 def test_committed_report_is_what_the_report_command_makes():

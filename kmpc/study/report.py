@@ -7,12 +7,12 @@ table goes into the README).
 Nothing in the report is typed by hand: the claims and baselines come from :mod:`kmpc.study.claims`, and
 a test checks that the committed file is what :func:`render` makes from the committed results.
 
-Verdicts come from a 95 % interval over seeds (:mod:`kmpc.study.verdicts`). Seeds are pooled only when their
-results were made by the same code, parameters and sizes (the stages' ``setup`` in each results file's
-``provenance``): the largest such group is reported, and every other seed is named with the reason. The
-sensitivity study is set beside the claims only where its entries were made by the same code. Beside the median's
-verdicts the report gives every number by its mean and interquartile mean too, and how many seeds a study would need to
-tell the paper's value from no effect (:func:`kmpc.study.verdicts.seeds_needed`).
+Verdicts come from a 95 % interval over seeds (:mod:`kmpc.study.verdicts`, by the rules and statistics of
+:mod:`kmpc.stats`). Seeds are pooled only when their results were made by the same code, parameters and sizes (the
+stages' ``setup`` in each results file's ``provenance``): the largest such group is reported, and every other seed is
+named with the reason. The sensitivity study is set beside the claims only where its entries were made by the same
+code. Beside the median's verdicts the report gives every number by its mean and interquartile mean too, and how many
+seeds a study would need to tell the paper's value from no effect (:func:`kmpc.study.verdicts.seeds_needed`).
 """
 from __future__ import annotations
 
@@ -24,10 +24,10 @@ import numpy as np
 
 from ..profiles import PROFILES, ROOT, current_study, output_root
 from ..results import write_atomic
-from ..stats import binomial_two_sided_p
+from ..stats import NO_EFFECT, binomial_two_sided_p
 from .claims import BASELINES, CLAIMS, lookup
 from .sensitivity_report import sensitivity_lines
-from .verdicts import LARGER_STUDIES, NO_EFFECT, N_STUDIES, STUDY_SIZES, seeds_needed, summaries
+from .verdicts import LARGER_STUDIES, N_STUDIES, STUDY_SIZES, seeds_needed, summaries
 
 PAPER_RUNS = 30  # test runs behind each of the paper's shares
 
