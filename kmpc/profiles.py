@@ -38,11 +38,18 @@ class Profile:
     n_test: int                 # test trajectories for F1/F2
     test_duration: float        # seconds per test trajectory
     n_closed_loop: int          # closed-loop runs for F3/F4
-    closed_loop_duration: dict = field(default_factory=dict)  # seconds, per system
+    closed_loop_duration: float | dict = field(default_factory=dict)  # seconds of each closed-loop run: one value
+                                                 # for every case, or {case name: seconds} (closed_loop_seconds)
     data_duration_scale: float = 1.0  # fraction of the paper's 20 s of training data
     sample_scale: float = 1.0   # fraction of the samples of X_f on which Theorem 1's conditions are checked
     seed: int = 0
     study: str = "published"    # one of STUDIES: where its outputs go (not what they are: no stage key reads it)
+
+    def closed_loop_seconds(self, name: str) -> float:
+        """The seconds of each closed-loop run of the case study ``name`` (a stage key reads the same value:
+        ``kmpc.study.stages.stage_key`` takes a dict's entry for the system, else the value)."""
+        v = self.closed_loop_duration
+        return v[name] if isinstance(v, dict) else v
 
     def samples(self, n: int) -> int:
         """``n`` samples of the paper profile scaled to this profile (at least 100)."""

@@ -1,5 +1,6 @@
-"""The registry of case studies (``kmpc.cases``): every case, the paper's two and the cart-pole, behind one
-interface. The tests iterate over the registry, so a case added there is checked here without a line more."""
+"""The registry of case studies (``kmpc.cases``): every case, the paper's two and the cart-pole, each a folder behind
+one interface. The tests iterate over the registry, so a case added there is checked here without a line more."""
+import ast
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -22,14 +23,73 @@ def random_state(system, rng, n=None):
     return system.project(x) if system.manifold(np.zeros(system.nx)) else x
 
 
-def test_the_registry_holds_the_paper_cases_by_reference_and_the_study_keeps_its_two():
-    assert set(SYSTEMS) == {"pendulum", "quadrotor"}  # what the paper's study iterates over, unchanged
+def test_the_registry_holds_every_case_as_a_folder_and_the_study_keeps_the_paper_two():
+    assert list(SYSTEMS) == ["pendulum", "quadrotor"]  # what the paper's study iterates over, in its order
     assert {"pendulum", "quadrotor", "cartpole"} <= set(CASES)
-    assert {n for n, c in CASES.items() if c.paper} == set(SYSTEMS)
+    assert [n for n, c in CASES.items() if c.paper] == list(SYSTEMS)
+    for name, c in CASES.items():
+        assert c.system.__module__ == f"kmpc.cases.{name}.model" and c.name == c.config.name == name
+        assert (ROOT / "kmpc" / "cases" / name / "params.py").exists()
+        assert c.make().config is c.config and c.make().name == name
     for name in SYSTEMS:
         mine, theirs = make_case(name), make_system(name)
-        assert type(mine) is type(theirs) and mine.config is theirs.config
+        assert type(mine) is type(theirs) and mine.config is theirs.config and SYSTEMS[name] is CASES[name].system
     assert not CASES["cartpole"].paper and CASES["cartpole"].claims == ()
+    with pytest.raises(ValueError, match="unknown system 'cartpole'"):
+        make_system("cartpole")  # the paper's study never builds a case outside the paper
+
+
+def test_the_paper_cases_answer_what_the_study_asks_of_them():
+    from kmpc.study.bench_pipeline import SAMPLES
+    from kmpc.study.claims import REGISTRY
+    from kmpc.study.variants import VARIANTS, applies_to, variant_config
+    assert SAMPLES == {name: CASES[name].plant_samples for name in SYSTEMS}
+    for name in SYSTEMS:
+        c, s = CASES[name], make_system(name)
+        assert c.plant_samples == s.control_every  # one plant call, one MPC step
+        assert callable(c.closed_loop_measures) and c.mismatch_metrics and callable(c.mismatch_level)
+        assert c.mismatch_level(c.config.plant, c.config)[0] == pytest.approx(
+            {"pendulum": 0.45, "quadrotor": 1.0}[name])  # the headline's mismatch
+        for v in c.variants:  # a case's own variants exist, run on it alone and change its parameters
+            assert applies_to(VARIANTS[v]) == (name,) and variant_config(c.config, VARIANTS[v]) != c.config
+    named = {v for n in SYSTEMS for v in CASES[n].variants}
+    assert all(applies_to(v) == tuple(SYSTEMS) for n, v in VARIANTS.items() if n not in named)
+    for q in REGISTRY:  # a claim names the case it concerns, and that case lists the claim's figure
+        if q.sensitivity is not None:
+            assert q.figure in CASES[q.sensitivity.system].claims, q.id
+    assert {f for n in SYSTEMS for f in CASES[n].claims} == {q.figure for q in REGISTRY}
+
+
+def _branches_on_a_case_name(tree, names):
+    """The lines of ``tree`` that compare something with a case's name or key a dict literal by case names."""
+    lines = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Compare) and any(isinstance(c, ast.Constant) and c.value in names
+                                                 for c in [node.left, *node.comparators]):
+            lines.append(node.lineno)
+        if isinstance(node, ast.Dict) and sum(isinstance(k, ast.Constant) and k.value in names
+                                              for k in node.keys) >= 2:
+            lines.append(node.lineno)
+    return lines
+
+
+# where a branch or table is left, each to be moved: the prefetch's order (the quadrotor's training first) and the
+# profiles' closed-loop seconds per case, which become one value for every case once the closed-loop stage reads
+# Profile.closed_loop_seconds
+PENDING = {"kmpc/study/runner.py", "kmpc/profiles.py"}
+
+
+def test_no_code_outside_the_case_folders_branches_on_a_case_or_keeps_a_table_of_them():
+    """A case's specifics live in its folder: elsewhere the code asks the case (``case(name).plant_samples``),
+    never compares a system's name with a case's or keeps a dict keyed by case names."""
+    found = {}
+    for path in sorted((ROOT / "kmpc").rglob("*.py")):
+        if "cases" in path.relative_to(ROOT / "kmpc").parts[:1]:
+            continue
+        lines = _branches_on_a_case_name(ast.parse(path.read_text()), set(CASES))
+        if lines:
+            found[str(path.relative_to(ROOT))] = lines
+    assert set(found) <= PENDING, found
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -145,17 +205,20 @@ def test_the_cartpole_equations_match_a_uniform_rod_on_a_cart():
     assert tilt[3] == pytest.approx((M + m) * m * g * l * np.sin(0.1) / det, rel=1e-12)
 
 
-def test_the_cartpole_plant_holds_its_bench_states_and_rejects_a_wrong_shape():
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_each_plant_holds_its_bench_states_and_rejects_a_wrong_shape(name):
     from kmpc.plant import plant_hold, plant_hold_scipy
-    c = CASES["cartpole"]
+    c = CASES[name]
     s = c.make()
     calls = list(c.bench_calls(s, np.random.default_rng(3), 5))
+    assert len(calls) == 5
     for x, u in calls:
+        assert x.shape == (s.nx,) and u.shape == (s.nu,) and np.all((s.u_min <= u) & (u <= s.u_max))
         out = plant_hold(s, x, u, c.plant_samples)
-        assert out.shape == (c.plant_samples, 4) and np.all(np.isfinite(out))
+        assert out.shape == (c.plant_samples, s.nx) and np.all(np.isfinite(out))
         assert np.allclose(out, plant_hold_scipy(s, x, u, c.plant_samples), rtol=1e-9, atol=1e-12)
-    with pytest.raises(ValueError, match=r"expected x of shape \(4,\)"):
-        plant_hold(s, np.zeros(3), np.zeros(1), 1)
+    with pytest.raises(ValueError, match=rf"expected x of shape \({s.nx},\)"):
+        plant_hold(s, np.zeros(s.nx - 1), np.zeros(s.nu), 1)
 
 
 def test_a_small_knode_beats_the_nominal_model_on_cartpole_data():

@@ -3,14 +3,14 @@ import numpy as np
 import pytest
 import torch
 
-from kmpc import params
+from kmpc.cases.quadrotor import QUADROTOR
 from kmpc.nmpc import PredictionModel
 from kmpc.simulation import controller, plant_hold, reference_window
 from kmpc.stability import linearise, model_equilibrium, terminal_ingredients
 from kmpc.systems import make_system
 
-C = params.QUADROTOR.plant
-M = params.QUADROTOR.mpc
+C = QUADROTOR.plant
+M = QUADROTOR.mpc
 
 
 @pytest.fixture(scope="module")

@@ -178,7 +178,8 @@ def test_a_run_resumes_where_the_results_of_this_code_end_and_never_mixes_in_oth
     assert run.returncode == 0, run.stderr
     out = repo / "build" / "quick" / "results.json"
     made = json.loads(out.read_text())
-    assert set(made["provenance"]) == {"pendulum", "quadrotor"}
+    from kmpc.systems import SYSTEMS
+    assert set(made["provenance"]) == set(SYSTEMS)
     assert set(made["provenance"]["pendulum"]["closed_loop"]) == {"key", "setup", "code"}
 
     # results of this code, none of whose stages is in this clone's cache (a fresh clone's): computed here
@@ -450,8 +451,10 @@ def test_the_notebooks_declare_the_prediction_stages_their_code_uses():
         assert prefetch_systems([path]) == named, path.name
         meta = notebook_metadata(path)
         assert meta.get("reads_every_seed") or meta.get("study_part") in ("prediction", "closed_loop"), path.name
-    assert prefetch_systems(NOTEBOOKS) == ["pendulum", "quadrotor"]
-    assert prefetch_systems([p for p in NOTEBOOKS if p.name[:2] in ("05", "06")]) == ["quadrotor"]
+    from kmpc.cases import CASES
+    from kmpc.systems import SYSTEMS
+    assert prefetch_systems(NOTEBOOKS) == list(SYSTEMS)
+    assert prefetch_systems([p for p in NOTEBOOKS if p.name in CASES["quadrotor"].notebooks]) == ["quadrotor"]
     assert prefetch_systems([p for p in NOTEBOOKS if p.name[:2] in ("01", "07")]) == []
 
 

@@ -4,7 +4,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from kmpc import params
+from kmpc.cases.pendulum import PENDULUM
+from kmpc.cases.quadrotor import QUADROTOR
 from kmpc.profiles import get_profile
 from kmpc.stats import binomial_two_sided_p, bootstrap_reduction, reduction_pct, wilson_interval
 from kmpc.study.claims import PREDICTION_COLUMNS
@@ -35,25 +36,25 @@ def test_bootstrap_interval_holds_the_value_and_narrows_with_runs():
 
 def test_a_variant_changes_only_its_settings():
     v = VARIANTS["best-epoch"]
-    case = variant_config(params.PENDULUM, v)
+    case = variant_config(PENDULUM, v)
     assert case.training.keep_best_epoch is True
-    assert replace(case, training=params.PENDULUM.training) == params.PENDULUM
+    assert replace(case, training=PENDULUM.training) == PENDULUM
     with pytest.raises(ValueError, match="no such settings"):
-        variant_config(params.PENDULUM, Variant("bad", "", {"plants": {"m_true": 1.0}}))
+        variant_config(PENDULUM, Variant("bad", "", {"plants": {"m_true": 1.0}}))
     with pytest.raises(ValueError, match="no plant parameters"):
-        variant_config(params.PENDULUM, Variant("bad", "", {"plant": {"drag_k1": 1.0}}))
+        variant_config(PENDULUM, Variant("bad", "", {"plant": {"drag_k1": 1.0}}))
     with pytest.raises(TypeError):
-        variant_config(params.PENDULUM, Variant("bad", "", {"training": {"epochz": 1}}))
+        variant_config(PENDULUM, Variant("bad", "", {"training": {"epochz": 1}}))
 
 
 def test_a_mismatch_variant_changes_the_true_plant_alone_and_chaos_the_data_by_1e_12():
-    heavy = variant_config(params.QUADROTOR, VARIANTS["drag-x10"])
-    assert heavy.plant["drag_k1"] == pytest.approx(10 * params.QUADROTOR.plant["drag_k1"])
-    assert replace(heavy, plant=params.QUADROTOR.plant) == params.QUADROTOR
-    light = variant_config(params.PENDULUM, VARIANTS["mass-0.80"])
-    assert light.plant["m_true"] == 0.8 and light.plant["m_nominal"] == params.PENDULUM.plant["m_nominal"]
-    chaos = [variant_config(params.PENDULUM, VARIANTS[f"chaos-{i}"]).data.state_noise for i in range(1, 6)]
-    assert len(set(chaos)) == 5 and max(chaos) <= 5e-12 and params.PENDULUM.data.state_noise == 0.0
+    heavy = variant_config(QUADROTOR, VARIANTS["drag-x10"])
+    assert heavy.plant["drag_k1"] == pytest.approx(10 * QUADROTOR.plant["drag_k1"])
+    assert replace(heavy, plant=QUADROTOR.plant) == QUADROTOR
+    light = variant_config(PENDULUM, VARIANTS["mass-0.80"])
+    assert light.plant["m_true"] == 0.8 and light.plant["m_nominal"] == PENDULUM.plant["m_nominal"]
+    chaos = [variant_config(PENDULUM, VARIANTS[f"chaos-{i}"]).data.state_noise for i in range(1, 6)]
+    assert len(set(chaos)) == 5 and max(chaos) <= 5e-12 and PENDULUM.data.state_noise == 0.0
 
 
 def test_the_table_reads_every_claim_per_seed():
@@ -65,9 +66,9 @@ def test_the_table_reads_every_claim_per_seed():
 
 def test_a_controller_variant_scales_the_terminal_set_and_stays_out_of_the_prediction_study():
     from kmpc.study.sensitivity import run
-    case = variant_config(params.QUADROTOR, VARIANTS["terminal-set-x10"])
-    assert case.mpc.gamma == pytest.approx(10 * params.QUADROTOR.mpc.gamma)
-    assert replace(case, mpc=params.QUADROTOR.mpc) == params.QUADROTOR
+    case = variant_config(QUADROTOR, VARIANTS["terminal-set-x10"])
+    assert case.mpc.gamma == pytest.approx(10 * QUADROTOR.mpc.gamma)
+    assert replace(case, mpc=QUADROTOR.mpc) == QUADROTOR
     assert "no-terminal-set" not in PREDICTION_VARIANTS and "best-epoch" in PREDICTION_VARIANTS
     with pytest.raises(ValueError, match="--closed-loop"):
         run(["no-terminal-set"], [0])
@@ -169,7 +170,7 @@ def test_a_variant_changes_exactly_the_stages_that_read_its_settings():
 def test_a_controller_variant_runs_its_config_with_the_headline_models(monkeypatch, tmp_path):
     from kmpc.study import sensitivity as S
     from kmpc.study import stages
-    before = params.PENDULUM
+    before = PENDULUM
     headline_models, asked = {"KNODE 1": object()}, []
 
     def prediction_models(system, profile=None):
@@ -177,15 +178,15 @@ def test_a_controller_variant_runs_its_config_with_the_headline_models(monkeypat
         return headline_models
 
     def closed_loop_runs(system, *args, models=None, **kwargs):
-        assert system.config.mpc.gamma == 1e9 and system.config.training == params.PENDULUM.training
+        assert system.config.mpc.gamma == 1e9 and system.config.training == PENDULUM.training
         assert models is headline_models
         raise RuntimeError("closed loop failed")
     monkeypatch.setattr(stages, "prediction_models", prediction_models)
     monkeypatch.setattr(stages, "closed_loop_runs", closed_loop_runs)
     with pytest.raises(RuntimeError, match="closed loop failed"):
         S.run_closed_loop(["no-terminal-set"], [0], ("pendulum",), "quick", path=tmp_path / "s.json")
-    assert len(asked) == 1 and asked[0] is params.PENDULUM, "the models are the headline's"
-    assert params.PENDULUM is before and not (tmp_path / "s.json").exists()
+    assert len(asked) == 1 and asked[0] is PENDULUM, "the models are the headline's"
+    assert PENDULUM is before and not (tmp_path / "s.json").exists()
 
 
 def test_the_chaos_spread_sets_one_seeds_retrainings_beside_the_seeds():
@@ -322,9 +323,9 @@ def test_a_metric_without_room_in_a_seed_leaves_out_that_metric_only():
 
 
 def test_a_variants_perturbed_twin_is_the_variant_on_chaos_1s_data():
-    fb, fbc = (variant_config(params.PENDULUM, VARIANTS[n]) for n in ("full-batch", "full-batch-chaos-1"))
-    assert fbc.training == fb.training and fbc.data == variant_config(params.PENDULUM, VARIANTS["chaos-1"]).data
-    ns, nsc = (variant_config(params.PENDULUM, VARIANTS[n]).data for n in ("noisy-states", "noisy-states-chaos-1"))
+    fb, fbc = (variant_config(PENDULUM, VARIANTS[n]) for n in ("full-batch", "full-batch-chaos-1"))
+    assert fbc.training == fb.training and fbc.data == variant_config(PENDULUM, VARIANTS["chaos-1"]).data
+    ns, nsc = (variant_config(PENDULUM, VARIANTS[n]).data for n in ("noisy-states", "noisy-states-chaos-1"))
     assert 0 < nsc.state_noise - ns.state_noise == pytest.approx(1e-12, rel=1e-3) and replace(nsc, state_noise=0) == replace(ns, state_noise=0)
     assert VARIANTS["chaos-1"].perturbs == "headline" and VARIANTS["chaos-5"].perturbs is None, "chaos-1 is the twin"
     assert all(VARIANTS[n].group == "chaos" for n in ("chaos-1", "full-batch-chaos-1", "noisy-states-chaos-1"))

@@ -1,17 +1,18 @@
 """Every case study behind one interface: the registry :data:`CASES`, ``name -> Case``.
 
-A case study is a folder, ``kmpc/cases/<name>/``; :func:`case` and :func:`make_case` find it by name. The paper's
-two are registered by reference: their classes and parameters are :mod:`kmpc.systems` and :mod:`kmpc.params`,
-their sizes the profiles' (:mod:`kmpc.profiles`), and their metrics, claims, variants and bench states still live
-in the study's modules (``kmpc/study/``). :data:`kmpc.systems.SYSTEMS`, which the paper's study iterates over,
-keeps exactly those two; a case outside the paper runs through :func:`make_case` and the package's functions
-(notebook 09), not through the study's commands.
+A case study is a folder, ``kmpc/cases/<name>/``: its model and parameters, task, metrics, the paper's claims
+and the sensitivity variants that concern it, and its bench states, behind the one :class:`Case`; :func:`case`
+and :func:`make_case` find it by name. The study's code asks the case (``case(name).plant_samples``,
+``.closed_loop_measures``, ...), never the system's name. The paper's two, ``pendulum/`` and ``quadrotor/``, run
+with the active profile's sizes (:mod:`kmpc.profiles`); :data:`kmpc.systems.SYSTEMS`, which the paper's study
+iterates over, holds exactly them. A case outside the paper runs through :func:`make_case` and the package's
+functions (notebook 09), not through the study's commands.
 
 How to add a case (``kmpc/cases/cartpole/`` is the template; notebook ``09_your_own_system`` walks it):
 
 1. Copy the folder to ``kmpc/cases/<name>/`` and change its files:
 
-   ``model.py``         a :class:`kmpc.systems.System` subclass: ``components(xs, us, p, xp)``, the dynamics once
+   ``model.py``         a :class:`kmpc.cases.system.System` subclass: ``components(xs, us, p, xp)``, the dynamics once
                         for numpy, torch and CasADi (``xp.sin``, ``xp.cos``, ``xp.tanh``, ``xp.sqrt``), the nominal
                         and true parameters, bounds, names and parts of the state;
    ``params.py``        its :class:`kmpc.params.CaseStudy`: plant, task, data, training, weights, MPC;
@@ -27,25 +28,14 @@ How to add a case (``kmpc/cases/cartpole/`` is the template; notebook ``09_your_
 """
 from __future__ import annotations
 
-from . import cartpole
+from . import cartpole, pendulum, quadrotor
 from ..params import CaseStudy
 from .case import Case
 
-
-def _paper_cases():
-    from .. import params
-    from ..systems import SYSTEMS
-    configs = {"pendulum": params.PENDULUM, "quadrotor": params.QUADROTOR}
-    notebooks = {"pendulum": ("01_pendulum_model_and_data.ipynb", "02_knode_ensemble_and_weights.ipynb",
-                              "03_stability_terminal_ingredients.ipynb", "04_closed_loop_pendulum.ipynb"),
-                 "quadrotor": ("05_quadrotor_model_and_ensemble.ipynb", "06_quadrotor_closed_loop.ipynb")}
-    return {name: Case(name=name, system=cls, config=configs[name], paper=True, notebooks=notebooks[name])
-            for name, cls in SYSTEMS.items()}
-
-
 CASES = {
-    **_paper_cases(),          # pendulum, quadrotor: the paper's (kmpc.systems.SYSTEMS)
-    "cartpole": cartpole.CASE,  # outside the paper: the template (notebook 09)
+    "pendulum": pendulum.CASE,   # the paper's (kmpc.systems.SYSTEMS), in its order
+    "quadrotor": quadrotor.CASE,
+    "cartpole": cartpole.CASE,   # outside the paper: the template (notebook 09)
 }
 
 
@@ -57,7 +47,7 @@ def case(name: str) -> Case:
 
 
 def make_case(name: str, config: CaseStudy | None = None):
-    """The :class:`kmpc.systems.System` of the case study ``name``, with its parameters or ``config``; for the
+    """The :class:`kmpc.cases.system.System` of the case study ``name``, with its parameters or ``config``; for the
     paper's two the same as :func:`kmpc.systems.make_system`."""
     return case(name).make(config)
 

@@ -12,13 +12,19 @@ from ..profiles import Profile, get_profile
 class Case:
     """One case study: what is needed to build it, size its runs and judge them.
 
-    ``system``: the :class:`kmpc.systems.System` subclass, called with a :class:`kmpc.params.CaseStudy`;
+    ``system``: the :class:`kmpc.cases.system.System` subclass, called with a :class:`kmpc.params.CaseStudy`;
     ``config``: its parameters; ``paper``: a case of the paper's study (its claims are checked by the report);
     ``sizes``: the :class:`kmpc.profiles.Profile` its runs use whatever ``KMPC_PROFILE`` says (``None``: the active
-    profile); ``metrics``: ``{label: f(system, run) -> float}`` of a closed-loop run; ``claims`` and ``variants``:
-    the names of the paper's claims and of the sensitivity variants that concern it; ``bench_calls(system, rng,
-    n)``: ``n`` plant calls ``(x, u)`` to time, ``plant_samples`` samples each; ``notebooks``: those that teach it.
-    A field left empty on a paper case is still kept by the study's modules (see the module's docstring).
+    profile); ``metrics``: ``{label: f(system, run) -> float}`` of a closed-loop run; ``claims``: the paper's figures
+    whose claims concern it (a claim's ``figure``, :mod:`kmpc.study.claims`); ``variants``: the sensitivity variants
+    that apply to it alone (:mod:`kmpc.study.variants`; a variant no case names applies to every paper case);
+    ``bench_calls(system, rng, n)``: ``n`` plant calls ``(x, u)`` to time, ``plant_samples`` samples each;
+    ``near_rest(x)``: random states ``(M, nx)`` about zero moved to about its rest state (``None``: zero is one);
+    ``closed_loop_measures(system, runs, singles)``: ``(measured, numbers)`` of the sensitivity study's closed loops,
+    each measure's ``{controller: (n_runs,)}`` by the prefix of its room keys and the numbers its claims follow;
+    ``mismatch_metrics``: ``(what, room prefix, Equal's key, Different's key)`` of the mismatch sweep;
+    ``mismatch_level(plant, headline)``: ``(size, label)`` of a variant's plant-model mismatch; ``notebooks``: those
+    that teach it.
     """
     name: str
     system: type
@@ -30,10 +36,14 @@ class Case:
     variants: tuple = ()
     bench_calls: object = None
     plant_samples: int | None = None
+    near_rest: object = None
+    closed_loop_measures: object = None
+    mismatch_metrics: tuple = ()
+    mismatch_level: object = None
     notebooks: tuple = ()
 
     def make(self, config: CaseStudy | None = None):
-        """The :class:`kmpc.systems.System` of this case, with its parameters or ``config`` (a variant)."""
+        """The :class:`kmpc.cases.system.System` of this case, with its parameters or ``config`` (a variant)."""
         return self.system(self.config if config is None else config)
 
     def profile(self, seed: int | None = None) -> Profile:

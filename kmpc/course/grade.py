@@ -24,6 +24,7 @@ from .gradebook.reports import write_reports
 from .gradebook.reviews import apply_reviews
 from .gradebook.rows import assign_students
 from .grader import load_checks, max_points
+from .rpc import COURSE_CASE
 from .withhold import withheld_package
 
 
@@ -198,7 +199,7 @@ def review(out_dir, sheet=None):
     return rows
 
 
-def prepare_data(folder, seed=None, systems=("pendulum",)):
+def prepare_data(folder, seed=None, systems=(COURSE_CASE,)):
     """Write the data the graded kernels read (the stages of ``systems`` that a check file's ``STAGE_DATA``
     names, plain arrays) into ``folder``, computed here; with ``seed``, each ensemble's models in an order
     drawn from it in which no model keeps its committed index (so that no answer given by index on the committed

@@ -149,34 +149,37 @@ def _torch():
 
 # ----- the kernel side -----
 
-def _pendulum():
+COURSE_CASE = "pendulum"  # the case study the exercises are set on (notebooks 01-04); a check builds it by this name
+
+
+def _course_system():
     from kmpc.systems import make_system
-    return make_system("pendulum")
+    return make_system(COURSE_CASE)
 
 
 def _nominal(method):
     from kmpc.nmpc import PredictionModel
-    p = _pendulum()
+    p = _course_system()
     return getattr(PredictionModel("nominal", "nominal"), method)(p, p.mpc_dt)
 
 
 def _model_discrete(weights):
-    """The numpy one-step map of the pendulum's nominal model plus the residual MLP ``weights``
+    """The numpy one-step map of the course case's nominal model plus the residual MLP ``weights``
     ``(W1, b1, W2, b2)`` (a learned model's :attr:`kmpc.nmpc.PredictionModel.weights`)."""
     from kmpc.nmpc import PredictionModel
-    p = _pendulum()
+    p = _course_system()
     W = tuple(np.asarray(w, float) for w in weights)
     return PredictionModel("learned", "nominal", W).discrete_numpy(p, p.mpc_dt)
 
 
 def _knode_ensemble(widths, seed, x, u):
     from kmpc.knode import make_ensemble
-    return make_ensemble(_pendulum(), tuple(widths), seed, x, u)
+    return make_ensemble(_course_system(), tuple(widths), seed, x, u)
 
 
 def _mpc_config(**changes):
     from dataclasses import replace
-    return replace(_pendulum().config.mpc, **changes)
+    return replace(_course_system().config.mpc, **changes)
 
 
 def _tensor(value):
@@ -185,7 +188,7 @@ def _tensor(value):
 
 
 FACTORIES = {
-    "pendulum": _pendulum,
+    COURSE_CASE: _course_system,
     "tensor": _tensor,
     "rng": lambda seed: np.random.default_rng(seed),
     "namespace": lambda **fields: types.SimpleNamespace(**fields),

@@ -23,17 +23,19 @@ import numpy as np
 import torch
 from torchdiffeq import odeint
 
+from ..cases import case
 from ..knode import make_ensemble, one_step, train
 from ..plant import plant_hold, plant_hold_scipy
 from ..profiles import PROFILES, ROOT, get_profile
 from ..results import clean, versions, write_atomic
-from ..systems import make_system
+from ..systems import SYSTEMS, make_system
 from . import stages
 from .stages import scaled
 from .terminal_sets import terminal_cases
 
-SAMPLES = {"pendulum": 1, "quadrotor": 10}  # samples per plant call: one sample, one MPC step
+SAMPLES = {name: case(name).plant_samples for name in SYSTEMS}  # samples per plant call, the paper's cases
 PLANT_CALLS, TRAINING_STEPS, TRAINING_EPOCHS = 500, 150, 10  # the defaults
+THEOREM1_CASE = "pendulum"  # notebook 03's Theorem 1 check is the pendulum's
 
 
 def best_time(fun, times=3):
@@ -42,17 +44,8 @@ def best_time(fun, times=3):
 
 
 def random_calls(system, rng, n):
-    """``n`` plant calls ``(x, u)``: the pendulum over a full turn and fast rates, any torque; the quadrotor
-    anywhere, moving and turning at any attitude, any thrust, moments of the whole or a tenth of their range."""
-    for _ in range(n):
-        if system.name == "pendulum":
-            yield rng.uniform(-np.pi, np.pi, 2) * [1, 4], rng.uniform(system.u_min, system.u_max)
-        else:
-            x = system.hover_state(rng.uniform(-2, 2, 3))
-            x[3:6], x[10:13] = rng.uniform(-2, 2, 3), rng.uniform(-3, 3, 3)
-            q = rng.normal(size=4)
-            x[6:10] = q / np.linalg.norm(q)
-            yield x, rng.uniform(system.u_min, system.u_max) * np.r_[1.0, np.full(3, rng.choice([1.0, 0.1]))]
+    """``n`` plant calls ``(x, u)`` of ``system`` where its case study times them (its ``bench_calls``)."""
+    return case(system.name).bench_calls(system, rng, n)
 
 
 # a nominal-MPC closed loop's plant calls, recorded in a process of its own: the NMPC's libraries are built with
@@ -99,8 +92,9 @@ def synthetic_data(system):
     rng = np.random.default_rng(0)
     M = int(round(c.train_fraction * c.samples))
     x, u = rng.standard_normal((M, system.nx)) * 0.3, rng.standard_normal((M, system.nu)) * 0.1
-    if system.name == "quadrotor":
-        x[:, 6] += 1  # near the upright attitude
+    near_rest = case(system.name).near_rest
+    if near_rest is not None:  # e.g. the quadrotor's upright attitude
+        x = near_rest(x)
     return x, u, x + 0.01 * rng.standard_normal(x.shape)
 
 
@@ -155,7 +149,7 @@ def run_prediction(profile):
     """Per system: the prediction study in this process and in two worker processes (one BLAS thread each), on
     ``profile``'s stages of its seed (computed first where not cached), and whether the two agree bitwise."""
     out = {}
-    for name in ("pendulum", "quadrotor"):
+    for name in SYSTEMS:
         system = make_system(name)
         stages.prediction_models(system, profile)  # the stages first (cached), so that only the study is timed
         stages.test_trajectories(system, profile)
@@ -175,7 +169,7 @@ def run_prediction(profile):
 def run_theorem1(profile):
     """Notebook 03's Theorem 1 cases (four models, two references) one after the other in this process against two
     worker processes (one BLAS thread each), on ``profile``'s stages of its seed, and whether the two agree bitwise."""
-    system = make_system("pendulum")
+    system = make_system(THEOREM1_CASE)
     models = stages.prediction_models(system, profile)  # the stages first (cached), so that only the check is timed
     cases = [(models[name], np.array([theta_r, 0.0])) for name in ("EnKNODE Different", "EnKNODE Equal", "nominal", "true")
              for theta_r in (0.0, 0.5)]

@@ -93,19 +93,18 @@ def _f3_claim(name, short, measure):
                  PerRun(F3_RUNS, name, f"{what} of {short.title()} {below} [%]", measure=measure))
 
 
-def _pen(label, key):
-    return InSensitivity(label, "pendulum", ("summary_one_step", key))
-
-
-def _quad(label, key):
-    return InSensitivity(label, "quadrotor", ("summary_one_step", key))
+def _predicted(label, system, key):
+    """A one-step quantity of the prediction study of case study ``system`` (the one its figure concerns)."""
+    return InSensitivity(label, system, ("summary_one_step", key))
 
 
 def _closed(label, system, key):
+    """A quantity of the closed-loop study of case study ``system``."""
     return InSensitivity(label, system, (key,), closed_loop=True)
 
 
 F1, F2, F3, F4 = "F1 stats_pen", "F2 stats_quad", "F3 cl_plots", "F4 cl_quad"
+PEN, QUAD = "pendulum", "quadrotor"  # the case studies F1, F3 and F2, F4 concern (each case's Case.claims)
 F1_RUNS, F2_RUNS = ("F1_stats_pen", "per_trajectory_one_step"), ("F2_stats_quad", "per_trajectory_one_step")
 F3_RUNS = ("F3_cl_plots", "per_run_steady_state")
 EQUAL, DIFFERENT = "EnKNODE Equal", "EnKNODE Different"
@@ -115,16 +114,16 @@ REGISTRY = (
           "one-step MSE: median of Equal below the single models' median, by", "reduction", 18.1,
           ("F1_stats_pen", "one_step", "equal_reduction_pct"),
           PerRun(F1_RUNS, EQUAL, "one-step MSE: median of Equal below the single models' [%]"),
-          _pen("F1 Equal below singles, one-step [%]", "equal_reduction_pct")),
+          _predicted("F1 Equal below singles, one-step [%]", PEN, "equal_reduction_pct")),
     Claim("F1_different_vs_individual_median_reduction_pct", F1,
           "one-step MSE: median of Different below the single models' median, by", "reduction", 56.2,
           ("F1_stats_pen", "one_step", "different_reduction_pct"),
           PerRun(F1_RUNS, DIFFERENT, "one-step MSE: median of Different below the single models' [%]"),
-          _pen("F1 Different below singles, one-step [%]", "different_reduction_pct")),
+          _predicted("F1 Different below singles, one-step [%]", PEN, "different_reduction_pct")),
     Baseline("F1_different_beats_equal_share_pct", F1,
              "one-step MSE: share of runs where Different beats Equal (pendulum) [%]",
              ("F1_stats_pen", "one_step", "different_beats_equal_pct"),
-             _pen("F1 Different beats Equal, one-step [% of runs]", "different_beats_equal_pct")),
+             _predicted("F1 Different beats Equal, one-step [% of runs]", PEN, "different_beats_equal_pct")),
     Baseline("F1_equal_horizon_reduction_pct", F1,
              "MSE over the MPC horizon: median of Equal below the single models' [%]",
              ("F1_stats_pen", "n_step", "equal_reduction_pct")),
@@ -134,17 +133,17 @@ REGISTRY = (
     Claim("F2_different_beats_equal_share_pct", F2, "one-step MSE: share of test runs where Different beats Equal",
           "share", 60.0, ("F2_stats_quad", "one_step", "different_beats_equal_pct"),
           PerRun(F2_RUNS, DIFFERENT, "one-step MSE: share of test runs where Different beats Equal [%]", EQUAL),
-          _quad("F2 Different beats Equal, one-step [% of runs]", "different_beats_equal_pct")),
+          _predicted("F2 Different beats Equal, one-step [% of runs]", QUAD, "different_beats_equal_pct")),
     # "both beat the average model in every run"
     Claim("F2_equal_beats_average_share_pct", F2, "one-step MSE: share of test runs where Equal beats the average model",
           "share", 100.0, ("F2_stats_quad", "one_step", "equal_beats_average_pct"),
-          sensitivity=_quad("F2 Equal beats the average model [% of runs]", "equal_beats_average_pct")),
+          sensitivity=_predicted("F2 Equal beats the average model [% of runs]", QUAD, "equal_beats_average_pct")),
     Claim("F2_different_beats_average_share_pct", F2,
           "one-step MSE: share of test runs where Different beats the average model",
           "share", 100.0, ("F2_stats_quad", "one_step", "different_beats_average_pct"),
-          sensitivity=_quad("F2 Different beats the average model [% of runs]", "different_beats_average_pct")),
+          sensitivity=_predicted("F2 Different beats the average model [% of runs]", QUAD, "different_beats_average_pct")),
     Baseline("F2_different_reduction_pct", F2, "one-step MSE: median of Different below the single models' [%]",
-             sensitivity=_quad("F2 Different below singles, one-step [%]", "different_reduction_pct")),
+             sensitivity=_predicted("F2 Different below singles, one-step [%]", QUAD, "different_reduction_pct")),
     Baseline("F2_different_beats_equal_horizon_share_pct", F2,
              "MSE over the MPC horizon: share of runs where Different beats Equal [%]",
              ("F2_stats_quad", "n_step", "different_beats_equal_pct")),
@@ -159,34 +158,34 @@ REGISTRY = (
     _f3_claim(EQUAL, "equal", "band"),
     _f3_claim(DIFFERENT, "different", "band"),
     Baseline("F3_equal_steady_state_reduction_pct", F3, "median steady-state error of Equal below the single models' [%]",
-             sensitivity=_closed("F3 Equal below singles, median steady-state error [%]", "pendulum",
+             sensitivity=_closed("F3 Equal below singles, median steady-state error [%]", PEN,
                                  "equal_ss_reduction_pct")),
     Baseline("F3_different_steady_state_reduction_pct", F3,
              "median steady-state error of Different below the single models' [%]",
-             sensitivity=_closed("F3 Different below singles, median steady-state error [%]", "pendulum",
+             sensitivity=_closed("F3 Different below singles, median steady-state error [%]", PEN,
                                  "different_ss_reduction_pct")),
     Baseline("F3_ensembles_lower_both", F3, "both ensembles: lower median and narrower band (1 = yes)",
-             sensitivity=_closed("F3 both ensembles: lower median and narrower band [1 = yes]", "pendulum",
+             sensitivity=_closed("F3 both ensembles: lower median and narrower band [1 = yes]", PEN,
                                  "ensembles_lower_both")),
     Baseline("F3_learned_beats_nominal", F3, "learned models (all three schemes) settle closer than nominal MPC (yes/no)",
              ("F3_cl_plots", "verdict", "learned_beats_nominal")),
     Claim("F4_position_mse_reduction_equal_pct", F4, "position MSE: median of Equal below KNODE-MPC's, by",
           "reduction", 3.8, ("F4_cl_quad", "position_reduction_equal_pct"),
           PerRun(("F4_cl_quad", "position_mse"), EQUAL, "position MSE: median of Equal below KNODE-MPC's [%]"),
-          _closed("F4 Equal below KNODE-MPC, position MSE [%]", "quadrotor", "position_reduction_equal_pct")),
+          _closed("F4 Equal below KNODE-MPC, position MSE [%]", QUAD, "position_reduction_equal_pct")),
     Claim("F4_position_mse_reduction_different_pct", F4, "position MSE: median of Different below KNODE-MPC's, by",
           "reduction", 1.7, ("F4_cl_quad", "position_reduction_different_pct"),
           PerRun(("F4_cl_quad", "position_mse"), DIFFERENT, "position MSE: median of Different below KNODE-MPC's [%]"),
-          sensitivity=_closed("F4 Different below KNODE-MPC, position MSE [%]", "quadrotor",
+          sensitivity=_closed("F4 Different below KNODE-MPC, position MSE [%]", QUAD,
                               "position_reduction_different_pct")),
     Claim("F4_velocity_mse_reduction_equal_pct", F4, "velocity MSE: median of Equal below KNODE-MPC's, by",
           "reduction", 24.1, ("F4_cl_quad", "velocity_reduction_equal_pct"),
           PerRun(("F4_cl_quad", "velocity_mse"), EQUAL, "velocity MSE: median of Equal below KNODE-MPC's [%]"),
-          _closed("F4 Equal below KNODE-MPC, velocity MSE [%]", "quadrotor", "velocity_reduction_equal_pct")),
+          _closed("F4 Equal below KNODE-MPC, velocity MSE [%]", QUAD, "velocity_reduction_equal_pct")),
     Claim("F4_velocity_mse_reduction_different_pct", F4, "velocity MSE: median of Different below KNODE-MPC's, by",
           "reduction", 10.4, ("F4_cl_quad", "velocity_reduction_different_pct"),
           PerRun(("F4_cl_quad", "velocity_mse"), DIFFERENT, "velocity MSE: median of Different below KNODE-MPC's [%]"),
-          sensitivity=_closed("F4 Different below KNODE-MPC, velocity MSE [%]", "quadrotor",
+          sensitivity=_closed("F4 Different below KNODE-MPC, velocity MSE [%]", QUAD,
                               "velocity_reduction_different_pct")),
     # "single case: ensembles 1.125 vs singles 1.128 to 1.260"
     Claim("F4_single_case_ensembles_below_singles", F4,

@@ -18,15 +18,17 @@ import numpy as np
 import torch
 
 from .. import metrics
+from ..cases import case
 from ..profiles import ROOT, STUDY_VAR, get_profile
 from ..results import clean, write_atomic
+from ..systems import SYSTEMS as PAPER_SYSTEMS
 from ..systems import make_system
 from . import stages
 from .cluster import run_tasks
 from .report import figures_dir, write_report
-from .variants import PREDICTION_VARIANTS, VARIANTS, check_known, controller_only, variant_config
+from .variants import PREDICTION_VARIANTS, VARIANTS, applies_to, check_known, controller_only, variant_config
 
-SYSTEMS = ("pendulum", "quadrotor")
+SYSTEMS = tuple(PAPER_SYSTEMS)  # the paper's case studies, in order
 PREDICTION_STAGES = ("data", "ensemble", "weights", "test")  # what the prediction study reads
 
 
@@ -109,7 +111,7 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
                          "run them with --closed-loop")
     path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
     stored, tasks = _stored(path), []
-    for v, s, k in [(v, s, k) for v in variants for s in VARIANTS[v].systems for k in seeds]:
+    for v, s, k in [(v, s, k) for v in variants for s in applies_to(VARIANTS[v]) for k in seeds]:
         made = stages.provenance(variant_system(s, v), get_profile(profile_name, k), PREDICTION_STAGES)
         if not fresh and _done(stored.get(v, {}).get(s, {}).get(str(k)), made):
             print(f"sensitivity: {v}, {s}, seed {k}: stored, made by this code; kept (--fresh runs it again)")
@@ -130,29 +132,16 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
 
 def closed_loop_summary(system, runs):
     """The closed-loop claims' numbers from ``runs`` (:func:`kmpc.study.stages.closed_loop_runs` on
-    ``system``), computed as notebooks 04 (F3) and 06 (F4) compute them, with the solver's failed steps."""
+    ``system``), computed as notebooks 04 (F3) and 06 (F4) compute them (the case's ``closed_loop_measures``), with
+    the room each measure leaves (:func:`room`) and the solver's failed steps."""
     singles = metrics.single_names(runs)
     solver = metrics.solver_summary(runs, system.mpc_dt)
     out = dict(fallbacks=sum(v["fallbacks"] for v in solver.values()),
                median_solve_ms=float(np.median([v["median_solve_ms"] for v in solver.values()])))
-    if system.name == "pendulum":
-        err = metrics.tracking_errors(system, runs)
-        # no controller here: the horizon is the config's
-        ss = {n: metrics.steady_state_error(e, system.dt, system.config.task["cl_step_period"], window=1.0,
-                                            skip=system.config.mpc.N) for n, e in err.items()}
-        ss[metrics.POOLED] = metrics.pool(ss, singles)
-        table = metrics.steady_state_table(ss, {n: {} for n in ss}, list(ss))
-        verdict = metrics.steady_state_verdict(table)
-        base = ss[metrics.POOLED]
-        out.update(room(ss, singles, "ss"))
-        out.update(equal_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.EQUAL], base),
-                   different_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.DIFFERENT], base),
-                   ensembles_lower_both=float(verdict["ensembles_lower_median"] and verdict["ensembles_lower_spread"]),
-                   **{k: float(v) for k, v in verdict.items()})
-    else:
-        pos = metrics.part_mse_runs(system, runs, "position")
-        vel = metrics.part_mse_runs(system, runs, "velocity")
-        out.update(metrics.mse_reductions(pos, vel, singles) | room(pos, singles, "position") | room(vel, singles, "velocity"))
+    measured, numbers = case(system.name).closed_loop_measures(system, runs, singles)
+    out.update(numbers)
+    for kind, values in measured.items():
+        out.update(room(values, singles, kind))
     return out
 
 
@@ -187,7 +176,7 @@ def run_closed_loop(variants, seeds, systems=SYSTEMS, profile_name="paper", proc
     check_known(variants)
     path = path or get_profile(profile_name, 0).out_dir / "sensitivity.json"
     for name in variants:
-        for system_name in [s for s in systems if s in VARIANTS[name].systems]:
+        for system_name in [s for s in systems if s in applies_to(VARIANTS[name])]:
             for seed in seeds:
                 prof, system = get_profile(profile_name, seed), variant_system(system_name, name)
                 made = closed_loop_provenance(name, system_name, prof)

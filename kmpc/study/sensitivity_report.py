@@ -11,8 +11,8 @@ import json
 import numpy as np
 
 from .claims import lookup
-from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, chaos_spread, closed_loop_table, effects,
-                       entry_code, perturbed_pairs, table, variant_config)
+from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, applies_to, chaos_spread, closed_loop_table,
+                       effects, entry_code, perturbed_pairs, table, variant_config)
 
 
 
@@ -122,15 +122,6 @@ def sensitivity_lines(folder, claims=None):
     return lines + effect_lines(data) + chaos_lines(data, claims) + mismatch_lines(data)
 
 
-# the closed-loop metrics of the mismatch sweep: (what, the prefix of its room keys, Equal's and Different's
-# reduction below the singles), keys of the closed-loop summaries (kmpc.study.sensitivity)
-MISMATCH_METRICS = {
-    "pendulum": [("steady-state error", "ss", "equal_ss_reduction_pct", "different_ss_reduction_pct")],
-    "quadrotor": [(f"{part} MSE", part, f"{part}_reduction_equal_pct", f"{part}_reduction_different_pct")
-                  for part in ("position", "velocity")],
-}
-
-
 def headroom_pct(room_pct, nominal_gap_pct):
     """The most an ensemble could gain below the single KNODE-MPCs, were it as good as MPC on the true model: how
     far true-model MPC's median lies below the singles', in % of the singles'. With T, N, S the medians of
@@ -144,29 +135,31 @@ def headroom_pct(room_pct, nominal_gap_pct):
 
 
 def mismatch_level(system, name):
-    """``(size, label)`` of the plant-model mismatch under variant ``name``: the pendulum's true mass against its
-    nominal one, the quadrotor's unknown drag against the headline's."""
-    from ..systems import make_system  # torch and CasADi: only where a table needs a case study
-    case = make_system(system).config
-    plant = variant_config(case, VARIANTS[name]).plant
-    if system == "pendulum":
-        return abs(plant["m_true"] - plant["m_nominal"]), f"true mass {plant['m_true']:g} kg"
-    scale = plant["drag_k1"] / case.plant["drag_k1"]
-    return scale, f"drag x{scale:g}"
+    """``(size, label)`` of the plant-model mismatch of case study ``system`` under variant ``name`` (its case's
+    ``mismatch_level``: the pendulum's true mass against its nominal one, the quadrotor's unknown drag against the
+    headline's)."""
+    from ..cases import case  # torch and CasADi: only where a table needs a case study
+    headline = case(system).config
+    return case(system).mismatch_level(variant_config(headline, VARIANTS[name]).plant, headline)
 
 
 def mismatch_rows(data):
     """``[(system, variant, level, what, seeds, {"headroom", "room", "equal", "different": [value per seed]})]`` of
-    the headline and the mismatch variants' closed-loop entries that measure the room (:data:`MISMATCH_METRICS`),
-    each system's levels from the smallest mismatch to the largest; ``level`` is :func:`mismatch_level`'s label."""
+    the headline and the mismatch variants' closed-loop entries that measure the room (each case's
+    ``mismatch_metrics``), each system's levels from the smallest mismatch to the largest; ``level`` is
+    :func:`mismatch_level`'s label."""
     closed = data.get("closed_loop", {})
+    if not closed:
+        return []
+    from ..cases import case
+    from ..systems import SYSTEMS
     names = ["headline"] + [n for n, v in VARIANTS.items() if v.group == "mismatch"]
     rows = []
-    for system, metrics_ in MISMATCH_METRICS.items():
+    for system in SYSTEMS:
         levels = {n: mismatch_level(system, n) for n in names
-                  if system in VARIANTS[n].systems and system in closed.get(n, {})}
+                  if system in applies_to(VARIANTS[n]) and system in closed.get(n, {})}
         for name in sorted(levels, key=lambda n: levels[n][0]):
-            for what, kind, equal, different in metrics_:   # each metric over the seeds that measure its room
+            for what, kind, equal, different in case(system).mismatch_metrics:   # each over the seeds measuring its room
                 per = [e for k, e in sorted(closed[name][system].items(), key=lambda ke: int(ke[0]))
                        if e.get(f"{kind}_room_pct") is not None]
                 if not per:

@@ -22,7 +22,6 @@ class Variant:
     name: str
     hypothesis: str
     changes: dict                 # {config field: {setting: value}}
-    systems: tuple = ("pendulum", "quadrotor")
     group: str = "choice"         # 'choice': one of our open choices; 'chaos': the training's own noise; 'mismatch'
     perturbs: str | None = None   # the variant it is on data perturbed by chaos-1's 1e-12 (a 'chaos' variant)
 
@@ -48,7 +47,7 @@ VARIANTS = {v.name: v for v in [
     Variant("noisy-states", "noise (sigma 1e-3) on the measured training states",
             {"data": {"state_noise": 1e-3}}),
     Variant("four-circles", "the quadrotor's 4000 samples over four random circles, the hold-out a circle of its own",
-            {"data": {"runs": 4}}, ("quadrotor",)),
+            {"data": {"runs": 4}}),
     # closed-loop variants: the trained models of the headline, another terminal set
     Variant("no-terminal-set", "the terminal set carries much of the closed-loop result (the paper's gamma against "
             "a set that never binds)", {"mpc": {"gamma": 1e9}}),
@@ -69,14 +68,23 @@ VARIANTS = {v.name: v for v in [
             group="chaos", perturbs="noisy-states"),
     # beyond the paper: the room single models leave, by the plant-model mismatch
     Variant("drag-x3", "ensembles pay off when learning leaves room: the quadrotor's unknown drag three times as large",
-            {"plant": {"drag_scale": 3.0}}, ("quadrotor",), "mismatch"),
+            {"plant": {"drag_scale": 3.0}}, "mismatch"),
     Variant("drag-x10", "ensembles pay off when learning leaves room: the quadrotor's unknown drag ten times as large",
-            {"plant": {"drag_scale": 10.0}}, ("quadrotor",), "mismatch"),
+            {"plant": {"drag_scale": 10.0}}, "mismatch"),
     Variant("mass-0.80", "ensembles pay off when learning leaves room: the pendulum's true mass 0.8 kg (less mismatch)",
-            {"plant": {"m_true": 0.8}}, ("pendulum",), "mismatch"),
+            {"plant": {"m_true": 0.8}}, "mismatch"),
     Variant("mass-0.40", "ensembles pay off when learning leaves room: the pendulum's true mass 0.4 kg (more mismatch)",
-            {"plant": {"m_true": 0.4}}, ("pendulum",), "mismatch"),
+            {"plant": {"m_true": 0.4}}, "mismatch"),
 ]}
+
+
+def applies_to(variant):
+    """The paper's case studies ``variant`` runs on, in order: those that name it among their own variants
+    (:attr:`kmpc.cases.Case.variants`: the quadrotor's drag, the pendulum's mass), else every one."""
+    from ..cases import CASES  # torch and CasADi: only where a variant is run or its mismatch measured
+    paper = [name for name, c in CASES.items() if c.paper]
+    own = tuple(name for name in paper if variant.name in CASES[name].variants)
+    return own or tuple(paper)
 
 
 def controller_only(variant):

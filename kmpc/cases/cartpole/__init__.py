@@ -1,6 +1,6 @@
 """The cart-pole, a case study outside the paper: the template for your own system (notebook 09).
 
-model.py         the dynamics (a :class:`kmpc.systems.System`: one definition for numpy, torch and CasADi)
+model.py         the dynamics (a :class:`kmpc.cases.system.System`: one definition for numpy, torch and CasADi)
 params.py        every parameter (a :class:`kmpc.params.CaseStudy`: plant, task, data, training, weights, MPC)
 task.py          the reference and initial states, the tracking error and the run's metric
 sizes.py         the sizes of its quick runs (a :class:`kmpc.profiles.Profile`, whatever ``KMPC_PROFILE`` says)

@@ -1,4 +1,4 @@
-"""The cart-pole's dynamics, written once for numpy, torch and CasADi (:class:`kmpc.systems.System`).
+"""The cart-pole's dynamics, written once for numpy, torch and CasADi (:class:`kmpc.cases.system.System`).
 
 State ``x = [p, theta, p_dot, theta_dot]``: the cart's position [m], the pole's angle from upright [rad]
 (positive: the pole leans towards +p), and their rates. Input ``u = [F]``: the horizontal force on the cart [N].
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...systems import System
+from ..system import System
 from . import task
 from .params import CARTPOLE
 
