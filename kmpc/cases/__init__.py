@@ -38,6 +38,12 @@ CASES = {
     "cartpole": cartpole.CASE,   # outside the paper: the template (notebook 09)
 }
 
+# what the paper's stages run of this package (kmpc.study.stages digests it into their code keys, by these names):
+# the registry, the interface, each paper case's model and task. Not its params.py: parameters enter a key by value
+# (system.config), so that a parameter moves only the stages that read it; nor what only reports and benches read.
+STAGE_CODE = ("cases/__init__", "cases/case", "cases/system",
+              *(f"cases/{name}/{part}" for name, c in CASES.items() if c.paper for part in ("__init__", "model", "task")))
+
 
 def case(name: str) -> Case:
     """The registered case study ``name`` (one of :data:`CASES`)."""
@@ -52,4 +58,4 @@ def make_case(name: str, config: CaseStudy | None = None):
     return case(name).make(config)
 
 
-__all__ = ["Case", "CASES", "case", "make_case"]
+__all__ = ["Case", "CASES", "STAGE_CODE", "case", "make_case"]
