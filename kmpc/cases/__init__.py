@@ -21,6 +21,11 @@ How to add a case (``kmpc/cases/cartpole/`` is the template; notebook ``09_your_
    ``bench_states.py``  the plant calls at which to time and compare its plant and controller;
    ``__init__.py``      ``CASE``, the :class:`Case` that collects them.
 
+   A case of the paper's study (``paper=True``; ``pendulum/`` and ``quadrotor/``) has no ``sizes.py`` (it runs
+   with the active profile) and a ``metrics.py`` for what the study asks of it besides: its closed loops' measures
+   for the sensitivity study, its mismatch sweep; its model and task are digested into the stage keys
+   (:data:`STAGE_CODE`).
+
 2. Register it with one line in :data:`CASES` below: ``"<name>": <name>.CASE`` (and its import).
 
 3. ``tests/test_cases.py`` iterates over :data:`CASES`: it checks the new case's three back ends and bad input
