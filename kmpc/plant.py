@@ -1,6 +1,6 @@
 """The true plant: RK45 under zero-order hold, compiled.
 
-:func:`plant_hold` integrates ``system.f(x, u, "true")`` with the input held, by ``kernels/rk45.c``:
+:func:`plant_hold` integrates ``system.f(x, u, "true")`` with the input held, by ``native/rk45.c``:
 a C port of scipy's RK45 as ``solve_ivp`` drives it (its initial step, step-size control and dense
 output at the sample times), linked with the right-hand side as CasADi-generated C. It replays
 scipy's operations in their order, numpy's and OpenBLAS's summations included, so that it agrees
@@ -8,7 +8,7 @@ with :func:`plant_hold_scipy`, the scipy original kept as the reference, bitwise
 the same OpenBLAS kernels (see ``rk45.c``) and to rounding elsewhere; about 100 times faster.
 
 One library per system class and true-plant parameters (so a sensitivity variant's mass or drag
-compiles its own), built once per process (gcc, cached in ``build/casadi/``).
+compiles its own), built once per process (gcc, :func:`kmpc.native.build.compile_c`: cached in ``build/casadi/``).
 """
 from __future__ import annotations
 
@@ -21,13 +21,9 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .cpu import TARGET
-from .nmpc.codegen import _compile_c
+from .native.build import PLANT_FLAGS, RK45_C, compile_c
 
 RTOL, ATOL = 1e-10, 1e-12  # solve_ivp's tolerances for the true plant
-RK45_C = pathlib.Path(__file__).parent / "kernels" / "rk45.c"
-# plain IEEE arithmetic like numpy's: no -ffast-math, and no multiply-add fused unless rk45.c asks
-PLANT_FLAGS = ("-fPIC", "-shared", "-O3", "-ffp-contract=off") + TARGET
 RHS = "kmpc_plant_rhs"  # the C name of the right-hand side
 MESSAGES = {1: "Required step size is less than spacing between numbers.",  # scipy's
             2: "a non-finite step size or state (a NaN or overflowing input or state)"}
@@ -97,7 +93,7 @@ def _compile(system):
         f"#define RHS_SZ_IW {f.sz_iw()}", f"#define RHS_SZ_W {f.sz_w()}",
         f"int {RHS}(const double **arg, double **res, long long int *iw, double *w, int mem);", ""])
     sources = [("rk45.c", RK45_C.read_bytes()), ("plant_rhs.h", header.encode()), (f"{RHS}.c", rhs)]
-    lib = ctypes.CDLL(_compile_c(f"plant_{system.name}", sources, f"the {system.name} plant", PLANT_FLAGS))
+    lib = ctypes.CDLL(compile_c(f"plant_{system.name}", sources, f"the {system.name} plant", PLANT_FLAGS))
     fun = lib.kmpc_plant_hold
     array = ctypes.POINTER(_DOUBLE)
     fun.argtypes = [array, array, _DOUBLE, ctypes.c_int, _DOUBLE, _DOUBLE, array]

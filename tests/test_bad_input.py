@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kmpc.nmpc import CompiledNmpc, PredictionModel, codegen
+from kmpc.native import build
+from kmpc.nmpc import CompiledNmpc, PredictionModel
 from kmpc.simulation import TrackingController
 from kmpc.systems import make_system
 
@@ -50,7 +51,7 @@ def test_a_state_the_terminal_set_cannot_be_reached_from_is_solved_and_reported(
 def test_gcc_missing_is_a_clear_error(pendulum, monkeypatch):
     rng = np.random.default_rng(123)  # weights no other test uses, so nothing is compiled yet
     W = (rng.normal(size=(3, 3)), rng.normal(size=3), 1e-3 * rng.normal(size=(2, 3)), np.zeros(2))
-    monkeypatch.setattr(codegen.shutil, "which", lambda name: None)
+    monkeypatch.setattr(build.shutil, "which", lambda name: None)
     with pytest.raises(RuntimeError, match="gcc not found.*method='opti'"):
         CompiledNmpc(pendulum, PredictionModel("fresh", "nominal", W))
 

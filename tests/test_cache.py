@@ -50,7 +50,7 @@ def copy(tmp_path_factory):
     """A copy of the package whose pendulum ensemble is tiny (two models of 3 and 4 units)."""
     root = tmp_path_factory.mktemp("kmpc_copy")
     shutil.copytree(ROOT / "kmpc", root / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
-    edit(root / "kmpc" / "params.py", "widths=(64, 128, 192, 256, 320)", "widths=(3, 4)")
+    edit_parameter(root, "widths=(64, 128, 192, 256, 320)", "widths=(3, 4)")
     return root
 
 
@@ -58,6 +58,15 @@ def edit(path, old, new):
     text = path.read_text()
     assert old in text, f"{old!r} not in {path.name}: the test needs updating"
     path.write_text(text.replace(old, new, 1))
+
+
+def edit_parameter(root, old, new):
+    """``edit`` in the parameters file of the package copy at ``root`` that holds ``old`` (kmpc/params.py, or a case
+    study's own, kmpc/cases/<name>/params.py)."""
+    files = [root / "kmpc" / "params.py", *sorted((root / "kmpc" / "cases").glob("*/params.py"))]
+    holders = [f for f in files if f.exists() and old in f.read_text()]
+    assert len(holders) == 1, f"{old!r} is in {len(holders)} parameter files: the test needs updating"
+    edit(holders[0], old, new)
 
 
 def run(root, script=SCRIPT):
@@ -74,13 +83,13 @@ def test_an_edit_recomputes_exactly_the_stages_that_depend_on_it(copy):
     assert again["computed"] == [], "nothing changed, so nothing may be recomputed"
 
     # a parameter of the weight problem: the weights and what uses them
-    edit(copy / "kmpc" / "params.py", "weights=WeightConfig(lr=2e-3,", "weights=WeightConfig(lr=2.5e-3,")
+    edit_parameter(copy, "weights=WeightConfig(lr=2e-3,", "weights=WeightConfig(lr=2.5e-3,")
     r, _ = run(copy)
     assert r["computed"] == ["weights", "closed_loop"]
     assert len(r["stale"]) == 2, "the replaced weights and closed-loop entries are stale"
 
     # a quadrotor parameter: no pendulum stage depends on it
-    edit(copy / "kmpc" / "params.py", "drag_k1=0.01,", "drag_k1=0.02,")
+    edit_parameter(copy, "drag_k1=0.01,", "drag_k1=0.02,")
     assert run(copy)[0]["computed"] == []
 
     # a comment or a docstring in a function the training stage uses: nothing (keys by meaning)
@@ -119,13 +128,53 @@ def test_clean_removes_stale_entries_only(copy):
     assert {f"pendulum_{stage}" for stage in ALL} <= {n.split(".")[0] for n in r["kept"]}
 
 
+# the prediction study computed and stored, served from the cache, and computed without it; every leaf of each
+PREDICTION = PROFILE + """
+import numpy as np
+pendulum = make_system("pendulum")
+first = stages.prediction_study(pendulum, prof, processes=1)
+served = stages.prediction_study(pendulum, prof, processes=1)
+fresh = stages.prediction_study(pendulum, prof, processes=1, cached=False)
+def leaves(d, path=""):
+    for k, v in d.items():
+        yield from leaves(v, f"{path}/{k}") if isinstance(v, dict) else [(f"{path}/{k}", v)]
+show = lambda d: {k: [type(v).__name__, np.asarray(v).dtype.str, list(np.shape(v)), np.asarray(v).tobytes().hex()]
+                  for k, v in leaves(d)}
+print(json.dumps(dict(computed=[s for _, s in stages.COMPUTED], first=show(first), served=show(served),
+                      fresh=show(fresh), cached=sorted(p.name.split(".")[0] for p in prof.cache_dir.iterdir()))))
+"""
+
+
+def test_the_prediction_study_is_a_stage_served_bitwise_as_computed(copy):
+    """Notebooks 02 and 05's prediction study is cached like the other stages: what the cache serves is bitwise, type
+    by type, what the function computes without it, and a statement in the metrics it runs recomputes it alone."""
+    r, _ = run(copy, PREDICTION)
+    assert r["computed"].count("prediction") == 1, r["computed"]
+    assert "pendulum_prediction" in r["cached"]
+    assert r["served"] == r["first"] == r["fresh"]
+    leaves = r["served"]
+    assert {"/summary_one_step/median_equal", "/one_step/nominal", "/n_step/EnKNODE Different"} <= set(leaves)
+    assert {kind for kind, *_ in leaves.values()} == {"ndarray", "float64"}, "numpy arrays and floats, as computed"
+    assert all(shape == [1] for kind, _, shape, _ in leaves.values() if kind == "ndarray"), "one test trajectory"
+
+    edit(copy / "kmpc" / "metrics.py", "    X, U = traj[\"x\"], traj[\"u\"]\n",
+         "    X, U = traj[\"x\"], traj[\"u\"]\n    X = X + 0.0\n")
+    again, _ = run(copy, PREDICTION)
+    assert again["computed"] == ["prediction"] and again["served"] == r["served"]
+
+
 def test_the_simulating_stages_follow_the_plants_code():
-    """The true plant (kmpc/plant.py and its C kernel) is part of what data, test sets and closed loops run."""
+    """The true plant (kmpc/plant.py and its C kernel), the NMPC's C and their gcc build (kmpc/native/) are part of
+    what data, test sets and closed loops run, each file digested once."""
     from kmpc.study.stages import PACKAGE, STAGES, _source_files
 
+    native = {p.relative_to(PACKAGE).as_posix() for p in (PACKAGE / "native").iterdir() if p.suffix in (".py", ".c")}
+    assert {"native/rk45.c", "native/mlp.c", "native/build.py"} <= native
     for stage in ("data", "test", "closed_loop"):
-        files = {p.relative_to(PACKAGE).as_posix() for m in STAGES[stage].modules for p in _source_files(m)}
-        assert {"plant.py", "kernels/rk45.c", "simulation.py", "nmpc/kernels/mlp.c"} <= files, stage
+        files = [p.relative_to(PACKAGE).as_posix() for m in STAGES[stage].modules for p in _source_files(m)]
+        assert len(files) == len(set(files)), stage
+        assert {"plant.py", "simulation.py", "nmpc/codegen.py", "cpu.py"} | native <= set(files), stage
+        assert not [f for f in files if f.endswith(".c") and not f.startswith("native/")], "every C file in native/"
 
 
 LOADED = """
@@ -161,7 +210,7 @@ def test_a_running_process_keys_the_code_it_loaded_and_names_an_edit_since(tmp_p
     assert r["plant"] == dict(moved=[], changed=["data", "test", "closed_loop"])
     # a new process keys the edited code: the stages that run the plant or rng, and those downstream of them
     fresh, _ = run(tmp_path, LOADED.split("before, out")[0] + "print(json.dumps(keys()))")
-    assert sorted(fresh) == sorted(ALL) and all(fresh[st] != r["keys"][st] for st in ALL)
+    assert sorted(fresh) == sorted(ALL + ["prediction"]) and all(fresh[st] != r["keys"][st] for st in fresh)
 
 
 # every stage's key for every system, and each digested file's path relative to the package
@@ -218,10 +267,11 @@ def test_comments_and_docstrings_move_no_key_a_constant_moves_exactly_its_reader
     edit(tmp_path / "kmpc" / "nmpc" / "sqp.py", "\nimport", "\nA_NEW_CONSTANT = 2\nimport")
     nmpc, _ = run(tmp_path, KEYS)
     moved = lambda keys: {k.split(":")[1] for k in before["keys"] if keys[k] != before["keys"][k]}
-    assert moved(nmpc["keys"]) == {"data", "ensemble", "weights", "test", "closed_loop"}  # the data run the NMPC
+    # the data run the NMPC: every stage
+    assert moved(nmpc["keys"]) == {"data", "ensemble", "weights", "test", "closed_loop", "prediction"}
 
     shutil.rmtree(tmp_path / "kmpc")
     shutil.copytree(ROOT / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
     edit(tmp_path / "kmpc" / "ensemble.py", "\nimport", "\nA_NEW_CONSTANT = 2\nimport")
     weights, _ = run(tmp_path, KEYS)
-    assert moved(weights["keys"]) == {"weights", "closed_loop"}
+    assert moved(weights["keys"]) == {"weights", "closed_loop", "prediction"}

@@ -1,4 +1,4 @@
-"""The compiled true plant (kmpc.plant, kernels/rk45.c) against scipy's solve_ivp RK45, its reference."""
+"""The compiled true plant (kmpc.plant, native/rk45.c) against scipy's solve_ivp RK45, its reference."""
 from dataclasses import replace
 
 import numpy as np

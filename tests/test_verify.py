@@ -63,6 +63,24 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     assert run.returncode == 0 and "every stage's code is the study's" in run.stdout, run.stdout + run.stderr
     assert "regression chain, pendulum: " in run.stdout
 
+    # a seed whose records predate a stage (the prediction study's, which no provenance names): that stage is re-made
+    # and compared, and its code recorded as the study's first code for it; then nothing is left to re-make
+    results = repo / "build" / "quick" / "results.json"
+    data = json.loads(results.read_text())
+    assert set(data["code_digests"]) == set(made) and "prediction" not in data["provenance"]["pendulum"]
+    del data["code_digests"]["prediction"]
+    results.write_text(json.dumps(data))
+    run = kmpc(repo, "verify", "--profile", "quick")
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "the code of stages prediction differs from the study's (stages prediction: newer than its records)" \
+        in run.stdout and "recorded the code of stages prediction as the study's" in run.stdout
+    [(digest, first)] = json.loads((repo / "build" / "quick" / "equivalent_code.json").read_text())["stages"][
+        "prediction"].items()
+    assert first["same_as"] == digest and "notebooks 01: 2 result leaves" in first["compared"]
+    assert code_keys(repo) == made, "a first code is its own: no key moves"
+    run = kmpc(repo, "verify", "--profile", "quick")
+    assert run.returncode == 0 and "every stage's code is the study's" in run.stdout, run.stdout + run.stderr
+
     # a statement that changes no number: the data and test stages are re-made, compared and recorded
     plant = repo / "kmpc" / "plant.py"
     edit(plant, "\nRTOL, ATOL", "\nUNUSED_BY_THE_STUDY = 1\nRTOL, ATOL")

@@ -1,7 +1,7 @@
-"""C for the compiled NMPC: CasADi's generated code and the MLP kernels, compiled with gcc and
-cached in ``build/casadi/`` under a digest of everything compiled.
+"""C for the compiled NMPC: CasADi's generated code and the MLP kernels, compiled with gcc
+(:func:`kmpc.native.build.compile_c`: cached in ``build/casadi/`` under a digest of everything compiled).
 
-The MLP kernels are the C file ``kernels/mlp.c``; per set of weights a header ``mlp_weights.h``
+The MLP kernels are the C file ``kmpc/native/mlp.c``; per set of weights a header ``mlp_weights.h``
 (sizes, weights, symbol prefix) is generated next to a copy of it, so one library can link the
 kernels of several models.
 """
@@ -10,25 +10,21 @@ from __future__ import annotations
 import hashlib
 import os
 import pathlib
-import shutil
-import subprocess
 import tempfile
 
 import casadi as ca
 import numpy as np
 
-from ..cpu import TARGET
+from ..native.build import MLP_C, compile_c
 
-GCC_FLAGS = ("-fPIC", "-shared", "-O3", "-ffast-math") + TARGET  # part of every library's digest (TARGET: kmpc.cpu)
 MAX_GENERATED_C = 1e7  # bytes; the quadrotor ensemble's QP data are about 4 MB (gcc takes minutes beyond)
-MLP_KERNEL = pathlib.Path(__file__).parent / "kernels" / "mlp.c"
 
 _COMPILED = {}  # per process: digest of the CasADi function -> compiled library
 _KERNELS = {}   # symbol prefix -> the kernel's sources [(relative path, bytes)], linked where called
 
 
 def mlp_weights_header(W1, b1, W2, b2, name):
-    """The header ``mlp_weights.h`` of ``kernels/mlp.c`` for the MLP ``W2 tanh(W1 z + b1) + b2``
+    """The header ``mlp_weights.h`` of ``native/mlp.c`` for the MLP ``W2 tanh(W1 z + b1) + b2``
     (``W1 (nh, nz)``, ``b1 (nh,)``, ``W2 (nx, nh)``, ``b2 (nx,)``): the sizes, the weights (to 17
     digits, so exactly) and ``MLP_SYMBOL(part)``, the symbol prefix ``name``."""
     W1, b1, W2, b2 = (np.asarray(w, float) for w in (W1, b1, W2, b2))
@@ -58,15 +54,15 @@ def mlp_weights_header(W1, b1, W2, b2, name):
 
 def mlp_kernels(weights):
     """The MLP ``weights = (W1, b1, W2, b2)`` with its derivatives as CasADi externals ``(val, fwd, hess)``
-    (``kernels/mlp.c``): callable in an MX graph, and linked as C into the library of every function
+    (``native/mlp.c``): callable in an MX graph, and linked as C into the library of every function
     :func:`compiled` generates from such a graph."""
     weights = tuple(np.ascontiguousarray(w, float) for w in weights)
     digest = hashlib.sha256(b"".join(w.tobytes() + str(w.shape).encode() for w in weights)).hexdigest()[:16]
     name = f"kmpc_mlp_{digest}"
     if name not in _KERNELS:
         header = mlp_weights_header(*weights, name).encode()
-        _KERNELS[name] = [(f"{name}/mlp.c", MLP_KERNEL.read_bytes()), (f"{name}/mlp_weights.h", header)]
-    lib = _compile_c(name, _KERNELS[name], "the MLP kernel")
+        _KERNELS[name] = [(f"{name}/mlp.c", MLP_C.read_bytes()), (f"{name}/mlp_weights.h", header)]
+    lib = compile_c(name, _KERNELS[name], "the MLP kernel")
     return tuple(ca.external(name + part, lib) for part in ("_val", "_fwd", "_hess"))
 
 
@@ -92,34 +88,5 @@ def compiled(fun, what="model"):
         raise RuntimeError(f"{what}: the generated C for the MPC is {len(text) / 1e6:.1f} MB (limit "
                            f"{MAX_GENERATED_C / 1e6:.0f} MB); gcc would take many minutes")
     kernels = [src for k, sources in _KERNELS.items() if k.encode() + b"_" in text for src in sources]
-    _COMPILED[key] = _compile_c(name, [(f"{name}.c", text), *kernels], what)
+    _COMPILED[key] = compile_c(name, [(f"{name}.c", text), *kernels], what)
     return ca.external(name, _COMPILED[key])
-
-
-def _compile_c(stem, sources, what, flags=GCC_FLAGS):
-    """The path of a shared library ``<stem>_<digest>.so`` in ``build/casadi/`` compiled from
-    ``sources``, ``[(relative path, bytes)]`` (the ``.c`` files compiled, each header found next to its
-    file), by gcc with ``flags``, its digest taken over every path, every text and the flags."""
-    from ..profiles import ROOT
-
-    folder = ROOT / "build" / "casadi"
-    content = b"".join(path.encode() + b"\0" + text for path, text in sources)
-    digest = hashlib.sha256(content + " ".join(flags).encode()).hexdigest()[:20]
-    lib = folder / f"{stem}_{digest}.so"
-    if lib.exists():
-        return str(lib)
-    if shutil.which("gcc") is None:
-        raise RuntimeError("gcc not found: the fast NMPC compiles its model with gcc. Install it "
-                           "(Debian: apt-get install gcc) or use the reference formulation, method='opti'.")
-    folder.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=folder) as tmp:
-        for path, text in sources:
-            (pathlib.Path(tmp) / path).parent.mkdir(parents=True, exist_ok=True)
-            (pathlib.Path(tmp) / path).write_bytes(text)
-        c_files = [str(pathlib.Path(tmp) / path) for path, _ in sources if path.endswith(".c")]
-        out = pathlib.Path(tmp) / "lib.so"
-        res = subprocess.run(["gcc", *flags, *c_files, "-o", str(out), "-lm"], capture_output=True, text=True)
-        if res.returncode != 0:
-            raise RuntimeError(f"gcc failed to compile the MPC ({what}):\n{res.stderr[-2000:]}")
-        os.replace(out, lib)
-    return str(lib)

@@ -8,7 +8,8 @@ Two digests of one stage are *equivalent* when ``python -m kmpc verify`` re-made
 code and found every leaf bitwise equal (:mod:`kmpc.study.verify`). The equivalences are recorded in
 ``equivalent_code.json`` beside this module, each with what was compared, on which CPU and when; a stage's key is
 made of the oldest digest its code is equivalent to (:func:`canonical`), so that the study's records, its caches
-and its sensitivity entries stay valid for code that computes the same.
+and its sensitivity entries stay valid for code that computes the same. A stage newer than the study's records has
+a *first code* instead: the digest verify showed to compute the study's results with it (:func:`first_code`).
 """
 from __future__ import annotations
 
@@ -149,13 +150,18 @@ def canonical(stage, d, table=None):
     return d
 
 
+def first_code(stage, table):
+    """The digest ``table`` records as ``stage``'s first code (its own ``same_as``): the code of a stage newer than
+    the study's records, shown by verify to compute the study's results (``None`` if none)."""
+    return next((d for d, r in table.get(stage, {}).items() if r["same_as"] == d), None)
+
+
 def record_equivalences(records, path=EQUIVALENCES):
-    """Add ``records`` (``[(stage, digest, same_as, evidence)]``) to the file of equivalences at ``path``."""
+    """Add ``records`` (``[(stage, digest, same_as, evidence)]``; ``same_as`` the digest itself: its
+    :func:`first_code`) to the file of equivalences at ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     data = json.loads(path.read_text()) if path.exists() else {"stages": {}}
     for stage, d, same_as, evidence in records:
-        if d == same_as:
-            continue
         data["stages"].setdefault(stage, {})[d] = dict(same_as=same_as, **evidence)
     data["about"] = ("Stage code digests that compute what an older digest computed: python -m kmpc verify re-made "
                      "the study's results with the newer code and compared every leaf (kmpc.study.code_keys)")

@@ -74,11 +74,12 @@ def other_code_seeds(prof):
 
 
 def made_here(prof):
-    """Whether ``prof``'s seed was computed in this clone: every stage of every system is in its stage cache. A run
-    that was interrupted resumes after the seeds it made; on a fresh clone the committed seeds are reproduced."""
+    """Whether ``prof``'s seed was computed in this clone: every stage its provenance names, of every system, is in
+    its stage cache. A run that was interrupted resumes after the seeds it made; on a fresh clone the committed seeds
+    are reproduced."""
     from ..systems import SYSTEMS, make_system
     from . import stages
-    return all(stages.cache_path(make_system(s), st, prof).exists() for s in SYSTEMS for st in stages.STAGES)
+    return all(stages.cache_path(make_system(s), st, prof).exists() for s in SYSTEMS for st in stages.RECORDED)
 
 
 def promote():

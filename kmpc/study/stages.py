@@ -1,16 +1,15 @@
 """The reproduction's stages, each cached on disk under a key made of everything it depends on.
 
-data -> ensemble (training) -> weights -> test set -> prediction MSE -> closed loop.
-Every stage takes the :class:`kmpc.systems.System` it runs on (``make_system(name, config)``: a
-variant is another config). Seeds: every stage draws from ``numpy.random.default_rng([profile.seed, STAGE])``.
+data -> ensemble (training) -> weights -> test set -> prediction MSE (F1, F2); ensemble, weights -> closed loop.
+Every stage takes the :class:`kmpc.systems.System` it runs on (``make_system(name, config)``: a variant is another
+config). Seeds: every stage draws from ``numpy.random.default_rng([profile.seed, STAGE])``.
 
-A stage's cache key is a digest of: the profile's name, seed and the sizes the stage reads; the
-case study's settings the stage reads (``system.config``: plant, task, data, training, weights,
-mpc); what the kmpc modules and sub-packages and the stage functions it runs do (their meaning,
-:mod:`kmpc.study.code_keys`: a comment or a docstring moves no key); and the keys of the stages it reads. Edit a
-parameter or a function and exactly the stages that depend on it recompute; an old entry is never served for new
-code unless ``python -m kmpc verify`` showed that the new code computes the same. ``python -m kmpc clean`` (:mod:`kmpc.study.clean`) removes entries no
-key points to.
+A stage's cache key is a digest of: the profile's name, seed and the sizes the stage reads; the case study's settings
+the stage reads (``system.config``: plant, task, data, training, weights, mpc); what the kmpc modules and
+sub-packages and the stage functions it runs do (their meaning, :mod:`kmpc.study.code_keys`: a comment or a docstring
+moves no key); and the keys of the stages it reads. Edit a parameter or a function and exactly the stages that depend
+on it recompute; an old entry is never served for new code unless ``python -m kmpc verify`` showed that the new code
+computes the same. ``python -m kmpc clean`` (:mod:`kmpc.study.clean`) removes entries no key points to.
 """
 from __future__ import annotations
 
@@ -38,8 +37,8 @@ from .cluster import run_tasks
 
 STAGE = dict(data=1, test=2, closed_loop=3, train=4)
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent
-# what a closed loop runs (cpu: the target the NMPC and the plant are compiled for)
-SIMULATION_CODE = ("systems", "plant", "kernels", "simulation", "nmpc", "stability", "casadi_bridge", "cpu")
+# what a closed loop runs (native: the C and its gcc build; cpu: the target the NMPC and the plant are compiled for)
+SIMULATION_CODE = ("systems", "plant", "native", "simulation", "nmpc", "stability", "casadi_bridge", "cpu")
 
 
 @dataclass(frozen=True)
@@ -50,6 +49,7 @@ class StageSpec:
     config: tuple         # fields of system.config it reads
     sizes: tuple          # Profile fields it reads
     upstream: tuple = ()  # stages whose results it reads
+    recorded: bool = True  # named in a result's provenance (:func:`provenance`)
 
 
 STAGES = {
@@ -66,8 +66,14 @@ STAGES = {
                              ("closed_loop_runs", "prediction_models", "_worker", "_compile"),
                              ("plant", "task", "mpc"), ("n_closed_loop", "closed_loop_duration"),
                              ("ensemble", "weights")),
+    # not in a result's provenance: the published seeds' provenance predates it, and seeds are pooled (the report)
+    # and sensitivity entries matched by their whole provenance; verify finds its code by the results' code_digests
+    "prediction": StageSpec(("systems", "metrics", "nmpc/base", "casadi_bridge", "knode", "cpu"),
+                            ("prediction_study", "_prediction_mse", "prediction_models"), ("plant", "task", "mpc"), (),
+                            ("ensemble", "weights", "test"), recorded=False),
 }
 
+RECORDED = tuple(st for st, spec in STAGES.items() if spec.recorded)  # the stages a result's provenance names
 # stages computed in this process, in order: (system name, stage) (the cache tests read it)
 COMPUTED = []
 
@@ -88,8 +94,8 @@ def _canon(v):
 
 
 def _source_files(name):
-    """The files of the kmpc module ``name`` (``kmpc/<name>.py``) or of the sub-package ``name``
-    (every file under ``kmpc/<name>/``, sources and kernels alike), in sorted order."""
+    """The files of the kmpc module ``name`` (``kmpc/<name>.py``, ``nmpc/base``: a module of a sub-package) or of the
+    sub-package ``name`` (every file under ``kmpc/<name>/``, sources and kernels alike), in sorted order."""
     folder = PACKAGE / name
     if not folder.is_dir():
         return [PACKAGE / f"{name}.py"]
@@ -154,10 +160,10 @@ def stage_key(system, stage, profile, part="key"):
 
 
 def provenance(system, profile, stages=None):
-    """``{stage: {"key", "setup", "code"}}`` of ``system``'s ``stages`` (default all) under ``profile``: what a
-    stored result records of the stages that made it (:func:`stage_key`)."""
+    """``{stage: {"key", "setup", "code"}}`` of ``system``'s ``stages`` (default all that are ``recorded``) under
+    ``profile``: what a stored result records of the stages that made it (:func:`stage_key`)."""
     return {st: {part: stage_key(system, st, profile, part) for part in ("key", "setup", "code")}
-            for st in (STAGES if stages is None else stages)}
+            for st in (RECORDED if stages is None else stages)}
 
 
 def rng(profile, stage, *more):
@@ -242,8 +248,7 @@ def trained_ensemble(system, profile=None):
 
 
 def holdout_predictions(system, ens, holdout):
-    """Every model's one-step predictions on ``holdout = (x, u, x_next)`` and the targets:
-    ``(L, M, nx)`` and ``(M, nx)``."""
+    """Every model's one-step predictions on ``holdout = (x, u, x_next)``, ``(L, M, nx)``, and the targets."""
     x, u, xn = (torch.as_tensor(a) for a in holdout)
     with torch.no_grad():
         return one_step(system, ens, x, u, system.dt).numpy(), xn.numpy()
@@ -324,14 +329,11 @@ def _compile(args):
 
 
 def closed_loop_runs(system, names=None, profile=None, processes=2, scheduler=None, models=None):
-    """``profile.n_closed_loop`` runs per controller, the same initial states and references for all.
-
-    The runs are independent tasks (:func:`kmpc.study.cluster.run_tasks`): ``processes`` local worker
-    processes (one core each), or the Dask cluster at ``scheduler`` / ``$KMPC_SCHEDULER``; the
-    numbers are the same either way. ``models``: the prediction models to control with (default
-    :func:`prediction_models` of ``system``; a controller-only variant passes the headline's).
-    Returns ``{name: [run, ...]}``.
-    """
+    """``profile.n_closed_loop`` runs per controller, the same initial states and references for all:
+    ``{name: [run, ...]}``. The runs are independent tasks (:func:`kmpc.study.cluster.run_tasks`): ``processes``
+    local worker processes (one core each), or the Dask cluster at ``scheduler`` / ``$KMPC_SCHEDULER``; the numbers
+    are the same either way. ``models``: the prediction models to control with (default :func:`prediction_models` of
+    ``system``; a controller-only variant passes the headline's)."""
     prof = profile or get_profile()
     models = prediction_models(system, prof) if models is None else models
     everything = names is None
@@ -354,42 +356,41 @@ def closed_loop_runs(system, names=None, profile=None, processes=2, scheduler=No
     return _cached(prof, system, "closed_loop", make, extra=() if everything else tuple(names))
 
 
-def prediction_study(system, profile=None, processes=2):
-    """F1/F2: one-step and horizon MSE of every model on every test trajectory, and the paper's statistics.
-
-    Returns ``{'one_step': {model: (n_test,)}, 'n_step': {...}, 'summary_one_step': {...}, 'summary_n_step': {...}}``.
-    The "average model" is the mean of the individual models' MSEs on each trajectory (as in the paper).
-    The horizon is the config's (no controller is built here). The models are independent tasks
-    (:func:`kmpc.study.cluster.run_tasks`): ``processes`` local worker processes, or the Dask cluster of
-    ``$KMPC_SCHEDULER``; with ``processes=1`` (as inside a worker process), in this one. The numbers are the same
-    either way.
-    """
+def prediction_study(system, profile=None, processes=2, cached=True):
+    """F1/F2 (cached; ``cached=False``: computed, stored nowhere): one-step and horizon MSE of every model on every
+    test trajectory, ``{'one_step': {model: (n_test,)}, 'n_step': {...}, 'summary_one_step': {...}, 'summary_n_step':
+    {...}}``. The "average model" is the mean of the single models' MSEs on each trajectory (as in the paper); the
+    horizon is the config's. The models are independent tasks (:func:`kmpc.study.cluster.run_tasks`) in
+    ``processes`` local workers or ``$KMPC_SCHEDULER``'s cluster (``processes=1``: in this one), the same numbers."""
     prof = profile or get_profile()
-    tests = test_trajectories(system, prof)
-    models = prediction_models(system, prof)
-    names = single_names(models) + ["EnKNODE Equal", "EnKNODE Different", "nominal"]
-    tasks = [(system.name, system.config, models[n], tests) for n in names]
-    per_model = (run_tasks(_prediction_mse, tasks, processes, f"{system.name} prediction MSE") if processes > 1
-                 else [_prediction_mse(t) for t in tasks])
-    mse = dict(zip(names, per_model))
-    out = dict(one_step={n: v[:, 0] for n, v in mse.items()}, n_step={n: v[:, 1] for n, v in mse.items()})
-    for kind in ("one_step", "n_step"):
-        m = out[kind]
-        ind = np.stack([m[n] for n in single_names(models)])
-        med = np.median(ind)
-        eq, di = m["EnKNODE Equal"], m["EnKNODE Different"]
-        out["summary_" + kind] = dict(
-            median_individual=med, median_equal=np.median(eq), median_different=np.median(di),
-            median_nominal=np.median(m["nominal"]),
-            equal_reduction_pct=100 * (1 - np.median(eq) / med), different_reduction_pct=100 * (1 - np.median(di) / med),
-            different_beats_equal_pct=100 * np.mean(di < eq),
-            equal_beats_average_pct=100 * np.mean(eq < ind.mean(0)), different_beats_average_pct=100 * np.mean(di < ind.mean(0)))
-    return out
+
+    def make():
+        tests = test_trajectories(system, prof)
+        models = prediction_models(system, prof)
+        names = single_names(models) + ["EnKNODE Equal", "EnKNODE Different", "nominal"]
+        tasks = [(system.name, system.config, models[n], tests) for n in names]
+        per_model = (run_tasks(_prediction_mse, tasks, processes, f"{system.name} prediction MSE") if processes > 1
+                     else [_prediction_mse(t) for t in tasks])
+        mse = dict(zip(names, per_model))
+        out = dict(one_step={n: v[:, 0] for n, v in mse.items()}, n_step={n: v[:, 1] for n, v in mse.items()})
+        for kind in ("one_step", "n_step"):
+            m = out[kind]
+            ind = np.stack([m[n] for n in single_names(models)])
+            med = np.median(ind)
+            eq, di = m["EnKNODE Equal"], m["EnKNODE Different"]
+            out["summary_" + kind] = dict(
+                median_individual=med, median_equal=np.median(eq), median_different=np.median(di),
+                median_nominal=np.median(m["nominal"]), equal_reduction_pct=100 * (1 - np.median(eq) / med),
+                different_reduction_pct=100 * (1 - np.median(di) / med),
+                different_beats_equal_pct=100 * np.mean(di < eq),
+                equal_beats_average_pct=100 * np.mean(eq < ind.mean(0)),
+                different_beats_average_pct=100 * np.mean(di < ind.mean(0)))
+        return out
+    return _cached(prof, system, "prediction", make) if cached else make()
 
 
 def _prediction_mse(args):
-    """One model's :func:`kmpc.metrics.prediction_mse` on every test trajectory: ``(n_test, 2)``, one-step and
-    horizon."""
+    """One model's :func:`kmpc.metrics.prediction_mse` on every test trajectory: ``(n_test, 2)`` (one-step, horizon)."""
     system_name, config, model, tests = args
     system = make_system(system_name, config)
     return np.array([prediction_mse(system, model, tr, system.config.mpc.N) for tr in tests])

@@ -1,14 +1,15 @@
 """``python -m kmpc verify``: show that changed code still computes the published study, instead of re-running it.
 
 1. The regression chain (:mod:`kmpc.study.regression`) against its stored references.
-2. Which stages' code differs by meaning from the code that made the study (seed 0's recorded provenance), each
-   found through the recorded equivalences (:mod:`kmpc.study.code_keys`).
+2. Which stages' code differs by meaning from the code that made the study (seed 0's recorded provenance, and its
+   ``code_digests`` for a stage no provenance names: the prediction study's), each found through the recorded
+   equivalences (:mod:`kmpc.study.code_keys`). A stage newer than seed 0's records counts as changed.
 3. For those, seed 0 of the paper profile is re-made in a folder of its own with the notebooks of the study's
    prediction part (``--closed-loop``: also of its closed-loop part), every stage they need computed afresh, and
    its results are compared with the committed ones leaf by leaf, bitwise, times aside.
 
 All equal: the new code's digests are recorded as equivalent to the study's (what was compared, on which CPU,
-when), so that ``reproduce``, ``report`` and ``sensitivity`` accept the study under the new code, and its caches
+when; a stage newer than the records: its first code), so that ``reproduce``, ``report`` and ``sensitivity`` accept the study under the new code, and its caches
 serve it. Not equal: the leaves that moved are named, nothing is recorded, and the change makes a new study
 (``reproduce --next``).
 """
@@ -27,16 +28,23 @@ from .runner import CELL_TIMEOUT
 from .seeds import NOTEBOOKS, notebook_metadata
 
 FOLDER = ROOT / "build" / "verify"
-PREDICTION_STAGES = ("data", "ensemble", "weights", "test")  # what the study's prediction part computes
+PREDICTION_STAGES = ("data", "ensemble", "weights", "test", "prediction")  # what the study's prediction part computes
 
 
-def study_digests(recorded, stages, table, made_by=()):
+def study_digests(recorded, stages, table, made_by=None):
     """``{stage: digest}``: for each stage, the digest the study's recorded code keys (``recorded``, one system's
     ``{stage: {"code": ...}}``) were made of, among the digests the equivalences know and this code's own; a stage
     whose key matches none is left out (its maker cannot be named). ``table``: the equivalences that hold;
-    ``made_by``: the digests the results record having been made by (``code_digests``, where they do)."""
-    out = {}
+    ``made_by``: the digests the results record having been made by (``code_digests``, where they do). A stage no
+    provenance names (``recorded=False``) is found by ``made_by`` alone, else by the first code the equivalences
+    record for it (:func:`kmpc.study.code_keys.first_code`), else left out: it is newer than the study's records."""
+    out, made_by = {}, made_by or {}
     for st, spec in stages.STAGES.items():  # upstream first (the table's order)
+        if not spec.recorded:
+            made = made_by.get(st) or code_keys.first_code(st, table)
+            if made is not None:
+                out[st] = code_keys.canonical(st, made, table)
+            continue
         own = stages._source_digest(spec)
         candidates = {own, code_keys.canonical(st, own, table)} | set(table.get(st, {})) | \
             {r["same_as"] for r in table.get(st, {}).values()} | ({made_by[st]} if st in made_by else set())
@@ -49,8 +57,9 @@ def study_digests(recorded, stages, table, made_by=()):
 
 
 def changed_stages(prof):
-    """``(changed, unknown)``: the stages whose code, by meaning and by the recorded equivalences, is not the code
-    that made ``prof``'s committed results, and those whose maker the records cannot name."""
+    """``(changed, unknown, made)``: the stages whose code, by meaning and by the recorded equivalences, is not the
+    code that made ``prof``'s committed results (with those newer than its records: not in ``made``), those whose
+    maker the records cannot name, and ``{stage: the study's digest}``."""
     from ..systems import SYSTEMS
     from . import stages
     done = load(prof)
@@ -61,9 +70,9 @@ def changed_stages(prof):
     table = code_keys.equivalences(prof.name)
     for system in SYSTEMS:
         made = study_digests(recorded.get(system, {}), stages, table, made_by)
-        for st in stages.STAGES:
+        for st, spec in stages.STAGES.items():
             if st not in made:
-                unknown.add(st)
+                (unknown if spec.recorded else changed).add(st)
             elif stages.code_digest(st, prof.name) != made[st]:
                 changed.add(st)
     order = list(stages.STAGES)
@@ -112,7 +121,9 @@ def main(args):
         if not any(notebook_metadata(p).get("study_part") == part for p in notebooks):
             raise SystemExit(f"verify: no notebook declares the study's {part} part (metadata \"kmpc\": "
                              f"{{\"study_part\": \"{part}\"}}); nothing could show that its stages compute the same")
-    print(f"verify: the code of stages {', '.join(changed)} differs from the study's; re-making seed 0 with notebooks "
+    new = [st for st in changed if st not in made]  # no record names their code: re-made, compared, recorded first
+    print(f"verify: the code of stages {', '.join(changed)} differs from the study's" + (
+          f" (stages {', '.join(new)}: newer than its records)" if new else "") + "; re-making seed 0 with notebooks "
           f"{' '.join(p.name[:2] for p in notebooks)} (every stage they need afresh)", flush=True)
     shutil.rmtree(FOLDER, ignore_errors=True)
     staging, (n, moved, missing, _) = remake_and_compare(prof, notebooks, cell_timeout=args.cell_timeout, root=FOLDER)
@@ -128,8 +139,8 @@ def main(args):
                     cpu=machine(), date=datetime.datetime.now().isoformat(timespec="seconds"))
     from . import stages
     path = code_keys.equivalences_path(prof.name)
-    code_keys.record_equivalences([(st, stages._source_digest(stages.STAGES[st]), made[st], evidence)
-                                   for st in checked], path)
+    own = {st: stages._source_digest(stages.STAGES[st]) for st in checked}
+    code_keys.record_equivalences([(st, own[st], made.get(st, own[st]), evidence) for st in checked], path)
     shutil.rmtree(FOLDER, ignore_errors=True)
     left = [st for st in changed if st not in checked]
     print(f"verify: {n} result leaves of seed 0 bitwise equal, times aside; recorded the code of stages "
