@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# the reductions are the statistics module's; band_reduction_pct is imported here only for kmpc.study.claims, whose
-# import of it from here is to move to kmpc.stats
-from .stats import band_reduction_pct, median_reduction_pct  # noqa: F401
+from .stats import median_reduction_pct
 
 POOLED = "KNODE-MPC (pooled)"   # the single models' runs taken together (the paper's "KNODE-MPC")
 EQUAL, DIFFERENT = "EnKNODE Equal", "EnKNODE Different"

@@ -5,7 +5,6 @@ import re
 import numpy as np
 import pytest
 
-from kmpc import params
 from kmpc.casadi_bridge import wide_mlp
 from kmpc.knode import make_ensemble
 from kmpc.nmpc import CompiledNmpc, PredictionModel, ReferenceNmpc, make_nmpc
@@ -14,7 +13,7 @@ from kmpc.simulation import TrackingController, closed_loop, plant_step
 from kmpc.stability import check_conditions, linearise, model_equilibrium, terminal_ingredients
 from kmpc.systems import make_system
 
-C = params.PENDULUM.mpc
+C = make_system("pendulum").config.mpc
 
 
 def test_lyapunov_equation_and_sign_convention(pendulum):

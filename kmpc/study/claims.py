@@ -13,7 +13,8 @@ import re
 from dataclasses import dataclass
 from typing import Callable
 
-from ..metrics import band_reduction_pct, ensembles_below_singles, median_reduction_pct, pool
+from ..metrics import ensembles_below_singles, pool
+from ..stats import band_reduction_pct, median_reduction_pct
 
 SINGLE = re.compile(r"KNODE \d")  # a single model's row in a per-run table ("KNODE 3 (w=192)")
 

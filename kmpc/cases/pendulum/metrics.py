@@ -2,7 +2,7 @@
 study's closed-loop numbers, and the size of its plant-model mismatch (the true mass against the nominal one)."""
 from __future__ import annotations
 
-from ... import metrics
+from ... import metrics, stats
 
 
 def steady_state_errors(system, runs):
@@ -27,8 +27,8 @@ def closed_loop_measures(system, runs, singles):
     table = metrics.steady_state_table(ss, {n: {} for n in ss}, list(ss))
     verdict = metrics.steady_state_verdict(table)
     base = ss[metrics.POOLED]
-    numbers = dict(equal_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.EQUAL], base),
-                   different_ss_reduction_pct=metrics.median_reduction_pct(ss[metrics.DIFFERENT], base),
+    numbers = dict(equal_ss_reduction_pct=stats.median_reduction_pct(ss[metrics.EQUAL], base),
+                   different_ss_reduction_pct=stats.median_reduction_pct(ss[metrics.DIFFERENT], base),
                    ensembles_lower_both=float(verdict["ensembles_lower_median"] and verdict["ensembles_lower_spread"]),
                    **{k: float(v) for k, v in verdict.items()})
     return {"ss": ss}, numbers
