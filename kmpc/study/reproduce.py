@@ -27,8 +27,8 @@ from ..results import load, record
 from .cluster import SCHEDULER_VAR, scheduler_address
 from .report import figures_dir, write_report
 from .runner import CELL_TIMEOUT, execute_all, kernel_environment, prefetch, recorded_sections
-from .seeds import (NOTEBOOKS, STOP_SIGNALS, made_by_this_code, made_here, other_code_seeds, promote,  # noqa: F401
-                    reads_every_seed, seed_provenance)
+from .provenance import made_by_this_code, made_here, other_code_seeds, seed_provenance
+from .seeds import NOTEBOOKS, STOP_SIGNALS, promote, reads_every_seed
 
 STAGING = ROOT / "build" / "staging"
 

@@ -1,9 +1,9 @@
-"""Which seeds a study holds and what made them, and ``reproduce --promote``: the next study made the published one.
+"""The study's notebooks (which are part of it, which read every seed, which a seed runs, what they save), and
+``reproduce --promote``: the next study made the published one.
 
-A seed's results record the provenance of its stages (:func:`seed_provenance`); a seed counts as made by this
-code when they equal this checkout's, and as whole when its notebooks ran (in one run, or in partial runs that add
-up). The next study (``figures/next/``, :mod:`kmpc.profiles`) is promoted only when it holds every seed and every
-sensitivity entry the published study holds, each made by this code.
+The next study (``figures/next/``, :mod:`kmpc.profiles`) is promoted only when it holds every seed and every
+sensitivity entry the published study holds, each made by this code (:mod:`kmpc.study.provenance`) with the
+notebooks the published seed ran.
 """
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import signal
 from dataclasses import replace
 
 from ..profiles import ROOT, STUDY_VAR, get_profile
-from ..results import load
-from .report import figures_dir, load_results, setup_of, write_report
+from .provenance import made_whole_by_this_code
+from .report import figures_dir, load_results, write_report
 
 
 def notebook_metadata(path):
@@ -35,51 +35,11 @@ NOTEBOOKS = sorted(p for p in (ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb") if
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # a run ends on them; moving a study's files holds them off
 
 
-def seed_provenance(prof):
-    """``{system: {stage: {"key", "setup", "code"}}}`` (:func:`kmpc.study.stages.provenance`) of every system under
-    ``prof``: what a seed's results record of the code, parameters and sizes that made them."""
-    from ..systems import SYSTEMS, make_system
-    from . import stages
-    return {s: stages.provenance(make_system(s), prof) for s in SYSTEMS}
-
-
-def made_by_this_code(prof):
-    """Whether ``prof``'s committed results are a whole run made by the current code and parameters."""
-    done = load(prof)
-    return "run" in done and done.get("provenance") == seed_provenance(prof)
-
-
 def seed_notebooks(prof, names=None):
     """The notebooks (names) of ``names`` (default: every notebook) that ``prof``'s seed runs: those that read every
     seed run with seed 0 only."""
     runs = {p.name for p in NOTEBOOKS if prof.seed == 0 or not reads_every_seed(p)}
     return runs if names is None else runs & set(names)
-
-
-def made_whole_by_this_code(prof, notebooks=None):
-    """Whether ``prof``'s committed results were made by the current code and parameters, by every notebook of
-    :func:`seed_notebooks` ``(prof, notebooks)``: in one run, or in partial runs (``--only``) that add up to them."""
-    done = load(prof)
-    if done.get("provenance") != seed_provenance(prof):
-        return False
-    ran = set(done.get("run", done.get("run_partial", {})).get("notebook_seconds", {}))
-    return seed_notebooks(prof, notebooks) <= ran
-
-
-def other_code_seeds(prof):
-    """The seeds of ``prof``'s study (its profile and study), ``prof.seed`` aside, whose committed results were made
-    by other code or parameters than this checkout's (their stages' setup differs), or record none."""
-    mine = setup_of({"provenance": seed_provenance(prof)})
-    return [k for k, d in load_results(figures_dir(ROOT, prof.study)).items() if k != prof.seed and setup_of(d) != mine]
-
-
-def made_here(prof):
-    """Whether ``prof``'s seed was computed in this clone: every stage its provenance names, of every system, is in
-    its stage cache. A run that was interrupted resumes after the seeds it made; on a fresh clone the committed seeds
-    are reproduced."""
-    from ..systems import SYSTEMS, make_system
-    from . import stages
-    return all(stages.cache_path(make_system(s), st, prof).exists() for s in SYSTEMS for st in stages.RECORDED)
 
 
 def promote():
@@ -125,7 +85,7 @@ def missing_from_next(pub, nxt):
     for seed, d in sorted(published.items()):  # the notebooks the published seed ran (seeds 5-9: the prediction's)
         ran = d.get("run", d.get("run_partial", {})).get("notebook_seconds")
         prof = replace(get_profile("paper", seed), study="next")
-        if not made_whole_by_this_code(prof, ran):
+        if not made_whole_by_this_code(prof, seed_notebooks(prof, ran)):
             which = f" (by notebooks {', '.join(sorted(n[:2] for n in seed_notebooks(prof, ran)))})" if ran else ""
             out.append(f"seed {seed}: {prof.output_dir(ROOT).relative_to(ROOT)}/results.json{which}")
     for path in NOTEBOOKS:
