@@ -63,8 +63,10 @@ def prefetch(prof, notebooks, staging):
     systems = prefetch_systems(notebooks)
     if not systems or scheduler_address():
         return 0.0
-    # the longest first (the quadrotor's training), so that the two processes finish near together
-    longest = lambda task: (task[1] != PREFETCH[0], task[0] != "quadrotor")
+    # the longest first (the trainings, the one over the most samples times epochs first), so that the two processes
+    # finish near together
+    passes = {s: training_passes(s) for s in systems}
+    longest = lambda task: (task[1] != PREFETCH[0], -passes[task[0]])
     tasks = sorted(((s, stage) for stage in PREFETCH for s in systems), key=longest)
     code = f"from kmpc.study.runner import compute_stages; compute_stages({prof.name!r}, {prof.seed}, {tasks!r})"
     log = staging / "prefetch.log"
@@ -90,6 +92,15 @@ def prefetch(prof, notebooks, staging):
     seconds = time.time() - t0
     tqdm.write(f"prediction stages of {', '.join(systems)}: {seconds:.0f} s")
     return seconds
+
+
+def training_passes(system_name):
+    """How many samples the training of ``system_name``'s ensemble passes over: its training data's samples times its
+    epochs (the measure of its length the prefetch orders by)."""
+    from ..systems import make_system
+
+    config = make_system(system_name).config
+    return config.data.samples * config.training.epochs
 
 
 def wait_or_stop(running, kill, poll=0.1):
