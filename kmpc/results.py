@@ -1,6 +1,7 @@
 """``results.json``: every reported number, with the profile, seeds, package versions and machine."""
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import platform
@@ -49,10 +50,17 @@ def record(section: str, values: dict, profile=None) -> None:
     prof = get_profile() if profile is None else profile
     path = prof.out_dir / "results.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = load(prof)
-    data["profile"], data["seed"], data["versions"], data["machine"] = prof.name, prof.seed, versions(), machine()
-    data[section] = clean(values)
-    write_atomic(path, json.dumps(data, indent=1, sort_keys=True))
+    # read, merge and write under a lock on the folder (no lock file among the results): two notebooks of one
+    # profile run at once (the tests' workers) would otherwise each write back what they read, losing a section
+    folder = os.open(path.parent, os.O_RDONLY)
+    try:
+        fcntl.flock(folder, fcntl.LOCK_EX)
+        data = load(prof)
+        data["profile"], data["seed"], data["versions"], data["machine"] = prof.name, prof.seed, versions(), machine()
+        data[section] = clean(values)
+        write_atomic(path, json.dumps(data, indent=1, sort_keys=True))
+    finally:
+        os.close(folder)
 
 
 # what differs between two runs of one seed by the clock or the machine alone: left out when results are compared

@@ -1,6 +1,7 @@
 """The report is generated, never typed; its verdicts follow their intervals as the report says; it pools only seeds
 of one setup and sets beside the claims only a sensitivity study of the same code; every claim is defined once."""
 import json
+import os
 import pathlib
 
 import numpy as np
@@ -199,3 +200,24 @@ def test_no_sensitivity_study_no_section(tmp_path):
     assert sensitivity_lines(tmp_path) == []
     (tmp_path / "sensitivity.json").write_text("{}")
     assert "## Sensitivity: what the claims depend on" in sensitivity_lines(tmp_path)
+
+
+def _record_many(args):
+    root, worker, n = args
+    os.environ["KMPC_OUTPUT_ROOT"] = root
+    from kmpc.results import record
+    for k in range(n):
+        record(f"w{worker}_{k}", dict(k=k), get_profile("quick", 5))
+
+
+def test_notebooks_recording_at_once_lose_no_section(monkeypatch, tmp_path):
+    """Two processes of one profile merge their sections into one results.json at once (the test suite's workers
+    run two notebooks side by side): every section of both is there."""
+    import multiprocessing
+    from kmpc.results import load
+    n = 25
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        pool.map(_record_many, [(str(tmp_path), w, n) for w in range(2)])
+    monkeypatch.setenv("KMPC_OUTPUT_ROOT", str(tmp_path))
+    data = load(get_profile("quick", 5))
+    assert {f"w{w}_{k}" for w in range(2) for k in range(n)} <= set(data), sorted(data)
