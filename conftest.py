@@ -1,4 +1,6 @@
 import os
+import shutil
+import tempfile
 
 import pytest
 
@@ -7,6 +9,19 @@ import pytest
 os.environ["KMPC_PROFILE"] = "quick"
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("KMPC_PROGRESS", "0")
+
+# each pytest-xdist worker (and every process it starts) gets a temporary folder of its own: the grader's tests
+# check that a grading leaves nothing behind there, which another worker's grading in progress would break
+WORKER_TMP = None
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    WORKER_TMP = tempfile.mkdtemp(prefix=f"kmpc_tests_{os.environ['PYTEST_XDIST_WORKER']}_")
+    os.environ["TMPDIR"] = WORKER_TMP
+    tempfile.tempdir = None
+
+
+def pytest_unconfigure(config):
+    if WORKER_TMP:
+        shutil.rmtree(WORKER_TMP, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):
