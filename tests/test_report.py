@@ -72,7 +72,7 @@ def test_only_seeds_of_one_setup_are_pooled_and_the_others_are_named():
 
 def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is_labelled(tmp_path):
     from kmpc.study import sensitivity, stages
-    from kmpc.study.seeds import seed_provenance
+    from kmpc.study.provenance import seed_provenance
     prof = get_profile("paper", 3)
     for name in sensitivity.SYSTEMS:  # the same keys: the headline variant reads the claims' cached stages
         assert stages.provenance(sensitivity.variant_system(name, "headline"), prof) == seed_provenance(prof)[name]
