@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from ..casadi_bridge import wide_mlp
+from ..cases import STAGE_CODE as CASES_CODE
 from ..ensemble import adam_weights, exact_weights, gram
 from ..knode import KnodeEnsemble, make_ensemble, nominal_one_step, one_step, train
 from ..metrics import prediction_mse, single_names
@@ -37,8 +38,9 @@ from .cluster import run_tasks
 
 STAGE = dict(data=1, test=2, closed_loop=3, train=4)
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent
-# what a closed loop runs (native: the C and its gcc build; cpu: the target the NMPC and the plant are compiled for)
-SIMULATION_CODE = ("systems", "plant", "native", "simulation", "nmpc", "stability", "casadi_bridge", "cpu")
+# what a closed loop runs (CASES_CODE: the paper cases' models and tasks; native: the C and its gcc build; cpu: the
+# target the NMPC and the plant are compiled for)
+SIMULATION_CODE = ("systems", *CASES_CODE, "plant", "native", "simulation", "nmpc", "stability", "casadi_bridge", "cpu")
 
 
 @dataclass(frozen=True)
@@ -56,8 +58,8 @@ STAGES = {
     "data": StageSpec(SIMULATION_CODE, ("training_data", "rng"), ("plant", "task", "data", "mpc"),
                       ("data_duration_scale",)),
     # cpu: the numeric libraries' instruction set, which the training's and the weights' rounding follows
-    "ensemble": StageSpec(("systems", "knode", "cpu"), ("trained_ensemble", "scaled"), ("training",), ("epoch_scale",),
-                          ("data",)),
+    "ensemble": StageSpec(("systems", *CASES_CODE, "knode", "cpu"), ("trained_ensemble", "scaled"), ("training",),
+                          ("epoch_scale",), ("data",)),
     "weights": StageSpec(("ensemble", "knode", "cpu"), ("ensemble_weights", "holdout_predictions", "scaled"),
                          ("weights",), ("epoch_scale",), ("ensemble", "data")),
     "test": StageSpec(SIMULATION_CODE, ("test_trajectories", "rng"), ("plant", "task", "mpc"),
@@ -68,7 +70,7 @@ STAGES = {
                              ("ensemble", "weights")),
     # not in a result's provenance: the published seeds' provenance predates it, and seeds are pooled (the report)
     # and sensitivity entries matched by their whole provenance; verify finds its code by the results' code_digests
-    "prediction": StageSpec(("systems", "metrics", "nmpc/base", "casadi_bridge", "knode", "cpu"),
+    "prediction": StageSpec(("systems", *CASES_CODE, "metrics", "nmpc/base", "casadi_bridge", "knode", "cpu"),
                             ("prediction_study", "_prediction_mse", "prediction_models"), ("plant", "task", "mpc"), (),
                             ("ensemble", "weights", "test"), recorded=False),
 }
@@ -102,9 +104,7 @@ def _source_files(name):
     return sorted(p for p in folder.rglob("*") if p.is_file() and "__pycache__" not in p.parts)
 
 
-# the digest of each stage's code as this process loaded it: taken when this module is imported (at its end), so
-# that a long run records and keys what it runs even if the files are edited meanwhile
-_LOADED = {}
+_LOADED = {}  # each stage's code digest as loaded (at import, this module's end): a long run keys what it runs
 
 
 def _source_digest(spec, now=False):
