@@ -4,7 +4,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from kmpc import params, simulation
+from kmpc import simulation
+from kmpc.cases.pendulum import PENDULUM
 from kmpc.plant import plant_hold, plant_hold_scipy, plant_step
 from kmpc.systems import make_system
 
@@ -50,7 +51,7 @@ def test_quadrotor_agrees_with_scipy(samples, n, moment_share):
 def test_the_plant_follows_the_configured_true_parameters():
     """A sensitivity variant with another true mass gets its own compiled plant."""
     base = make_system("pendulum")
-    heavy = make_system("pendulum", replace(params.PENDULUM, plant={**params.PENDULUM.plant, "m_true": 0.8}))
+    heavy = make_system("pendulum", replace(PENDULUM, plant={**PENDULUM.plant, "m_true": 0.8}))
     x, u = np.array([0.3, -1.0]), np.array([2.0])
     assert np.max(np.abs(plant_hold(heavy, x, u, 5) - plant_hold_scipy(heavy, x, u, 5))) <= ATOL
     assert np.max(np.abs(plant_hold(heavy, x, u, 5) - plant_hold(base, x, u, 5))) > 1e-3
