@@ -30,7 +30,7 @@ def mlp(z, W1, b1, W2, b2):
     """The KNODE residual ``W2 tanh(W1 z + b1) + b2``, written once for every backend.
 
     ``z``: a CasADi column ``(n_in, 1)``, or numpy / torch rows ``(..., n_in)``. The compiled NMPC
-    calls the same formulas as C (``kmpc/nmpc/kernels/mlp.c``), tested against this one.
+    calls the same formulas as C (``kmpc/native/mlp.c``), tested against this one.
     """
     if isinstance(z, (ca.SX, ca.MX, ca.DM)):
         return ca.mtimes(W2, ca.tanh(ca.mtimes(W1, z) + b1)) + b2

@@ -33,7 +33,7 @@ def test_casadi_matches_torch_for_every_model_and_the_ensemble(ensemble):
 
 
 def test_the_c_kernel_computes_the_bridge_mlp_of_the_ensemble(ensemble):
-    """kernels/mlp.c with the generated weights header gives the bridge's MLP of the wide ensemble, and
+    """kmpc/native/mlp.c with the generated weights header gives the bridge's MLP of the wide ensemble, and
     its hidden layer; weights that do not fit together are refused before any C is written."""
     from kmpc.nmpc import mlp_kernels
     from kmpc.nmpc.codegen import mlp_weights_header

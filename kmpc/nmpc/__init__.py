@@ -9,7 +9,7 @@ The problem (paper eq. ``ftocp_knode_ensemble``, written for tracking) is define
 :class:`CompiledNmpc`   a full-step SQP (:mod:`kmpc.nmpc.sqp`) on the structured QP of
                         :mod:`kmpc.nmpc.qp`, its data generated as C by CasADi from one RK4 step with
                         its derivatives (:mod:`kmpc.nmpc.derivatives`) and compiled with gcc
-                        (:mod:`kmpc.nmpc.codegen`, the MLP kernels in ``kernels/mlp.c``).
+                        (:mod:`kmpc.nmpc.codegen`, the MLP kernels in ``kmpc/native/mlp.c``).
 
 :func:`make_nmpc` picks one by name (``'opti'`` or ``'fast'``).
 """

@@ -1,6 +1,6 @@
 """``python -m kmpc bench --part plant|training|prediction|theorem1``: speed-ups, each against the route it replaced, in one run.
 
-``plant``: the compiled true plant :func:`kmpc.plant.plant_hold` (``kernels/rk45.c``) against scipy's ``solve_ivp``
+``plant``: the compiled true plant :func:`kmpc.plant.plant_hold` (``kmpc/native/rk45.c``) against scipy's ``solve_ivp``
 (:func:`kmpc.plant.plant_hold_scipy`), per call and in agreement. ``training``: an Adam step by the written-out RK4
 (:func:`kmpc.knode.one_step`) against torchdiffeq's ``odeint``, and an epoch of :func:`kmpc.knode.train` without and
 with ``keep_best_epoch`` (its full-set evaluation). ``prediction``: the prediction study of notebooks 02 and 05
@@ -156,7 +156,7 @@ def run_prediction(profile):
         seconds, studies = {}, {}
         for processes in (1, 2):
             t0 = time.perf_counter()
-            studies[processes] = stages.prediction_study(system, profile, processes=processes)
+            studies[processes] = stages.prediction_study(system, profile, processes=processes, cached=False)
             seconds[processes] = time.perf_counter() - t0
         one, two = studies[1], studies[2]
         same = all(np.array_equal(one[k][n], two[k][n]) for k in ("one_step", "n_step") for n in one[k]) and \
