@@ -9,7 +9,7 @@ marked CHOICE and explained in one line.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,6 +22,9 @@ class DataConfig:
     train_fraction: float         # the rest is the hold-out set of the weight problem
     runs: int = 1                 # CHOICE: the samples come from this many runs (random tasks), split evenly
     state_noise: float = 0.0      # standard deviation of noise on the measured states (0: exact)
+    # a dither on the inputs while the data is taken (kmpc.simulation.closed_loop), a fraction of half the input
+    # range: data that excites the inputs over the range a closed loop uses (a variant; 0: the paper's data)
+    input_dither: float = field(default=0.0, metadata={"keyed_when_set": True})
 
 
 @dataclass(frozen=True)

@@ -87,9 +87,9 @@ class Profile:
 
 PROFILES = {
     "paper": Profile("paper", epoch_scale=1.0, n_test=30, test_duration=10.0, n_closed_loop=30,
-                     closed_loop_duration={"pendulum": 10.0, "quadrotor": 10.0}),
+                     closed_loop_duration=10.0),
     "quick": Profile("quick", epoch_scale=0.1, n_test=4, test_duration=2.0, n_closed_loop=2,
-                     closed_loop_duration={"pendulum": 2.0, "quadrotor": 2.0}, sample_scale=0.1),
+                     closed_loop_duration=2.0, sample_scale=0.1),
 }
 
 

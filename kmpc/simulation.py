@@ -81,9 +81,11 @@ def reference_window(x_ref, k, N, every=1):
     return x_ref[idx]
 
 
-def closed_loop(system, controller, x0, x_ref, steps=None):
+def closed_loop(system, controller, x0, x_ref, steps=None, dither=None):
     """Run ``steps`` plant samples (default: the reference's length - 1); the MPC acts every
-    ``system.control_every`` samples and its input is held in between.
+    ``system.control_every`` samples and its input is held in between. ``dither``: ``(amplitude, generator)``, a
+    random offset added to each MPC input before it is held, uniform in ``amplitude`` times half the input range and
+    clipped to the bounds (training data that excites the inputs, a variant); the inputs returned are those applied.
 
     Returns states ``x (steps+1, nx)``, inputs ``u (steps, nu)``, the reference, and per MPC step the
     terminal slack, whether the fallback was used, whether IPOPT's second opinion solved it, and the solve time.
@@ -98,6 +100,10 @@ def closed_loop(system, controller, x0, x_ref, steps=None):
     controller.nmpc.reset()
     for k in range(0, steps, every):
         u, info = controller(X[k], reference_window(x_ref, k, controller.N, every))
+        if dither is not None:
+            amplitude, gen = dither
+            half = (system.u_max - system.u_min) / 2
+            u = np.clip(u + amplitude * half * gen.uniform(-1.0, 1.0, system.nu), system.u_min, system.u_max)
         i = k // every
         slack[i], fail[i], second[i], times[i] = info.slack, info.fallback, info.second_opinion, info.solve_time
         n = min(every, steps - k)
@@ -113,14 +119,15 @@ def controller(system, model, method="fast", **overrides):
     return TrackingController(system, model, replace(system.config.mpc, **overrides), method=method)
 
 
-def run_task(system, model, r, duration, study=False):
+def run_task(system, model, r, duration, study=False, dither=None):
     """One closed-loop run under ``model``'s MPC from a random initial state and reference drawn from the
-    generator ``r``, ``duration`` s long (``study=True``: the closed-loop study's command schedule)."""
+    generator ``r``, ``duration`` s long (``study=True``: the closed-loop study's command schedule; ``dither``: see
+    :func:`closed_loop`)."""
     ctl = controller(system, model)
     if system.reference_is_equilibrium:
         x0, x_ref = system.sample_task(r, duration, study)
-        return closed_loop(system, ctl, x0, x_ref)
+        return closed_loop(system, ctl, x0, x_ref, dither=dither)
     # a moving reference is drawn one horizon longer than the run, so that the MPC's last windows
     # see the reference go on instead of a frozen position with a non-zero velocity command
     x0, x_ref = system.sample_task(r, duration + ctl.N * system.mpc_dt, study)
-    return closed_loop(system, ctl, x0, x_ref, steps=int(round(duration / system.dt)))
+    return closed_loop(system, ctl, x0, x_ref, steps=int(round(duration / system.dt)), dither=dither)

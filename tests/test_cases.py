@@ -73,10 +73,8 @@ def _branches_on_a_case_name(tree, names):
     return lines
 
 
-# where a branch or table is left, each to be moved: the prefetch's order (the quadrotor's training first) and the
-# profiles' closed-loop seconds per case, which become one value for every case once the closed-loop stage reads
-# Profile.closed_loop_seconds
-PENDING = {"kmpc/study/runner.py", "kmpc/profiles.py"}
+# where a branch is left, to be moved: the prefetch's order (the quadrotor's training first)
+PENDING = {"kmpc/study/runner.py"}
 
 
 def test_no_code_outside_the_case_folders_branches_on_a_case_or_keeps_a_table_of_them():

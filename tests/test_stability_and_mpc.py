@@ -9,7 +9,7 @@ from kmpc.casadi_bridge import wide_mlp
 from kmpc.knode import make_ensemble
 from kmpc.nmpc import CompiledNmpc, PredictionModel, ReferenceNmpc, make_nmpc
 from kmpc.nmpc import qp
-from kmpc.simulation import TrackingController, closed_loop, plant_step
+from kmpc.simulation import TrackingController, closed_loop, plant_hold, plant_step
 from kmpc.stability import check_conditions, linearise, model_equilibrium, terminal_ingredients
 from kmpc.systems import make_system
 
@@ -84,6 +84,25 @@ def test_nominal_mpc_regression(pendulum):
     out = closed_loop(pendulum, ctl, np.array([0.1, 0.0]), x_ref)
     assert not out["fallback"].any() and not out["second_opinion"].any()
     np.testing.assert_allclose(out["x"][-1], REGRESSION_FINAL_STATE, rtol=0, atol=1e-6)
+
+
+def test_a_dither_excites_the_inputs_within_their_bounds_and_none_changes_nothing(pendulum):
+    """Training data that excites the inputs (a variant): the inputs returned are the applied ones, inside the
+    bounds and spread wider than the MPC's own; without a dither the run is bitwise the plain one."""
+    x_ref, x0 = np.tile([0.2, 0.0], (31, 1)), np.array([0.1, 0.0])
+    run = lambda **kw: closed_loop(pendulum, TrackingController(pendulum, PredictionModel("nominal", "nominal")),
+                                   x0, x_ref, **kw)
+    plain, undithered = run(), run(dither=None)
+    assert all(np.array_equal(plain[k], undithered[k]) for k in ("x", "u"))
+    dithered = run(dither=(0.5, np.random.default_rng(0)))
+    u = dithered["u"]
+    assert np.all(u >= pendulum.u_min) and np.all(u <= pendulum.u_max)
+    assert np.std(u) > np.std(plain["u"]) and not np.allclose(dithered["x"], plain["x"])
+    # the states follow the applied inputs: replaying them open loop, held as the loop holds them, gives its states
+    every, x = pendulum.control_every, [x0]
+    for k in range(0, len(u), every):
+        x.extend(plant_hold(pendulum, x[-1], u[k], min(every, len(u) - k)))
+    assert np.array_equal(np.array(x), dithered["x"])
 
 
 def test_a_step_ipopt_solves_is_counted_as_a_second_opinion(pendulum, monkeypatch):

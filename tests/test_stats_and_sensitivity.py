@@ -159,12 +159,26 @@ def changed_stages(variant, system_name="pendulum"):
 
 def test_a_variant_changes_exactly_the_stages_that_read_its_settings():
     assert changed_stages("headline") == []
-    assert changed_stages("adam-no-decay") == ["weights", "closed_loop"]            # the trained ensemble is reused
-    assert changed_stages("best-epoch") == ["ensemble", "weights", "closed_loop"]   # the data are reused
-    assert changed_stages("noisy-states") == ["data", "ensemble", "weights", "closed_loop"]  # the test set is reused
+    assert changed_stages("adam-no-decay") == ["weights", "closed_loop", "prediction"]  # the trained ensemble is reused
+    assert changed_stages("best-epoch") == ["ensemble", "weights", "closed_loop", "prediction"]  # the data are reused
+    assert changed_stages("noisy-states") == ["data", "ensemble", "weights", "closed_loop", "prediction"]  # not the tests
     # the MPC settings are read by every stage that simulates (the data too): a controller-only variant
     # therefore controls with the headline's models (below)
-    assert changed_stages("no-terminal-set") == ["data", "ensemble", "weights", "test", "closed_loop"]
+    assert changed_stages("no-terminal-set") == ["data", "ensemble", "weights", "test", "closed_loop", "prediction"]
+
+
+def test_a_dither_on_the_datas_inputs_keys_only_where_it_is_set():
+    """``DataConfig.input_dither`` came after the published study: at its default (0) it is in no key, so that every
+    key of the paper's configs is what it was; set, it moves the data and what is trained on them, not the test set."""
+    from kmpc.study import stages
+    prof = get_profile("quick")
+    for name, case in [("pendulum", PENDULUM), ("quadrotor", QUADROTOR)]:
+        assert "input_dither" not in repr(stages._canon(case.data))
+        assert stages._canon(replace(case.data, input_dither=0.0)) == stages._canon(case.data)
+        dithered = make_system(name, replace(case, data=replace(case.data, input_dither=0.3)))
+        moved = [st for st in stages.STAGES if stages.stage_key(dithered, st, prof) != stages.stage_key(
+            make_system(name), st, prof)]
+        assert moved == ["data", "ensemble", "weights", "closed_loop", "prediction"], moved
 
 
 def test_a_controller_variant_runs_its_config_with_the_headline_models(monkeypatch, tmp_path):

@@ -4,12 +4,10 @@ data -> ensemble (training) -> weights -> test set -> prediction MSE (F1, F2); e
 Every stage takes the :class:`kmpc.systems.System` it runs on (``make_system(name, config)``: a variant is another
 config). Seeds: every stage draws from ``numpy.random.default_rng([profile.seed, STAGE])``.
 
-A stage's cache key is a digest of: the profile's name, seed and the sizes the stage reads; the case study's settings
-the stage reads (``system.config``: plant, task, data, training, weights, mpc); what the kmpc modules and
-sub-packages and the stage functions it runs do (their meaning, :mod:`kmpc.study.code_keys`: a comment or a docstring
-moves no key); and the keys of the stages it reads. Edit a parameter or a function and exactly the stages that depend
-on it recompute; an old entry is never served for new code unless ``python -m kmpc verify`` showed that the new code
-computes the same. ``python -m kmpc clean`` (:mod:`kmpc.study.clean`) removes entries no key points to.
+A stage's cache key digests the profile's name, seed and sizes, the ``system.config`` settings it reads, what the
+modules and functions it runs do (their meaning, :mod:`kmpc.study.code_keys`: no comment or docstring moves a key)
+and its upstream's keys: an edit recomputes exactly what depends on it; new code is served an old entry only where
+``python -m kmpc verify`` showed it computes the same. ``python -m kmpc clean`` removes entries no key points to.
 """
 from __future__ import annotations
 
@@ -82,8 +80,9 @@ COMPUTED = []
 
 def _canon(v):
     """A deterministic, exact text form of parameters (dicts sorted, arrays as nested lists)."""
-    if is_dataclass(v):
-        return (type(v).__name__, tuple((f.name, _canon(getattr(v, f.name))) for f in fields(v)))
+    if is_dataclass(v):  # a field marked "keyed_when_set" (added after studies were made) keys only when not default
+        return (type(v).__name__, tuple((f.name, _canon(getattr(v, f.name))) for f in fields(v) if not (
+            f.metadata.get("keyed_when_set") and getattr(v, f.name) == f.default)))
     if isinstance(v, dict):
         return tuple(sorted((str(k), _canon(x)) for k, x in v.items()))
     if isinstance(v, (list, tuple)):
@@ -108,8 +107,7 @@ _LOADED = {}  # each stage's code digest as loaded (at import, this module's end
 
 
 def _source_digest(spec, now=False):
-    """The digest by meaning (:func:`kmpc.study.code_keys.digest`) of ``spec``'s code as this process loaded it, or
-    with ``now`` as the files on disk are now."""
+    """The digest by meaning (:func:`kmpc.study.code_keys.digest`) of ``spec``'s code as loaded, or ``now`` on disk."""
     if not now and spec in _LOADED:
         return _LOADED[spec]
     functions = code_keys.function_meanings(pathlib.Path(__file__))
@@ -210,7 +208,9 @@ def training_data(system, profile=None):
     def make():
         duration = c.duration * prof.data_duration_scale / c.runs
         nominal = PredictionModel("nominal", "nominal")
-        runs = [run_task(system, nominal, rng(prof, "data", *([r] if r else [])), duration) for r in range(c.runs)]
+        runs = [run_task(system, nominal, rng(prof, "data", *([r] if r else [])), duration,
+                         dither=(c.input_dither, rng(prof, "data", 2 * 10 ** 6 + r)) if c.input_dither else None)
+                for r in range(c.runs)]
         noise = rng(prof, "data", 10 ** 6)
         for r in runs:  # what a sensor would report; the runs themselves are kept exact
             r["x_measured"] = system.project(r["x"] + c.state_noise * noise.standard_normal(r["x"].shape)) \
@@ -343,7 +343,7 @@ def closed_loop_runs(system, names=None, profile=None, processes=2, scheduler=No
         raise ValueError(f"unknown controllers {unknown}: choose from {list(models)}")
 
     def make():
-        duration = prof.closed_loop_duration[system.name]
+        duration = prof.closed_loop_seconds(system.name)
         # compile each model's MPC once, models side by side, before the runs need them
         run_tasks(_compile, [(system.name, system.config, models[n]) for n in names], processes,
                   f"{system.name} MPC models (gcc)", scheduler)
