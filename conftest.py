@@ -24,9 +24,24 @@ def pytest_unconfigure(config):
         shutil.rmtree(WORKER_TMP, ignore_errors=True)
 
 
+def _shares_a_fixture(item):
+    """Whether ``item`` uses a fixture made once for its module or class (a graded folder, a trained ensemble)."""
+    info = getattr(item, "_fixtureinfo", None)
+    return info is not None and any(defs[-1].scope in ("module", "class", "package")
+                                    for defs in info.name2fixturedefs.values() if defs)
+
+
 def pytest_collection_modifyitems(config, items):
-    """Tests that grade submissions need the sandbox (bubblewrap). Where it cannot run they are skipped with
+    """pytest-xdist (``-n 2 --dist loadgroup``): a notebook's cells run in one kernel in order, and a module whose
+    tests share a module-scoped fixture makes it once, so each stays on one worker; every other test goes where there
+    is room (here, in the root conftest, so that it holds for a run of the notebooks alone too).
+
+    Tests that grade submissions need the sandbox (bubblewrap). Where it cannot run they are skipped with
     the reason and how to install it, and fail instead where ``KMPC_REQUIRE_SANDBOX=1`` (CI) says it must."""
+    together = {item.path for item in items if item.path.suffix == ".ipynb" or _shares_a_fixture(item)}
+    for item in items:
+        if item.path in together:
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
     from kmpc.course import grade as grading
     from kmpc.course import sandbox
 
