@@ -70,11 +70,17 @@ PROBES = {
                   "    reached = True\nexcept OSError:\n    reached = False\nassert not reached, 'PROBE network'",
     "no other process": "import os\npids = [p for p in os.listdir('/proc') if p.isdigit()]\n"
                         "assert len(pids) < 10, 'PROBE processes ' + str(len(pids))",
-    # its own jupyter sockets live at the grader's path for them, and the interpreter where it is installed
-    # (a virtual environment may lie under /tmp); nothing else of the grader's is there
+    # its own jupyter sockets live at the grader's path for them (the folders on the way there hold that way alone),
+    # and the interpreter where it is installed (a virtual environment may lie under /tmp); nothing else is there
     "no other submission": "import glob, os\n"
                            f"mine = {[str(d) for d in sandbox.interpreter_folders()]!r}\n"
-                           "seen = [p for p in glob.glob('/tmp/*') if os.listdir(p) != ['sockets']\n"
+                           "def on_the_way_to_sockets(p):\n"
+                           "    while (entries := os.listdir(p)) != ['sockets']:\n"
+                           "        if len(entries) != 1 or not os.path.isdir(os.path.join(p, entries[0])):\n"
+                           "            return False\n"
+                           "        p = os.path.join(p, entries[0])\n"
+                           "    return True\n"
+                           "seen = [p for p in glob.glob('/tmp/*') if not on_the_way_to_sockets(p)\n"
                            "        and not any(m.startswith(p + os.sep) for m in mine)]\n"
                            "assert not seen, 'PROBE tmp ' + str(seen)",
     "memory is bounded": "try:\n    big = bytearray(8 * 2 ** 30)\n    got = True\nexcept MemoryError:\n    got = False\n"

@@ -70,6 +70,13 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     assert set(data["code_digests"]) == set(made) and "prediction" not in data["provenance"]["pendulum"]
     del data["code_digests"]["prediction"]
     results.write_text(json.dumps(data))
+    # and no first code for it recorded yet, as before the study's verify recorded one (the paper's records hold
+    # for every profile)
+    paper_records = repo / "kmpc" / "study" / "equivalent_code.json"
+    table = json.loads(paper_records.read_text())
+    table["stages"].pop("prediction", None)
+    paper_records.write_text(json.dumps(table, indent=1, sort_keys=True) + "\n")
+    paper = paper_records.read_bytes()
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode == 0, run.stdout + run.stderr
     assert "the code of stages prediction differs from the study's (stages prediction: newer than its records)" \
