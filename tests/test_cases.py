@@ -73,8 +73,7 @@ def _branches_on_a_case_name(tree, names):
     return lines
 
 
-# where a branch is left, to be moved: the prefetch's order (the quadrotor's training first)
-PENDING = {"kmpc/study/runner.py"}
+PENDING = set()  # where a branch would be left, to be moved (none: the prefetch orders by training passes)
 
 
 def test_no_code_outside_the_case_folders_branches_on_a_case_or_keeps_a_table_of_them():
