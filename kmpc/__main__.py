@@ -14,9 +14,10 @@ import sys
 from .profiles import get_profile
 
 # each command and the module that defines it
-COMMANDS = {"reproduce": "kmpc.study.reproduce", "report": "kmpc.study.report", "sensitivity": "kmpc.study.sensitivity",
-            "bench": "kmpc.study.bench", "clean": "kmpc.study.clean", "assign": "kmpc.course.assign",
-            "grade": "kmpc.course.grade", "book": "kmpc.book.build", "verify": "kmpc.study.verify"}
+COMMANDS = {"reproduce": "kmpc.study.reproduce", "report": "kmpc.study.report",
+            "sensitivity": "kmpc.study.sensitivity.run", "bench": "kmpc.study.bench", "clean": "kmpc.study.clean",
+            "assign": "kmpc.course.assign", "grade": "kmpc.course.grade", "book": "kmpc.book.build",
+            "verify": "kmpc.study.verify"}
 
 
 def parser(argv=None):

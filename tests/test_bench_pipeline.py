@@ -1,4 +1,4 @@
-"""``python -m kmpc bench --part plant|training|prediction|theorem1`` (kmpc.study.bench_pipeline) at tiny sizes: what it reports
+"""``python -m kmpc bench --part plant|training|prediction|theorem1`` (kmpc.study.bench) at tiny sizes: what it reports
 holds (agreement of the plants, bitwise equality of the RK4 routes) and it is written; times are not asserted."""
 import json
 
@@ -6,7 +6,7 @@ import pytest
 
 from kmpc.__main__ import main, parser
 from kmpc.profiles import get_profile
-from kmpc.study import bench_pipeline
+from kmpc.study import bench
 from kmpc.systems import make_system
 
 PLANT_KEYS = {"samples", "calls_timed", "scipy_us", "compiled_us", "ratio", "random_calls", "share_bitwise",
@@ -20,7 +20,7 @@ BOTH = {"pendulum", "quadrotor"}
 
 
 def test_the_compiled_plant_agrees_with_scipy():
-    out = bench_pipeline.run_plant(n=20)
+    out = bench.run_plant(n=20)
     assert set(out) == {"pendulum", "quadrotor"}
     for r in out.values():
         assert r["random_calls"] == 20 and r["calls_timed"] >= 1
@@ -29,7 +29,7 @@ def test_the_compiled_plant_agrees_with_scipy():
 
 
 def test_both_rk4_routes_give_the_same_step_bitwise():
-    out = bench_pipeline.run_training(steps=3, epochs=1)
+    out = bench.run_training(steps=3, epochs=1)
     for name, r in out.items():
         assert set(r) == TRAINING_KEYS
         assert r["bitwise_equal"] is True, name

@@ -40,9 +40,9 @@ def test_the_registry_holds_every_case_as_a_folder_and_the_study_keeps_the_paper
 
 
 def test_the_paper_cases_answer_what_the_study_asks_of_them():
-    from kmpc.study.bench_pipeline import SAMPLES
+    from kmpc.study.bench import SAMPLES
     from kmpc.study.claims import REGISTRY
-    from kmpc.study.variants import VARIANTS, applies_to, variant_config
+    from kmpc.study.sensitivity.variants import VARIANTS, applies_to, variant_config
     assert SAMPLES == {name: CASES[name].plant_samples for name in SYSTEMS}
     for name in SYSTEMS:
         c, s = CASES[name], make_system(name)

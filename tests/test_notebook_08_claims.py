@@ -8,8 +8,8 @@ import pytest
 
 from kmpc.study.claims import CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS
 from kmpc.study.report import figures_dir, load_results, pooled
-from kmpc.study.sensitivity_report import current_study
-from kmpc.study.variants import VARIANTS, closed_loop_table, effects, perturbed_pairs, table
+from kmpc.study.sensitivity.report import current_study
+from kmpc.study.sensitivity.variants import VARIANTS, closed_loop_table, effects, perturbed_pairs, table
 
 PAPER = {label: q.paper for label, q in (PREDICTION_COLUMNS | CLOSED_LOOP_COLUMNS).items() if q.paper is not None}
 F1E, F1D = "F1 Equal below singles, one-step [%]", "F1 Different below singles, one-step [%]"

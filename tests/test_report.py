@@ -11,7 +11,7 @@ from kmpc.profiles import get_profile
 from kmpc.stats import interval_verdict, yes_no_verdict
 from kmpc.study.claims import BASELINES, CLAIMS, CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, REGISTRY
 from kmpc.study.report import README, figures_dir, load_results, pooled, readme_with_table, render
-from kmpc.study.sensitivity_report import sensitivity_lines
+from kmpc.study.sensitivity.report import sensitivity_lines
 from kmpc.study.verdicts import summary
 
 
@@ -71,7 +71,8 @@ def test_only_seeds_of_one_setup_are_pooled_and_the_others_are_named():
 
 
 def test_the_sensitivity_headline_is_made_by_the_claims_stages_and_other_code_is_labelled(tmp_path):
-    from kmpc.study import sensitivity, stages
+    from kmpc.study import stages
+    from kmpc.study.sensitivity import run as sensitivity
     from kmpc.study.provenance import seed_provenance
     prof = get_profile("paper", 3)
     for name in sensitivity.SYSTEMS:  # the same keys: the headline variant reads the claims' cached stages
@@ -140,7 +141,7 @@ def test_output_root_moves_figures_and_results_but_not_the_cache(monkeypatch, tm
 
 
 def test_the_mismatch_sweep_sets_the_ensembles_gain_beside_the_room_single_models_leave():
-    from kmpc.study.sensitivity_report import headroom_pct, mismatch_lines, mismatch_rows
+    from kmpc.study.sensitivity.report import headroom_pct, mismatch_lines, mismatch_rows
     entry = lambda room, gain: {"position_room_pct": room, "position_nominal_gap_pct": 100.0,
                                 "position_reduction_equal_pct": gain, "position_reduction_different_pct": gain / 2,
                                 "velocity_room_pct": room, "velocity_nominal_gap_pct": 100.0,
@@ -168,7 +169,7 @@ def test_the_mismatch_sweep_sets_the_ensembles_gain_beside_the_room_single_model
 
 
 def test_the_mismatch_levels_are_read_from_the_variants():
-    from kmpc.study.sensitivity_report import mismatch_level
+    from kmpc.study.sensitivity.report import mismatch_level
     assert mismatch_level("pendulum", "mass-0.40")[1] == "true mass 0.4 kg"
     assert mismatch_level("pendulum", "mass-0.80")[0] < mismatch_level("pendulum", "headline")[0] \
         < mismatch_level("pendulum", "mass-0.40")[0]

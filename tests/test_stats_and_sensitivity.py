@@ -9,7 +9,8 @@ from kmpc.cases.quadrotor import QUADROTOR
 from kmpc.profiles import get_profile
 from kmpc.stats import binomial_two_sided_p, bootstrap_reduction, reduction_pct, wilson_interval
 from kmpc.study.claims import PREDICTION_COLUMNS
-from kmpc.study.variants import PREDICTION_VARIANTS, VARIANTS, Variant, effect, headline_band, table, variant_config
+from kmpc.study.sensitivity.variants import (PREDICTION_VARIANTS, VARIANTS, Variant, effect, headline_band, table,
+                                             variant_config)
 from kmpc.systems import make_system
 
 
@@ -65,7 +66,7 @@ def test_the_table_reads_every_claim_per_seed():
 
 
 def test_a_controller_variant_scales_the_terminal_set_and_stays_out_of_the_prediction_study():
-    from kmpc.study.sensitivity import run
+    from kmpc.study.sensitivity.run import run
     case = variant_config(QUADROTOR, VARIANTS["terminal-set-x10"])
     assert case.mpc.gamma == pytest.approx(10 * QUADROTOR.mpc.gamma)
     assert replace(case, mpc=QUADROTOR.mpc) == QUADROTOR
@@ -99,7 +100,7 @@ def test_the_effect_of_a_variant_is_judged_against_the_headlines_interval():
 
 def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
     """F4's reductions from synthetic runs whose position errors are known."""
-    from kmpc.study.sensitivity import closed_loop_summary
+    from kmpc.study.sensitivity.run import closed_loop_summary
     quad = make_system("quadrotor")
     K = 20
 
@@ -127,7 +128,7 @@ def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
 
 def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():
     """F3 from synthetic runs: constant angle errors, so the steady-state error is that constant."""
-    from kmpc.study.sensitivity import closed_loop_summary
+    from kmpc.study.sensitivity.run import closed_loop_summary
     pen = make_system("pendulum")
     K = int(round(2 * pen.config.task["cl_step_period"] / pen.dt))
 
@@ -151,7 +152,7 @@ def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():
 def changed_stages(variant, system_name="pendulum"):
     """The stages whose cache key the variant changes."""
     from kmpc.study import stages
-    from kmpc.study.sensitivity import variant_system
+    from kmpc.study.sensitivity.run import variant_system
     prof, headline = get_profile("quick"), make_system(system_name)
     system = variant_system(system_name, variant)
     return [st for st in stages.STAGES if stages.stage_key(system, st, prof) != stages.stage_key(headline, st, prof)]
@@ -182,7 +183,7 @@ def test_a_dither_on_the_datas_inputs_keys_only_where_it_is_set():
 
 
 def test_a_controller_variant_runs_its_config_with_the_headline_models(monkeypatch, tmp_path):
-    from kmpc.study import sensitivity as S
+    from kmpc.study.sensitivity import run as S
     from kmpc.study import stages
     before = PENDULUM
     headline_models, asked = {"KNODE 1": object()}, []
@@ -204,8 +205,8 @@ def test_a_controller_variant_runs_its_config_with_the_headline_models(monkeypat
 
 
 def test_the_chaos_spread_sets_one_seeds_retrainings_beside_the_seeds():
-    from kmpc.study.sensitivity_report import chaos_lines
-    from kmpc.study.variants import chaos_spread
+    from kmpc.study.sensitivity.report import chaos_lines
+    from kmpc.study.sensitivity.variants import chaos_spread
     label = "F1 Equal below singles, one-step [%]"
     entry = lambda v: {"summary_one_step": {"equal_reduction_pct": v, "different_reduction_pct": 1.0,
                                             "different_beats_equal_pct": 50.0}}
@@ -224,7 +225,8 @@ def test_the_sensitivity_study_resumes_and_reruns_what_other_code_made(tmp_path,
     """Entries this code made are kept; one recorded with other provenance is run again; --fresh runs all."""
     import json
 
-    from kmpc.study import sensitivity, stages
+    from kmpc.study import stages
+    from kmpc.study.sensitivity import run as sensitivity
     ran = []
 
     def fake_run_tasks(f, tasks, processes, desc, scheduler, each):
@@ -269,7 +271,8 @@ def test_a_next_study_lacks_every_sensitivity_entry_it_does_not_hold_made_by_thi
     loop, by variant, system and seed) must be in the next study, made by this code; every other is named."""
     import json
 
-    from kmpc.study import sensitivity, stages
+    from kmpc.study import stages
+    from kmpc.study.sensitivity import run as sensitivity
     made = stages.provenance(sensitivity.variant_system("pendulum", "headline"), get_profile("paper", 0),
                              sensitivity.PREDICTION_STAGES)
     closed = sensitivity.closed_loop_provenance("headline", "pendulum", get_profile("paper", 0))
@@ -290,7 +293,7 @@ def test_a_next_study_lacks_every_sensitivity_entry_it_does_not_hold_made_by_thi
 
 def test_a_variant_is_paired_only_with_headline_entries_of_its_own_code():
     """Entries of two codes in one file: each variant's effect is judged against the headline of its own code."""
-    from kmpc.study.variants import effects
+    from kmpc.study.sensitivity.variants import effects
     label = "F1 Different below singles, one-step [%]"
 
     def entry(value, code):  # every pendulum column holds ``value``
@@ -315,8 +318,8 @@ def test_a_variant_is_paired_only_with_headline_entries_of_its_own_code():
 
 
 def test_the_room_is_not_a_division_by_zero_when_there_is_nothing_to_learn():
-    from kmpc.study.sensitivity import room
-    from kmpc.study.sensitivity_report import mismatch_rows
+    from kmpc.study.sensitivity.run import room
+    from kmpc.study.sensitivity.report import mismatch_rows
     values = {"true": np.array([1.0, 1.0]), "nominal": np.array([1.0, 1.0]), "KNODE 1": np.array([1.5, 1.5])}
     out = room(values, ["KNODE 1"], "position")
     assert out == {"position_room_pct": None, "position_nominal_gap_pct": 0.0}
@@ -327,7 +330,7 @@ def test_the_room_is_not_a_division_by_zero_when_there_is_nothing_to_learn():
 
 
 def test_a_metric_without_room_in_a_seed_leaves_out_that_metric_only():
-    from kmpc.study.sensitivity_report import mismatch_rows
+    from kmpc.study.sensitivity.report import mismatch_rows
     entry = {"position_room_pct": 50.0, "position_nominal_gap_pct": 100.0, "position_reduction_equal_pct": 1.0,
              "position_reduction_different_pct": 2.0, "velocity_room_pct": None, "velocity_nominal_gap_pct": 0.0,
              "velocity_reduction_equal_pct": 3.0, "velocity_reduction_different_pct": 4.0}
@@ -346,8 +349,8 @@ def test_a_variants_perturbed_twin_is_the_variant_on_chaos_1s_data():
 
 
 def test_perturbed_pairs_set_each_training_beside_its_perturbed_twin_of_the_same_code(monkeypatch):
-    from kmpc.study import variants as V
-    from kmpc.study.sensitivity_report import chaos_lines, effect_lines, perturbed_lines
+    from kmpc.study.sensitivity import variants as V
+    from kmpc.study.sensitivity.report import chaos_lines, effect_lines, perturbed_lines
     label = "F1 Equal below singles, one-step [%]"
     entry = lambda v, code="a": {"summary_one_step": {"equal_reduction_pct": v, "different_reduction_pct": 1.0,
                                                       "different_beats_equal_pct": 50.0},
@@ -381,7 +384,8 @@ def test_a_sensitivity_command_stores_nothing_more_once_its_code_changes_on_disk
     before storing the next entry and says so, keeping the entries stored before."""
     import json
 
-    from kmpc.study import sensitivity, stages
+    from kmpc.study import stages
+    from kmpc.study.sensitivity import run as sensitivity
     changed = []
     monkeypatch.setattr(stages, "code_changed", lambda: list(changed))
 

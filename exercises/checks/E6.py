@@ -18,7 +18,7 @@ AFTER = ('E1', 'E2', 'E3', 'E5')
 # What the graded kernel's copy of the package leaves out (kmpc.course.withhold): E6 asks for the
 # steady-state error (`steady_state`) and the closed loops of each variant; the package's own
 # steady-state metric (kmpc.metrics.steady_state_error) and the study function that computes the
-# steady-state errors of a set of runs with it (kmpc.study.sensitivity.closed_loop_summary) are
+# steady-state errors of a set of runs with it (kmpc.study.sensitivity.run.closed_loop_summary) are
 # withheld. The tools the exercise hands out stay: the stage data, wide_mlp and PredictionModel, the
 # simplex weights (kmpc.ensemble.exact_weights: E3's step, here a given tool), the prediction MSE
 # (kmpc.metrics.prediction_mse) and the package's NMPC and closed loop (kmpc.simulation.controller,
@@ -29,7 +29,7 @@ STAGE_DATA = ("pendulum",)
 
 WITHHELD = {
     "kmpc.metrics": ("steady_state_error",),
-    "kmpc.study.sensitivity": ("closed_loop_summary",),
+    "kmpc.study.sensitivity.run": ("closed_loop_summary",),
 }
 
 E6_VARIANTS = ("all five", "without the widest", "three models")

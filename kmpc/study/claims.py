@@ -4,7 +4,7 @@ where our number is.
 The paper's value is the *reference column* beside ours, never a result. Our number lives in a
 seed's ``results.json`` (``ours``: a key path, or a function of the results), and for the
 quantities the sensitivity study follows also in a summary of ``figures/sensitivity.json``
-(``sensitivity``). :mod:`kmpc.study.report`, :mod:`kmpc.study.variants` and the notebooks read
+(``sensitivity``). :mod:`kmpc.study.report`, :mod:`kmpc.study.sensitivity.variants` and the notebooks read
 this registry; the order of :data:`REGISTRY` is the order of every table.
 """
 from __future__ import annotations

@@ -26,7 +26,7 @@ from ..profiles import PROFILES, ROOT, current_study, output_root
 from ..results import write_atomic
 from ..stats import NO_EFFECT, binomial_two_sided_p
 from .claims import BASELINES, CLAIMS, lookup
-from .sensitivity_report import sensitivity_lines
+from .sensitivity.report import sensitivity_lines
 from .verdicts import LARGER_STUDIES, N_STUDIES, STUDY_SIZES, seeds_needed, summaries
 
 PAPER_RUNS = 30  # test runs behind each of the paper's shares

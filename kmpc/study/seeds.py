@@ -47,7 +47,7 @@ def promote():
     entry the published study holds, each made by this code (:func:`missing_from_next`), replace ``figures/`` by
     it, the stored notebooks by its seed 0's, and write the report and the README's table; else exit, naming what
     is missing, with nothing changed."""
-    from .sensitivity import missing_entries
+    from .sensitivity.run import missing_entries
 
     nxt, pub = figures_dir(ROOT, "next"), figures_dir(ROOT, "published")
     if not nxt.exists():

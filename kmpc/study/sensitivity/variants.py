@@ -3,7 +3,7 @@
 
 A variant is a config: :func:`variant_config` applies its changes to a case study
 (:class:`kmpc.params.CaseStudy`), and ``make_system(name, config)`` hands that to the stages, whose
-cache keys digest it (:mod:`kmpc.study.sensitivity` runs them). The tables read the columns of
+cache keys digest it (:mod:`kmpc.study.sensitivity.run` runs them). The tables read the columns of
 :mod:`kmpc.study.claims`.
 """
 from __future__ import annotations
@@ -13,8 +13,8 @@ from functools import reduce
 
 import numpy as np
 
-from .claims import CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS
-from .verdicts import N_BOOT
+from ..claims import CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS
+from ..verdicts import N_BOOT
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,7 @@ VARIANTS = {v.name: v for v in [
 def applies_to(variant):
     """The paper's case studies ``variant`` runs on, in order: those that name it among their own variants
     (:attr:`kmpc.cases.Case.variants`: the quadrotor's drag, the pendulum's mass), else every one."""
-    from ..cases import CASES  # torch and CasADi: only where a variant is run or its mismatch measured
+    from ...cases import CASES  # torch and CasADi: only where a variant is run or its mismatch measured
     paper = [name for name, c in CASES.items() if c.paper]
     own = tuple(name for name in paper if variant.name in CASES[name].variants)
     return own or tuple(paper)
@@ -240,7 +240,7 @@ def chaos_spread(data, claims):
     from the headline and every ``chaos-*`` variant (the same data but for 1e-12), beside its values over the
     seeds: the claims' results ``claims`` (``{seed: results}``) where the column is a claim or reported baseline,
     else the headline's entries. Only columns with at least two chaos values."""
-    from .claims import lookup
+    from ..claims import lookup
     chaos = CHAOS_LEVELS
     out = {}
     for rows, columns in ((table(data), PREDICTION_COLUMNS), (closed_loop_table(data), CLOSED_LOOP_COLUMNS)):

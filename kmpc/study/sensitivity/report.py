@@ -1,4 +1,4 @@
-"""The report's sections on the sensitivity study (``figures/sensitivity.json``, :mod:`kmpc.study.sensitivity`):
+"""The report's sections on the sensitivity study (``figures/sensitivity.json``, :mod:`kmpc.study.sensitivity.run`):
 the variants' tables and effects, how much of each claim is chaos, and where ensembles pay off.
 
 Only the entries made by the code of the report's pooled seeds are set beside the claims (:func:`current_study`);
@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 
-from .claims import lookup
+from ..claims import lookup
 from .variants import (CLOSED_LOOP_COLUMNS, PREDICTION_COLUMNS, VARIANTS, applies_to, chaos_spread, closed_loop_table,
                        effects, entry_code, perturbed_pairs, table, variant_config)
 
@@ -102,8 +102,8 @@ def sensitivity_lines(folder, claims=None):
                 "differs from the claims table. `python -m kmpc sensitivity` on this code sets it beside them.")
     rows, labels = table(data), list(PREDICTION_COLUMNS)
     lines = ["", "## Sensitivity: what the claims depend on", "",
-             "Each variant changes one of our choices (`kmpc.study.variants.VARIANTS`); median over the seeds run and the "
-             "range in brackets. Written by `python -m kmpc sensitivity`.", "", made, ""]
+             "Each variant changes one of our choices (`kmpc.study.sensitivity.variants.VARIANTS`); median over the "
+             "seeds run and the range in brackets. Written by `python -m kmpc sensitivity`.", "", made, ""]
     if rows:
         lines += ["| variant | what it tests | " + " | ".join(labels) + " | seeds |",
                   "|---|---|" + "---|" * len(labels) + "---|"]
@@ -138,7 +138,7 @@ def mismatch_level(system, name):
     """``(size, label)`` of the plant-model mismatch of case study ``system`` under variant ``name`` (its case's
     ``mismatch_level``: the pendulum's true mass against its nominal one, the quadrotor's unknown drag against the
     headline's)."""
-    from ..cases import case  # torch and CasADi: only where a table needs a case study
+    from ...cases import case  # torch and CasADi: only where a table needs a case study
     headline = case(system).config
     return case(system).mismatch_level(variant_config(headline, VARIANTS[name]).plant, headline)
 
@@ -151,8 +151,8 @@ def mismatch_rows(data):
     closed = data.get("closed_loop", {})
     if not closed:
         return []
-    from ..cases import case
-    from ..systems import SYSTEMS
+    from ...cases import case
+    from ...systems import SYSTEMS
     names = ["headline"] + [n for n, v in VARIANTS.items() if v.group == "mismatch"]
     rows = []
     for system in SYSTEMS:
@@ -195,7 +195,7 @@ def mismatch_lines(data):
 
 def chaos_lines(data, claims):
     """How much of each claim is the training process itself: its spread over retrainings of one seed on data
-    perturbed by 1e-12 beside its spread over the seeds (:func:`kmpc.study.variants.chaos_spread`)."""
+    perturbed by 1e-12 beside its spread over the seeds (:func:`kmpc.study.sensitivity.variants.chaos_spread`)."""
     spread = chaos_spread(data, claims)
     if not spread:
         return perturbed_lines(data)
@@ -238,14 +238,15 @@ def effect_lines(data):
     eff = {n: e for n, e in eff.items() if VARIANTS[n].group != "chaos"}  # the chaos variants: their own section
     if not eff:
         return []
-    lines = ["", "What each variant does to the claims with a paper value (`kmpc.study.variants.effect`), judged against "
-             "the headline's interval: the variant's median over its seeds beside the headline's 95 % interval for a "
-             "median of as many seeds (seeds drawn with replacement from the headline's own), which is where a change "
-             "of seed alone puts it. Inside: 'no effect found'. Outside: 'closes the gap' (within half the headline's "
-             "distance of the paper's value), 'partly' (towards it by less), 'past the paper' (beyond it by more than "
-             "half that distance), 'away from the paper'; 'no gap; the variant moves it': the headline's interval "
-             "holds the paper's value and the variant leaves it. The change: the median paired change over the seeds "
-             "both ran.", "", "| variant | claim | variant (median) | change | headline's interval | effect | seeds |",
+    lines = ["", "What each variant does to the claims with a paper value (`kmpc.study.sensitivity.variants.effect`), "
+             "judged against the headline's interval: the variant's median over its seeds beside the headline's 95 % "
+             "interval for a median of as many seeds (seeds drawn with replacement from the headline's own), which is "
+             "where a change of seed alone puts it. Inside: 'no effect found'. Outside: 'closes the gap' "
+             "(within half the headline's distance of the paper's value), 'partly' (towards it by less), "
+             "'past the paper' (beyond it by more than half that distance), 'away from the paper'; 'no gap; the "
+             "variant moves it': the headline's interval holds the paper's value and the variant leaves it. The "
+             "change: the median paired change over the seeds both ran.", "",
+             "| variant | claim | variant (median) | change | headline's interval | effect | seeds |",
              "|---|---|---|---|---|---|---|"]
     for name in [v for v in VARIANTS if v in eff]:
         for claim, e in eff[name].items():

@@ -1,6 +1,6 @@
 """``python -m kmpc sensitivity``: what the paper's numbers depend on, the claims under named variants.
 
-A variant (:data:`kmpc.study.variants.VARIANTS`) is a config passed down: ``make_system(name,
+A variant (:data:`kmpc.study.sensitivity.variants.VARIANTS`) is a config passed down: ``make_system(name,
 variant_config(case, variant))`` goes to the stages, whose cache keys digest it, so a variant
 recomputes exactly the stages it changes (a weights variant reuses the trained ensemble, a training
 variant the data) and never overwrites the headline's entries. :func:`run` evaluates the prediction
@@ -17,15 +17,15 @@ import os
 import numpy as np
 import torch
 
-from .. import metrics
-from ..cases import case
-from ..profiles import ROOT, STUDY_VAR, get_profile
-from ..results import clean, write_atomic
-from ..systems import SYSTEMS as PAPER_SYSTEMS
-from ..systems import make_system
-from . import stages
-from .cluster import run_tasks
-from .report import figures_dir, write_report
+from ... import metrics
+from ...cases import case
+from ...profiles import ROOT, STUDY_VAR, get_profile
+from ...results import clean, write_atomic
+from ...systems import SYSTEMS as PAPER_SYSTEMS
+from ...systems import make_system
+from .. import stages
+from ..cluster import run_tasks
+from ..report import figures_dir, write_report
 from .variants import PREDICTION_VARIANTS, VARIANTS, applies_to, check_known, controller_only, variant_config
 
 SYSTEMS = tuple(PAPER_SYSTEMS)  # the paper's case studies, in order
@@ -207,8 +207,8 @@ def add_parser(subparsers):
     v = subparsers.add_parser("sensitivity", help="the paper's claims under named variants of our choices "
                                                   "(prediction; --closed-loop)")
     v.add_argument("--variants", nargs="+", default=["headline"], metavar="NAME",
-                   help="variants of kmpc.study.variants.VARIANTS (default: headline); 'all': every one that changes "
-                        "the trained models (with --closed-loop: every one)")
+                   help="variants of kmpc.study.sensitivity.variants.VARIANTS (default: headline); 'all': every one "
+                        "that changes the trained models (with --closed-loop: every one)")
     v.add_argument("--seeds", type=int, default=3, help="number of seeds (default 3)")
     v.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
     v.add_argument("--closed-loop", action="store_true",
