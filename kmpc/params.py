@@ -38,7 +38,7 @@ class TrainConfig:
     input_std_floor: object = 1e-3  # CHOICE: smallest spread that standardises the inputs [x, u]
     standardise_inputs: bool = True   # CHOICE: the MLP sees (z - mean) / spread (the paper does not say)
     keep_best_epoch: bool = False  # the paper's text: "trained for 500 epochs", so each model keeps its last epoch;
-                                   # True: each model keeps its best epoch (a variant, kmpc.study.variants)
+                                   # True: each model keeps its best epoch (a variant, kmpc.study.sensitivity.variants)
     full_batch: bool = False      # True: one Adam step per epoch on all samples
     bootstrap: bool = False       # True: each model trains on its own resample of the data (deep ensembles)
 

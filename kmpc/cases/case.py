@@ -17,7 +17,7 @@ class Case:
     ``sizes``: the :class:`kmpc.profiles.Profile` its runs use whatever ``KMPC_PROFILE`` says (``None``: the active
     profile); ``metrics``: ``{label: f(system, run) -> float}`` of a closed-loop run; ``claims``: the paper's figures
     whose claims concern it (a claim's ``figure``, :mod:`kmpc.study.claims`); ``variants``: the sensitivity variants
-    that apply to it alone (:mod:`kmpc.study.variants`; a variant no case names applies to every paper case);
+    that apply to it alone (:mod:`kmpc.study.sensitivity.variants`; a variant no case names applies to every paper case);
     ``bench_calls(system, rng, n)``: ``n`` plant calls ``(x, u)`` to time, ``plant_samples`` samples each;
     ``near_rest(x)``: random states ``(M, nx)`` about zero moved to about its rest state (``None``: zero is one);
     ``closed_loop_measures(system, runs, singles)``: ``(measured, numbers)`` of the sensitivity study's closed loops,
