@@ -1,10 +1,7 @@
 """The figures draw what they say: F2's per-trajectory panel relative to the average model."""
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import numpy as np  # noqa: E402
-
-from kmpc.plots import mse_statistics  # noqa: E402
+from kmpc.plots import mse_statistics  # the root conftest sets the Agg backend
 
 
 def test_the_relative_panel_shows_each_scheme_in_per_cent_of_the_baseline():
