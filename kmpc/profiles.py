@@ -45,11 +45,19 @@ class Profile:
     seed: int = 0
     study: str = "published"    # one of STUDIES: where its outputs go (not what they are: no stage key reads it)
 
+    def size(self, field_name: str, name: str):
+        """The profile's ``field_name`` for the case study ``name``: a dict's entry for it (``None`` if it has
+        none), else the value, which holds for every case (what the runs use and what a stage key reads)."""
+        v = getattr(self, field_name)
+        return v.get(name) if isinstance(v, dict) else v
+
     def closed_loop_seconds(self, name: str) -> float:
-        """The seconds of each closed-loop run of the case study ``name`` (a stage key reads the same value:
-        ``kmpc.study.stages.stage_key`` takes a dict's entry for the system, else the value)."""
-        v = self.closed_loop_duration
-        return v[name] if isinstance(v, dict) else v
+        """The seconds of each closed-loop run of the case study ``name``."""
+        seconds = self.size("closed_loop_duration", name)
+        if seconds is None:
+            raise ValueError(f"profile {self.name!r} gives no closed-loop seconds for {name!r}: add it to its "
+                             f"closed_loop_duration")
+        return seconds
 
     def samples(self, n: int) -> int:
         """``n`` samples of the paper profile scaled to this profile (at least 100)."""

@@ -90,3 +90,12 @@ def test_bad_mpc_settings(pendulum):
         c = pendulum.config.mpc
         ing = terminal_ingredients(*linearise(pendulum, nominal, x_eq, u_eq), c.Q, c.R, c.rho)
         check_conditions(pendulum, nominal, x_eq, u_eq, ing, 0.0)
+
+
+def test_a_profile_without_closed_loop_seconds_for_a_case_says_so():
+    from dataclasses import replace as _replace
+    from kmpc.profiles import get_profile
+    prof = _replace(get_profile("quick"), closed_loop_duration={"pendulum": 2.0})
+    assert prof.closed_loop_seconds("pendulum") == 2.0 and prof.size("closed_loop_duration", "quadrotor") is None
+    with pytest.raises(ValueError, match="no closed-loop seconds for 'quadrotor'"):
+        prof.closed_loop_seconds("quadrotor")

@@ -147,10 +147,7 @@ def stage_key(system, stage, profile, part="key"):
     upstream = tuple(stage_key(system, u, profile, part) for u in spec.upstream)
     if part == "code":
         return code_key(stage, code_digest(stage, profile.name), upstream)
-    sizes = []
-    for name in spec.sizes:
-        v = getattr(profile, name)
-        sizes.append((name, v.get(system.name) if isinstance(v, dict) else v))
+    sizes = [(name, profile.size(name, system.name)) for name in spec.sizes]
     text = repr((stage, system.name, profile.name, profile.seed if part == "key" else None, tuple(sizes),
                  tuple((c, _canon(getattr(system.config, c))) for c in spec.config),
                  code_digest(stage, profile.name), upstream))
