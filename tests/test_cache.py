@@ -263,6 +263,10 @@ def test_comments_and_docstrings_move_no_key_a_constant_moves_exactly_its_reader
     assert edited >= 15, before["files"]
     after, _ = run(tmp_path, KEYS)
     assert after["keys"] == before["keys"], [k for k in before["keys"] if after["keys"][k] != before["keys"][k]]
+    # what a case holds (its variants, claims, notebooks) is not what its stages run: registering a variant moves no key
+    edit(tmp_path / "kmpc" / "cases" / "quadrotor" / "__init__.py", 'variants=("', 'variants=("a-new-variant", "')
+    registered, _ = run(tmp_path, KEYS)
+    assert registered["keys"] == before["keys"]
 
     edit(tmp_path / "kmpc" / "nmpc" / "sqp.py", "\nimport", "\nA_NEW_CONSTANT = 2\nimport")
     nmpc, _ = run(tmp_path, KEYS)

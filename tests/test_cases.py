@@ -253,18 +253,19 @@ def test_a_small_knode_beats_the_nominal_model_on_cartpole_data():
 
 def test_the_stage_code_holds_what_the_paper_cases_run_and_no_parameters():
     """``STAGE_CODE``: the files of ``kmpc/cases/`` the paper's stages run (their code keys digest them); the
-    parameters enter the keys by value, so no ``params.py`` is among them."""
+    parameters enter the keys by value, so no ``params.py`` is among them, and what a case holds (the registry, each
+    case's ``__init__.py``: its claims, variants, notebooks) is no code a stage runs."""
     import inspect
     import sys
 
     from kmpc.cases import STAGE_CODE
     assert all((ROOT / "kmpc" / f"{name}.py").exists() for name in STAGE_CODE), STAGE_CODE
-    assert not any(name.endswith("params") for name in STAGE_CODE)
+    assert not any(name.endswith(("params", "__init__")) for name in STAGE_CODE)
     as_name = lambda module: module.removeprefix("kmpc.").replace(".", "/")
     for name in SYSTEMS:
         s = make_system(name)
         classes = [cls.__module__ for cls in type(s).__mro__ if cls.__module__.startswith("kmpc.cases")]
         model = sys.modules[CASES[name].system.__module__]
         used = [m.__name__ for m in vars(model).values() if inspect.ismodule(m) and m.__name__.startswith("kmpc.cases")]
-        for module in classes + used + ["kmpc.cases", f"kmpc.cases.{name}", "kmpc.cases.case"]:
-            assert as_name(module.removesuffix(".__init__")) in {n.removesuffix("/__init__") for n in STAGE_CODE}, module
+        for module in classes + used + ["kmpc.cases.case", f"kmpc.cases.{name}.task"]:
+            assert as_name(module) in STAGE_CODE, module

@@ -44,10 +44,12 @@ CASES = {
 }
 
 # what the paper's stages run of this package (kmpc.study.stages digests it into their code keys, by these names):
-# the registry, the interface, each paper case's model and task. Not its params.py: parameters enter a key by value
-# (system.config), so that a parameter moves only the stages that read it; nor what only reports and benches read.
-STAGE_CODE = ("cases/__init__", "cases/case", "cases/system",
-              *(f"cases/{name}/{part}" for name, c in CASES.items() if c.paper for part in ("__init__", "model", "task")))
+# the interface (Case, System) and each paper case's model and task. Not its params.py: parameters enter a key by
+# value (system.config), so that a parameter moves only the stages that read it; not the registry nor a case's
+# __init__.py, which name what a case holds (its claims, variants, notebooks: registering a case or a variant moves
+# no key); nor what only reports and benches read.
+STAGE_CODE = ("cases/case", "cases/system",
+              *(f"cases/{name}/{part}" for name, c in CASES.items() if c.paper for part in ("model", "task")))
 
 
 def case(name: str) -> Case:
