@@ -26,6 +26,9 @@ class Variant:
     perturbs: str | None = None   # the variant it is on data perturbed by chaos-1's 1e-12 (a 'chaos' variant)
 
 
+# the quadrotor's data dither (kmpc.params.DataConfig.input_dither): a fraction of half of each input's range, the
+# thrust first, then the three moments
+THRUST_LED_DITHER = (1.0, 0.1, 0.1, 0.1)
 CHAOS_LEVELS = [f"chaos-{i}" for i in range(1, 6)]  # the headline's retrainings on perturbed data (chaos_spread)
 
 VARIANTS = {v.name: v for v in [
@@ -71,6 +74,15 @@ VARIANTS = {v.name: v for v in [
             {"plant": {"drag_scale": 3.0}}, "mismatch"),
     Variant("drag-x10", "ensembles pay off when learning leaves room: the quadrotor's unknown drag ten times as large",
             {"plant": {"drag_scale": 10.0}}, "mismatch"),
+    # the same levels with training data that excites the inputs over the range a closed loop drives them to: a
+    # dither on the nominal MPC's inputs while the data is taken, the thrust over its whole range, the moments a
+    # tenth of theirs (docs/decisions/2026-12-24-dithered-training-data.md; the headline's data stays the paper's)
+    *[Variant(f"{level}dithered", f"better-excited data does more than an ensemble: {what}, the training data taken "
+              "under a dither on the inputs (the thrust over its range, the moments a tenth of theirs)",
+              {"data": {"input_dither": THRUST_LED_DITHER}} | ({"plant": {"drag_scale": scale}} if scale else {}),
+              "mismatch")
+      for level, what, scale in [("", "the headline's drag", None), ("drag-x3-", "three times the drag", 3.0),
+                                 ("drag-x10-", "ten times the drag", 10.0)]],
     Variant("mass-0.80", "ensembles pay off when learning leaves room: the pendulum's true mass 0.8 kg (less mismatch)",
             {"plant": {"m_true": 0.8}}, "mismatch"),
     Variant("mass-0.40", "ensembles pay off when learning leaves room: the pendulum's true mass 0.4 kg (more mismatch)",
