@@ -31,8 +31,9 @@ def _shares_a_fixture(item):
                                     for defs in info.name2fixturedefs.values() if defs)
 
 
+@pytest.hookimpl(trylast=True)  # after tests/conftest.py has marked the slow tests
 def pytest_collection_modifyitems(config, items):
-    """pytest-xdist (``-n 2 --dist loadgroup``): a notebook's cells run in one kernel in order, and a module whose
+    """pytest-xdist (``-n 3 --dist loadgroup``): a notebook's cells run in one kernel in order, and a module whose
     tests share a module-scoped fixture makes it once, so each stays on one worker; every other test goes where there
     is room (here, in the root conftest, so that it holds for a run of the notebooks alone too).
 
@@ -42,6 +43,10 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path in together:
             item.add_marker(pytest.mark.xdist_group(item.path.name))
+    # the long work first, in the order tests/conftest.py gives the slow tests, the unit tests last: the workers share
+    # out the long tasks at the start and fill the end with short ones (the collection's order within each part)
+    slow = lambda item: item.get_closest_marker("slow")
+    items.sort(key=lambda item: (0, slow(item).kwargs.get("order", 0)) if slow(item) else (1, 0))
     from kmpc.course import grade as grading
     from kmpc.course import sandbox
 

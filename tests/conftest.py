@@ -10,22 +10,27 @@ import pytest
 
 from kmpc.systems import make_system
 
-# the test modules that run kernels, subprocesses of python -m kmpc or a browser: each a minute or more
-SLOW_MODULES = {"test_book", "test_cache", "test_cluster", "test_exercises", "test_exercises_e4_e6",
-                "test_grading_adversarial", "test_grading_feedback", "test_grading_isolation", "test_grading_release",
-                "test_grading_reports", "test_grading_timeouts", "test_reproduce", "test_verify",
-                "test_stored_outputs"}
-
+# the test modules that run kernels, subprocesses of python -m kmpc or a browser: each a minute or more, in the order
+# the workers take them up (the longest first, as measured on two cores: the workers share out the long work at the
+# start and fill the end with short tests)
+SLOW_MODULES = ("test_verify", "test_exercises", "test_reproduce", "test_grading_timeouts", "test_grading_release",
+                "test_cache", "test_grading_adversarial", "test_book", "test_grading_isolation", "test_exercises_e4_e6",
+                "test_grading_feedback", "test_grading_reports", "test_cluster", "test_stored_outputs")
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: starts kernels, subprocesses or a browser (deselect with -m 'not slow')")
 
 
 def pytest_collection_modifyitems(config, items):
+    """Mark the slow tests, each with its place in the order the workers take them up (``order``: the notebooks after
+    the slow modules; the root conftest sorts by it)."""
     for item in items:
         module = getattr(item, "module", None)
-        if item.path.suffix == ".ipynb" or (module is not None and module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES):
-            item.add_marker(pytest.mark.slow)
+        name = module.__name__.rsplit(".", 1)[-1] if module is not None else None
+        if item.path.suffix == ".ipynb":
+            item.add_marker(pytest.mark.slow(order=len(SLOW_MODULES)))
+        elif name in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow(order=SLOW_MODULES.index(name)))
 
 
 @pytest.fixture(scope="session")

@@ -15,8 +15,10 @@ from kmpc.course.grade import grade
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SOURCE = ROOT / "exercises" / "source"
 
-# a cell that ignores the interrupt and holds the interpreter: only killing its kernel stops it
-HANG = "import signal\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\nwhile True:\n    pass"
+# a cell that ignores the interrupt and never returns: only killing its kernel stops it. It sleeps, so that the
+# other tests have the CPU while it waits; SPIN holds the CPU as well (the same for the grader: an ignored interrupt)
+HANG = "import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\nwhile True:\n    time.sleep(0.1)"
+SPIN = "import signal\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\nwhile True:\n    pass"
 
 
 def _solution_with(dest, ex, insert=(), append=()):
@@ -47,7 +49,7 @@ def test_two_hanging_cells_leave_the_others_their_points(tmp_path):
 def test_a_function_that_hangs_only_on_the_graders_input_is_bounded(tmp_path):
     timeout = 20
     trap = ("import signal\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n_honest = lqr_gain\n"
-            "def lqr_gain(A, B):\n    while True:\n        pass")
+            "import time\ndef lqr_gain(A, B):\n    while True:\n        time.sleep(0.1)")
     _solution_with(tmp_path / "E1_trap.ipynb", "E1", append=[trap])
     r = _grade(tmp_path, timeout)  # the function never returns: that the grade ends is its time limit working
     by = {t["name"]: t for t in r["tests"]}
@@ -55,12 +57,12 @@ def test_a_function_that_hangs_only_on_the_graders_input_is_bounded(tmp_path):
     assert by["test_1_equilibrium"]["points"] == by["test_1_equilibrium"]["max_points"]  # graded before the trap
 
 
-@pytest.mark.parametrize("cells", [1, 3])
-def test_hanging_cells_are_stopped_by_the_time_out(tmp_path, cells):
+@pytest.mark.parametrize("cells, hang", [(1, SPIN), (3, HANG)], ids=["one spinning", "three sleeping"])
+def test_hanging_cells_are_stopped_by_the_time_out(tmp_path, cells, hang):
     """Cells that never end: the grade ends (no wall-clock bound decides the outcome: the row's own record of the
     time-out and of each cell stopped does)."""
     timeout = 15
-    _solution_with(tmp_path / "E1_hangs.ipynb", "E1", insert=[HANG] * cells)
+    _solution_with(tmp_path / "E1_hangs.ipynb", "E1", insert=[hang] * cells)
     r = _grade(tmp_path, timeout)
     assert r["status"] == "time-out", r
     assert any("was killed" in e or "time-out" in e or "interrupted" in e for e in r["errors"]), r["errors"]
