@@ -77,6 +77,7 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     table["stages"].pop("prediction", None)
     paper_records.write_text(json.dumps(table, indent=1, sort_keys=True) + "\n")
     paper = paper_records.read_bytes()
+    unrecorded = code_keys(repo)  # the stage's code is its own first code (the paper's later equivalences gone)
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode == 0, run.stdout + run.stderr
     assert "the code of stages prediction differs from the study's (stages prediction: newer than its records)" \
@@ -84,7 +85,7 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     [(digest, first)] = json.loads((repo / "build" / "quick" / "equivalent_code.json").read_text())["stages"][
         "prediction"].items()
     assert first["same_as"] == digest and "notebooks 01: 2 result leaves" in first["compared"]
-    assert code_keys(repo) == made, "a first code is its own: no key moves"
+    assert code_keys(repo) == unrecorded, "a first code is its own: no key moves"
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode == 0 and "every stage's code is the study's" in run.stdout, run.stdout + run.stderr
 
