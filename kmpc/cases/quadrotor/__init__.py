@@ -15,8 +15,8 @@ from .params import QUADROTOR
 
 CASE = Case(name="quadrotor", system=Quadrotor, config=QUADROTOR, paper=True,
             metrics={"position MSE [m^2]": metrics.position_mse, "velocity MSE [m^2/s^2]": metrics.velocity_mse},
-            claims=("F2 stats_quad", "F4 cl_quad"), variants=("four-circles", "drag-x3", "drag-x10", "dithered", "drag-x3-dithered",
-                      "drag-x10-dithered"),
+            claims=("F2 stats_quad", "F4 cl_quad"),
+            variants=("four-circles", "drag-x3", "drag-x10", "dithered", "drag-x3-dithered", "drag-x10-dithered"),
             bench_calls=bench_states.random_calls, plant_samples=bench_states.PLANT_SAMPLES,
             near_rest=bench_states.near_rest, closed_loop_measures=metrics.closed_loop_measures,
             mismatch_metrics=metrics.MISMATCH_METRICS, mismatch_level=metrics.mismatch_level,
