@@ -96,19 +96,33 @@ def test_no_release_holds_a_solution_line_of_its_exercises_anywhere_nor_a_refere
             assert not leaked, (wave, p.relative_to(release), leaked[:5])
 
 
+# run in the release (its package on the path): every withheld name's source raises and names the exercise
+STUBS_RAISE = """import importlib, inspect, json, os, sys
+wrong = []
+for ex, module, name in json.loads(sys.argv[1]):
+    obj = importlib.import_module(module)
+    if not os.path.realpath(obj.__file__).startswith(os.path.realpath(os.getcwd()) + os.sep):
+        wrong.append([ex, module, name, "imported from outside the release: " + obj.__file__])
+        continue
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    src = inspect.getsource(obj)
+    if not ("NotImplementedError" in src and ex in src):
+        wrong.append([ex, module, name, src[:300]])
+print(json.dumps(wrong))"""
+
+
 def test_every_withheld_function_says_which_exercise_asks_for_it(releases):
-    """Each name an exercise withholds is, in its release, a stub that raises and names the exercise."""
+    """Each name an exercise withholds is, in its release, a stub that raises and names the exercise (one process a
+    release, importing the release's package only)."""
+    import json
     for wave, release in releases.items():
-        env = dict(os.environ, PYTHONPATH=str(release))
-        for ex in wave:
-            for module, names in withhold.declared(ex).items():
-                for name in names:
-                    code = (f"import importlib, inspect\nobj = importlib.import_module({module!r})\n"
-                            f"for part in {name!r}.split('.'):\n    obj = getattr(obj, part)\n"
-                            f"src = inspect.getsource(obj)\nassert 'NotImplementedError' in src and {ex!r} in src, src[:300]")
-                    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                         cwd=release)
-                    assert res.returncode == 0, (ex, module, name, res.stderr[-500:])
+        named = [[ex, module, name] for ex in wave for module, names in withhold.declared(ex).items() for name in names]
+        assert named, wave
+        res = subprocess.run([sys.executable, "-c", STUBS_RAISE, json.dumps(named)], capture_output=True, text=True,
+                             cwd=release, env=dict(os.environ, PYTHONPATH=str(release)))
+        assert res.returncode == 0, (wave, res.stderr[-800:])
+        assert json.loads(res.stdout) == [], (wave, res.stdout)
 
 
 def test_a_later_release_restores_the_functions_of_exercises_past_their_deadline(releases):
