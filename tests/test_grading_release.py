@@ -2,6 +2,7 @@
 steps the exercises teach withheld, no solution line anywhere (the package included), no reference,
 and a student notebook runs from it with a local check that never says "done" for unfinished work."""
 import ast
+import json
 import os
 import pathlib
 import re
@@ -115,7 +116,6 @@ print(json.dumps(wrong))"""
 def test_every_withheld_function_says_which_exercise_asks_for_it(releases):
     """Each name an exercise withholds is, in its release, a stub that raises and names the exercise (one process a
     release, importing the release's package only)."""
-    import json
     for wave, release in releases.items():
         named = [[ex, module, name] for ex in wave for module, names in withhold.declared(ex).items() for name in names]
         assert named, wave
