@@ -61,7 +61,8 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     paper = (repo / "kmpc" / "study" / "equivalent_code.json").read_bytes()
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode == 0 and "every stage's code is the study's" in run.stdout, run.stdout + run.stderr
-    assert "regression chain, pendulum: " in run.stdout
+    assert "regression chain, pendulum: bitwise the stored references\n" in run.stdout
+    assert (repo / "build" / "regression_chain.json").exists(), "the chain's pass is kept with what it ran on"
 
     # a seed whose records predate a stage (the prediction study's, which no provenance names): that stage is re-made
     # and compared, and its code recorded as the study's first code for it; then nothing is left to re-make
@@ -80,6 +81,8 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     unrecorded = code_keys(repo)  # the stage's code is its own first code (the paper's later equivalences gone)
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode == 0, run.stdout + run.stderr
+    assert "regression chain, quadrotor: bitwise the stored references (an earlier verify ran it" in run.stdout and \
+        "not re-run" in run.stdout, "the same code, references, libraries and machine: the chain's pass stands"
     assert "the code of stages prediction differs from the study's (stages prediction: newer than its records)" \
         in run.stdout and "recorded the code of stages prediction as the study's" in run.stdout
     [(digest, first)] = json.loads((repo / "build" / "quick" / "equivalent_code.json").read_text())["stages"][
@@ -95,6 +98,7 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     assert code_keys(repo)["data"] != made["data"], "the edit is a change by meaning"
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode == 1, run.stdout + run.stderr
+    assert "not re-run" not in run.stdout, "code changed by meaning: the chain runs again"
     assert "the code of stages data, test, closed_loop differs from the study's" in run.stdout
     assert "2 result leaves of seed 0 bitwise equal, times aside; recorded the code of stages data, test" in run.stdout
     assert "Not verified: closed_loop" in run.stdout
@@ -108,6 +112,7 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
         "a quick profile's verification never counts for the paper's study"
     run = kmpc(repo, "verify", "--profile", "quick", "--closed-loop")
     assert run.returncode != 0 and "no notebook declares the study's closed_loop part" in run.stderr, run.stderr
+    assert "regression chain" not in run.stdout, "a part nothing could verify is said before the chain runs"
 
     # a change that moves the data stage's numbers (not the regression chain's): the leaves named, with both
     # values, and nothing recorded
@@ -124,3 +129,4 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode != 0 and "verify: the regression chain moved" in run.stderr, run.stdout + run.stderr
     assert "moved beyond its tolerance" in run.stdout and "re-making seed 0" not in run.stdout
+    assert not (repo / "build" / "regression_chain.json").exists(), "a chain that moved leaves no pass behind"

@@ -73,13 +73,23 @@ def c_meaning(text):
     return "\n".join(out)
 
 
+_MEANINGS = {}  # (suffix, sha256 of the bytes) -> meaning: a file read for several stages is parsed once a process
+
+
 def file_meaning(path):
     """What :func:`digest` reads of the file at ``path``: its meaning (a Python or C file) or its bytes."""
     data = path.read_bytes()
-    if path.suffix == ".py":
+    memo = (path.suffix, hashlib.sha256(data).digest())
+    if memo not in _MEANINGS:
+        _MEANINGS[memo] = _meaning(path.suffix, data)
+    return _MEANINGS[memo]
+
+
+def _meaning(suffix, data):
+    if suffix == ".py":
         meaning = python_meaning(data.decode())
         return data if meaning is None else meaning.encode()
-    if path.suffix in (".c", ".h"):
+    if suffix in (".c", ".h"):
         return c_meaning(data.decode()).encode()
     return data
 
@@ -87,12 +97,16 @@ def file_meaning(path):
 def function_meanings(path):
     """``{name: meaning}`` of the top-level functions of the Python file at ``path``, decorators included and
     docstrings dropped ({} if it does not parse: then every stage that runs one counts as changed)."""
-    try:
-        tree = ast.parse(path.read_text())
-    except SyntaxError:
-        return {}
-    return {n.name: python_meaning(ast.unparse(n)) for n in tree.body
-            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    text = path.read_text()
+    memo = ("functions", hashlib.sha256(text.encode()).digest())
+    if memo not in _MEANINGS:
+        try:
+            tree = ast.parse(text)
+        except SyntaxError:
+            return {}
+        _MEANINGS[memo] = {n.name: python_meaning(ast.unparse(n)) for n in tree.body
+                           if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    return dict(_MEANINGS[memo])
 
 
 def digest(files, package, functions):

@@ -1,6 +1,7 @@
 """``python -m kmpc verify``: show that changed code still computes the published study, instead of re-running it.
 
-1. The regression chain (:mod:`kmpc.study.regression`) against its stored references.
+1. The regression chain (:mod:`kmpc.study.regression`) against its stored references (not re-run where it passed
+   bitwise before under the same code by meaning, references, libraries and machine: ``build/regression_chain.json``).
 2. Which stages' code differs by meaning from the code that made the study (seed 0's recorded provenance, and its
    ``code_digests`` for a stage no provenance names: the prediction study's), each found through the recorded
    equivalences (:mod:`kmpc.study.code_keys`). A stage newer than seed 0's records counts as changed.
@@ -16,6 +17,8 @@ serve it. Not equal: the leaves that moved are named, nothing is recorded, and t
 from __future__ import annotations
 
 import datetime
+import hashlib
+import json
 import shutil
 import time
 
@@ -79,18 +82,51 @@ def changed_stages(prof):
     return sorted(changed, key=order.index), sorted(unknown, key=order.index), made
 
 
+MEMO = ROOT / "build" / "regression_chain.json"  # the chain's last pass: what it ran on, and when
+LIBRARIES = ("casadi", "control", "numpy", "scipy", "torch", "torchdiffeq")
+
+
+def chain_conditions():
+    """What the regression chain's numbers depend on: the package's code by meaning (every Python and C file: a
+    comment or a docstring moves nothing), the stored references' bytes, the libraries' versions, the Python and
+    the machine (:func:`kmpc.cpu.machine`: the CPU, its pinned numeric paths, the compiled code's target)."""
+    import importlib.metadata
+    import platform
+    from .regression import CHAIN, DATA
+    package = ROOT / "kmpc"
+    files = sorted(p for p in package.rglob("*") if p.suffix in (".py", ".c", ".h") and "__pycache__" not in p.parts)
+    references = {n: hashlib.sha256((DATA / f"regression_{n}.json").read_bytes()).hexdigest()
+                  if (DATA / f"regression_{n}.json").exists() else None for n in CHAIN}
+    return dict(code=code_keys.digest(files, package, []), references=references, python=platform.python_version(),
+                libraries={m: importlib.metadata.version(m) for m in LIBRARIES}, machine=machine())
+
+
 def regression():
-    """Run the regression chain of every system; ``(ok, lines)``."""
-    from .regression import CHAIN, compare
-    ok, lines = True, []
+    """Run the regression chain of every system; ``(ok, lines)``. Where the chain passed bitwise under the very
+    same conditions (:func:`chain_conditions`) before, it is not run again: its numbers are a function of them."""
+    from .regression import CHAIN
+    conditions = chain_conditions()
+    memo = json.loads(MEMO.read_text()) if MEMO.exists() else {}
+    if memo.get("conditions") == conditions:
+        return True, [f"regression chain, {name}: bitwise the stored references (an earlier verify ran it on "
+                      f"{memo['date']} under the same code, references, libraries and machine: not re-run)"
+                      for name in CHAIN]
+    from .regression import compare
+    ok, lines, bitwise_all = True, [], True
     for name in CHAIN:
         bitwise, moved = compare(name)
+        bitwise_all &= bitwise and not moved
         if moved:
             ok = False
             lines.append(f"regression chain, {name}: moved beyond its tolerance:\n  " + "\n  ".join(moved))
         else:
             lines.append(f"regression chain, {name}: " + ("bitwise the stored references" if bitwise else
                          "within the tolerance of the stored references, not bitwise (another machine kind)"))
+    MEMO.unlink(missing_ok=True)
+    if bitwise_all:
+        MEMO.parent.mkdir(parents=True, exist_ok=True)
+        MEMO.write_text(json.dumps(dict(conditions=conditions, date=datetime.datetime.now().isoformat(
+            timespec="seconds")), indent=1, sort_keys=True) + "\n")
     return ok, lines
 
 
@@ -99,6 +135,12 @@ def main(args):
     if prof.name != "paper":
         print(f"verify: against the {prof.name} profile's seed 0 ({prof.output_dir(ROOT).relative_to(ROOT)}/), not "
               "the published study", flush=True)
+    parts = ["prediction"] + (["closed_loop"] if args.closed_loop else [])
+    notebooks = [p for p in NOTEBOOKS if notebook_metadata(p).get("study_part") in parts]
+    for part in parts:  # a part no notebook computes would be verified by nothing (said before the chain runs)
+        if not any(notebook_metadata(p).get("study_part") == part for p in notebooks):
+            raise SystemExit(f"verify: no notebook declares the study's {part} part (metadata \"kmpc\": "
+                             f"{{\"study_part\": \"{part}\"}}); nothing could show that its stages compute the same")
     t0 = time.time()
     ok, lines = regression()
     print("\n".join(lines), flush=True)
@@ -114,13 +156,7 @@ def main(args):
         print("verify: every stage's code is the study's (by meaning, or by a recorded equivalence); nothing to "
               f"re-make ({time.time() - t0:.0f} s)")
         return
-    parts = ["prediction"] + (["closed_loop"] if args.closed_loop else [])
     checked = [st for st in changed if st in PREDICTION_STAGES or args.closed_loop]
-    notebooks = [p for p in NOTEBOOKS if notebook_metadata(p).get("study_part") in parts]
-    for part in parts:  # a part no notebook computes would be verified by nothing
-        if not any(notebook_metadata(p).get("study_part") == part for p in notebooks):
-            raise SystemExit(f"verify: no notebook declares the study's {part} part (metadata \"kmpc\": "
-                             f"{{\"study_part\": \"{part}\"}}); nothing could show that its stages compute the same")
     new = [st for st in changed if st not in made]  # no record names their code: re-made, compared, recorded first
     print(f"verify: the code of stages {', '.join(changed)} differs from the study's" + (
           f" (stages {', '.join(new)}: newer than its records)" if new else "") + "; re-making seed 0 with notebooks "
