@@ -10,19 +10,22 @@ and stacks the result, so ``f(x, u)`` works on a numpy array ``(..., nx)``, a to
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 
-import casadi as ca
 import numpy as np
-import torch
 
 from ..params import CaseStudy
 
 
 def _backend(x):
-    if isinstance(x, torch.Tensor):
+    """The math module of ``x``: torch or CasADi (imported wherever a value of theirs exists), else numpy. Neither
+    is imported here, so that naming a case study (its config, its stage keys) loads neither."""
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(x, torch.Tensor):
         return torch
-    if isinstance(x, (ca.SX, ca.MX, ca.DM)):
+    ca = sys.modules.get("casadi")
+    if ca is not None and isinstance(x, (ca.SX, ca.MX, ca.DM)):
         return ca
     return np
 
@@ -75,6 +78,7 @@ class System:
         """Continuous dynamics ``xdot``; ``which`` is ``'nominal'``, ``'true'`` or a parameter dict."""
         p = self._params(which)
         xp = _backend(x)
+        ca, torch = sys.modules.get("casadi"), sys.modules.get("torch")
         if xp is ca:
             x = ca.vec(x) if not isinstance(x, ca.DM) else x
             xs = [x[i] for i in range(self.nx)]

@@ -1,10 +1,10 @@
-"""``python -m kmpc clean``: remove the stage-cache entries (:mod:`kmpc.study.stages`) that no current key names:
-those of code, parameters, profiles or seeds that changed."""
+"""``python -m kmpc clean``: remove the stage-cache entries (:mod:`kmpc.study.stages`, keyed by :mod:`kmpc.study.keys`)
+that no current key names: those of code, parameters, profiles or seeds that changed."""
 from __future__ import annotations
 
 from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, STUDY_DEFAULT, get_profile, study_profile
 from ..systems import SYSTEMS, make_system
-from .stages import STAGES, stage_key
+from .keys import STAGES, stage_key
 
 
 def current_cache_keys(profile):

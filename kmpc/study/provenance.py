@@ -13,11 +13,11 @@ from .report import figures_dir, load_results, setup_of
 
 
 def seed_provenance(prof):
-    """``{system: {stage: {"key", "setup", "code"}}}`` (:func:`kmpc.study.stages.provenance`) of every system under
+    """``{system: {stage: {"key", "setup", "code"}}}`` (:func:`kmpc.study.keys.provenance`) of every system under
     ``prof``: what a seed's results record of the code, parameters and sizes that made them."""
     from ..systems import SYSTEMS, make_system
-    from . import stages
-    return {s: stages.provenance(make_system(s), prof) for s in SYSTEMS}
+    from . import keys  # the keys without the stages' code: no torch, CasADi or python-control loaded
+    return {s: keys.provenance(make_system(s), prof) for s in SYSTEMS}
 
 
 def made_by_this_code(prof):
@@ -49,5 +49,5 @@ def made_here(prof):
     its stage cache. A run that was interrupted resumes after the seeds it made; on a fresh clone the committed seeds
     are reproduced."""
     from ..systems import SYSTEMS, make_system
-    from . import stages
-    return all(stages.cache_path(make_system(s), st, prof).exists() for s in SYSTEMS for st in stages.RECORDED)
+    from . import keys
+    return all(keys.cache_path(make_system(s), st, prof).exists() for s in SYSTEMS for st in keys.RECORDED)

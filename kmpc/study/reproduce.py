@@ -188,8 +188,8 @@ def run_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
         stages_seconds = prefetch(prof, notebooks, staging)
         times = execute_all(prof, notebooks, staging, cell_timeout)
         wall = time.time() - t0
-        from . import stages  # loaded by seed_provenance above: the code this run started with
-        changed = stages.code_changed()
+        from . import keys  # loaded by seed_provenance above: the code this run started with
+        changed = keys.code_changed()
         if changed or seed_provenance(prof) != made_by:
             what = f"the code of stages {', '.join(changed)} on disk is not the code it started with" if changed \
                 else "its stage keys differ before and after"
@@ -209,9 +209,9 @@ def run_seed(prof, notebooks, partial=False, cell_timeout=CELL_TIMEOUT):
 
 
 def code_digests(prof):
-    """``{stage: digest}`` the stage keys of ``prof``'s run are made of (:func:`kmpc.study.stages.code_digest`)."""
-    from . import stages
-    return {st: stages.code_digest(st, prof.name) for st in stages.STAGES}
+    """``{stage: digest}`` the stage keys of ``prof``'s run are made of (:func:`kmpc.study.keys.code_digest`)."""
+    from . import keys
+    return {st: keys.code_digest(st, prof.name) for st in keys.STAGES}
 
 
 def stage(prof, partial, root=STAGING):
