@@ -10,10 +10,14 @@ from .cpu import machine
 from .profiles import get_profile
 
 
+LIBRARIES = ("casadi", "control", "numpy", "scipy", "torch", "torchdiffeq")
+
+
 def versions():
-    import casadi, control, numpy, scipy, torch, torchdiffeq  # noqa: E401
-    return {m.__name__: m.__version__ for m in (casadi, control, numpy, scipy, torch, torchdiffeq)} | {
-        "python": platform.python_version()}
+    """The versions of the libraries the stages run, as their installed distributions say (without importing them:
+    every notebook that records a result calls this, and importing torch and python-control takes seconds)."""
+    from importlib.metadata import version
+    return {name: version(name) for name in LIBRARIES} | {"python": platform.python_version()}
 
 
 def clean(v):

@@ -213,6 +213,32 @@ def test_a_running_process_keys_the_code_it_loaded_and_names_an_edit_since(tmp_p
     assert sorted(fresh) == sorted(ALL + ["prediction"]) and all(fresh[st] != r["keys"][st] for st in fresh)
 
 
+# what a command that names stages and records results loads: the keys and the versions, then the stages themselves
+LIGHT = """
+import json, sys
+from kmpc.profiles import get_profile
+from kmpc.results import versions
+from kmpc.study.provenance import seed_provenance
+prof = get_profile("paper")
+named, recorded = seed_provenance(prof), versions()
+loaded = sorted(m for m in ("torch", "casadi", "control", "matplotlib", "scipy") if m in sys.modules)
+import casadi, control, numpy, scipy, torch, torchdiffeq
+from kmpc.study import stages
+from kmpc.systems import SYSTEMS, make_system
+print(json.dumps(dict(loaded=loaded, same_keys=named == {s: stages.provenance(make_system(s), prof) for s in SYSTEMS},
+                      same_versions=all(recorded[m.__name__] == m.__version__
+                                        for m in (casadi, control, numpy, scipy, torch, torchdiffeq)))))
+"""
+
+
+def test_naming_the_stages_and_recording_load_no_numeric_library():
+    """``reproduce`` decides which seeds this code made, and every notebook records its results, without loading
+    torch, CasADi, python-control, matplotlib or scipy (seconds a process); the keys are those of the stages
+    themselves, and the recorded versions those of the libraries the stages run."""
+    r, _ = run(ROOT, LIGHT)
+    assert r == dict(loaded=[], same_keys=True, same_versions=True), r
+
+
 # every stage's key for every system, and each digested file's path relative to the package
 KEYS = """
 import json

@@ -24,7 +24,7 @@ import time
 
 from ..cpu import machine
 from ..profiles import PROFILES, ROOT, STUDY_DEFAULT, get_profile
-from ..results import describe_moved, load
+from ..results import describe_moved, load, versions
 from . import code_keys
 from .reproduce import remake_and_compare
 from .runner import CELL_TIMEOUT
@@ -83,22 +83,19 @@ def changed_stages(prof):
 
 
 MEMO = ROOT / "build" / "regression_chain.json"  # the chain's last pass: what it ran on, and when
-LIBRARIES = ("casadi", "control", "numpy", "scipy", "torch", "torchdiffeq")
 
 
 def chain_conditions():
     """What the regression chain's numbers depend on: the package's code by meaning (every Python and C file: a
     comment or a docstring moves nothing), the stored references' bytes, the libraries' versions, the Python and
     the machine (:func:`kmpc.cpu.machine`: the CPU, its pinned numeric paths, the compiled code's target)."""
-    import importlib.metadata
-    import platform
     from .regression import CHAIN, DATA
     package = ROOT / "kmpc"
     files = sorted(p for p in package.rglob("*") if p.suffix in (".py", ".c", ".h") and "__pycache__" not in p.parts)
     references = {n: hashlib.sha256((DATA / f"regression_{n}.json").read_bytes()).hexdigest()
                   if (DATA / f"regression_{n}.json").exists() else None for n in CHAIN}
-    return dict(code=code_keys.digest(files, package, []), references=references, python=platform.python_version(),
-                libraries={m: importlib.metadata.version(m) for m in LIBRARIES}, machine=machine())
+    return dict(code=code_keys.digest(files, package, []), references=references, libraries=versions(),
+                machine=machine())
 
 
 def regression():
