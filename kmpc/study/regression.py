@@ -8,17 +8,8 @@ import json
 from dataclasses import replace
 
 import numpy as np
-import torch
 
-from ..casadi_bridge import wide_mlp
-from ..ensemble import adam_weights, exact_weights, gram
-from ..knode import make_ensemble, train
-from ..metrics import prediction_mse
-from ..nmpc import PredictionModel
 from ..profiles import ROOT
-from ..simulation import closed_loop, controller, run_task
-from ..systems import make_system
-from .stages import holdout_predictions
 
 DATA = ROOT / "tests" / "data"  # the references, beside the test that checks them
 RTOL, ATOL = 1e-7, 1e-12
@@ -29,6 +20,16 @@ CHAIN = dict(pendulum=dict(duration=1.0, widths=(8, 16, 24), epochs=3, weight_ep
 
 def chain(system_name, seed=0):
     """The regression chain's numbers, as a flat dict of lists."""
+    import torch
+
+    from ..casadi_bridge import wide_mlp
+    from ..ensemble import adam_weights, exact_weights, gram
+    from ..knode import make_ensemble, train
+    from ..metrics import prediction_mse
+    from ..nmpc import PredictionModel
+    from ..simulation import closed_loop, controller, run_task
+    from ..systems import make_system
+    from .stages import holdout_predictions
     c = CHAIN[system_name]
     system = make_system(system_name)
     rng = np.random.default_rng([seed, 77])

@@ -64,7 +64,7 @@ def changed_stages(prof):
     code that made ``prof``'s committed results (with those newer than its records: not in ``made``), those whose
     maker the records cannot name, and ``{stage: the study's digest}``."""
     from ..systems import SYSTEMS
-    from . import stages
+    from . import keys as stages  # the keys alone: nothing to re-make loads no numeric library
     done = load(prof)
     recorded, made_by = done.get("provenance", {}), done.get("code_digests", {})
     if not recorded:
@@ -170,9 +170,9 @@ def main(args):
                              f"{n} result leaves bitwise equal (times aside); the regression chain" + (
                                  "" if prof.name == "paper" else f" (the {prof.name} profile)"),
                     cpu=machine(), date=datetime.datetime.now().isoformat(timespec="seconds"))
-    from . import stages
+    from . import keys
     path = code_keys.equivalences_path(prof.name)
-    own = {st: stages._source_digest(stages.STAGES[st]) for st in checked}
+    own = {st: keys._source_digest(keys.STAGES[st]) for st in checked}
     code_keys.record_equivalences([(st, own[st], made.get(st, own[st]), evidence) for st in checked], path)
     shutil.rmtree(FOLDER, ignore_errors=True)
     left = [st for st in changed if st not in checked]
