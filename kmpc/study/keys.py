@@ -2,9 +2,9 @@
 (:func:`stage_key`, :func:`provenance`, :func:`cache_path`).
 
 Kept apart from :mod:`kmpc.study.stages` so that a command that only names stages (``reproduce`` deciding which
-seeds this code made, ``report`` pooling them) loads neither torch nor python-control nor CasADi: it reads the
-stages' code as text (:mod:`kmpc.study.code_keys`), the settings as values. :mod:`kmpc.study.stages` re-exports
-every name here.
+seeds this code made, ``clean``, ``verify`` finding which stages changed) loads neither torch nor python-control
+nor CasADi: it reads the stages' code as text (:mod:`kmpc.study.code_keys`), the settings as values.
+:mod:`kmpc.study.stages` re-exports the names its users reach through it.
 """
 from __future__ import annotations
 

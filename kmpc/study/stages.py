@@ -28,10 +28,9 @@ from ..profiles import get_profile
 from ..progress import progress
 from ..simulation import controller, run_task
 from ..systems import make_system
-from . import code_keys  # noqa: F401 (stages.code_keys, as before)
-from .keys import (PACKAGE, RECORDED, SIMULATION_CODE, STAGE, STAGES, StageSpec, _canon, _LOADED,  # noqa: F401
-                   _source_digest, _source_files, cache_path, code_changed, code_digest, code_key, provenance,
-                   stage_key)
+# the keys (kmpc.study.keys), under the names the package and its tests reach them by here
+from .keys import (PACKAGE, STAGE, STAGES, _canon, _source_files, cache_path, code_changed,  # noqa: F401
+                   provenance, stage_key)
 from .cluster import run_tasks
 
 # stages computed in this process, in order: (system name, stage) (the cache tests read it)

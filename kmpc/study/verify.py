@@ -34,7 +34,7 @@ FOLDER = ROOT / "build" / "verify"
 PREDICTION_STAGES = ("data", "ensemble", "weights", "test", "prediction")  # what the study's prediction part computes
 
 
-def study_digests(recorded, stages, table, made_by=None):
+def study_digests(recorded, keys, table, made_by=None):
     """``{stage: digest}``: for each stage, the digest the study's recorded code keys (``recorded``, one system's
     ``{stage: {"code": ...}}``) were made of, among the digests the equivalences know and this code's own; a stage
     whose key matches none is left out (its maker cannot be named). ``table``: the equivalences that hold;
@@ -42,18 +42,18 @@ def study_digests(recorded, stages, table, made_by=None):
     provenance names (``recorded=False``) is found by ``made_by`` alone, else by the first code the equivalences
     record for it (:func:`kmpc.study.code_keys.first_code`), else left out: it is newer than the study's records."""
     out, made_by = {}, made_by or {}
-    for st, spec in stages.STAGES.items():  # upstream first (the table's order)
+    for st, spec in keys.STAGES.items():  # upstream first (the table's order)
         if not spec.recorded:
             made = made_by.get(st) or code_keys.first_code(st, table)
             if made is not None:
                 out[st] = code_keys.canonical(st, made, table)
             continue
-        own = stages._source_digest(spec)
+        own = keys._source_digest(spec)
         candidates = {own, code_keys.canonical(st, own, table)} | set(table.get(st, {})) | \
             {r["same_as"] for r in table.get(st, {}).values()} | ({made_by[st]} if st in made_by else set())
         upstream = [recorded.get(u, {}).get("code") for u in spec.upstream]
         for c in sorted(candidates):
-            if stages.code_key(st, c, upstream) == recorded.get(st, {}).get("code"):
+            if keys.code_key(st, c, upstream) == recorded.get(st, {}).get("code"):
                 out[st] = code_keys.canonical(st, c, table)
                 break
     return out
@@ -64,7 +64,7 @@ def changed_stages(prof):
     code that made ``prof``'s committed results (with those newer than its records: not in ``made``), those whose
     maker the records cannot name, and ``{stage: the study's digest}``."""
     from ..systems import SYSTEMS
-    from . import keys as stages  # the keys alone: nothing to re-make loads no numeric library
+    from . import keys  # the keys alone: a verify with nothing to re-make loads no numeric library
     done = load(prof)
     recorded, made_by = done.get("provenance", {}), done.get("code_digests", {})
     if not recorded:
@@ -72,13 +72,13 @@ def changed_stages(prof):
     changed, unknown = set(), set()
     table = code_keys.equivalences(prof.name)
     for system in SYSTEMS:
-        made = study_digests(recorded.get(system, {}), stages, table, made_by)
-        for st, spec in stages.STAGES.items():
+        made = study_digests(recorded.get(system, {}), keys, table, made_by)
+        for st, spec in keys.STAGES.items():
             if st not in made:
                 (unknown if spec.recorded else changed).add(st)
-            elif stages.code_digest(st, prof.name) != made[st]:
+            elif keys.code_digest(st, prof.name) != made[st]:
                 changed.add(st)
-    order = list(stages.STAGES)
+    order = list(keys.STAGES)
     return sorted(changed, key=order.index), sorted(unknown, key=order.index), made
 
 
@@ -112,7 +112,7 @@ def regression():
     ok, lines, bitwise_all = True, [], True
     for name in CHAIN:
         bitwise, moved = compare(name)
-        bitwise_all &= bitwise and not moved
+        bitwise_all &= bitwise
         if moved:
             ok = False
             lines.append(f"regression chain, {name}: moved beyond its tolerance:\n  " + "\n  ".join(moved))
