@@ -20,9 +20,12 @@ x = stages.training_data(make_system("pendulum"))["train"][0]
 record("D", dict(total=float(x.sum()), n=len(x)))"""
 KEYS = """import json
 from kmpc.profiles import get_profile
-from kmpc.study import stages
+from kmpc.study import keys
 from kmpc.systems import make_system
-print(json.dumps({st: stages.stage_key(make_system("pendulum"), st, get_profile("quick"), "code") for st in stages.STAGES}))"""
+print(json.dumps({st: keys.stage_key(make_system("pendulum"), st, get_profile("quick"), "code") for st in keys.STAGES}))"""
+# kmpc modules that compute none of the regression chain's numbers: the command's and the stages' machinery (the
+# chain calls kmpc.study.stages' functions regression.STAGE_FUNCTIONS alone), progress bars, result files
+NOT_COMPUTING = {"kmpc.progress", "kmpc.study.cluster", "kmpc.study.code_keys", "kmpc.study.keys", "kmpc.study.stages"}
 
 
 @pytest.fixture
@@ -63,6 +66,11 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     assert run.returncode == 0 and "every stage's code is the study's" in run.stdout, run.stdout + run.stderr
     assert "regression chain, pendulum: bitwise the stored references\n" in run.stdout
     assert (repo / "build" / "regression_chain.json").exists(), "the chain's pass is kept with what it ran on"
+    from kmpc.study.regression import CODE
+    loaded = json.loads((repo / "build" / "regression_chain.json").read_text())["loaded"]
+    runs = lambda m: any(f"{m}/".replace(".", "/").startswith(f"kmpc/{c}/") for c in CODE)
+    assert not [m for m in loaded if not runs(m) and m not in NOT_COMPUTING], \
+        "the chain loads kmpc code its pass is not kept by: add it to kmpc.study.regression.CODE"
 
     # a seed whose records predate a stage (the prediction study's, which no provenance names): that stage is re-made
     # and compared, and its code recorded as the study's first code for it; then nothing is left to re-make
@@ -121,6 +129,7 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
          "duration = 0.9 * c.duration * prof.data_duration_scale / c.runs")
     run = kmpc(repo, "verify", "--profile", "quick")
     assert run.returncode != 0 and "result leaves of seed 0 moved" in run.stderr, run.stdout + run.stderr
+    assert "not re-run" in run.stdout, "a function the chain does not run: its pass stands"
     assert "  D/total: " in run.stderr and "  D/n: " in run.stderr and "reproduce --next" in run.stderr
     assert (repo / "build" / "quick" / "equivalent_code.json").read_bytes() == recorded
 

@@ -16,6 +16,12 @@ RTOL, ATOL = 1e-7, 1e-12
 # small sizes so that the chain takes seconds; the settings are otherwise the case study's own
 CHAIN = dict(pendulum=dict(duration=1.0, widths=(8, 16, 24), epochs=3, weight_epochs=50, mpc_steps=5),
              quadrotor=dict(duration=1.5, widths=(4, 8), epochs=3, weight_epochs=50, mpc_steps=4))
+# the code the chain runs (verify keeps its pass while this code is the same by meaning): kmpc modules and
+# sub-packages, and the functions of kmpc.study.stages it calls; tests/test_verify.py checks that every kmpc module
+# the chain loads is one of these or computes nothing of its numbers (progress bars, the stages' key machinery)
+CODE = ("systems", "cases", "params", "profiles", "plant", "native", "simulation", "nmpc", "stability",
+        "casadi_bridge", "cpu", "knode", "ensemble", "metrics", "stats", "study/regression")
+STAGE_FUNCTIONS = ("holdout_predictions",)
 
 
 def chain(system_name, seed=0):

@@ -1,7 +1,8 @@
 """``python -m kmpc verify``: show that changed code still computes the published study, instead of re-running it.
 
 1. The regression chain (:mod:`kmpc.study.regression`) against its stored references (not re-run where it passed
-   bitwise before under the same code by meaning, references, libraries and machine: ``build/regression_chain.json``).
+   bitwise before under the same code it runs (by meaning), references, libraries and machine:
+   ``build/regression_chain.json``).
 2. Which stages' code differs by meaning from the code that made the study (seed 0's recorded provenance, and its
    ``code_digests`` for a stage no provenance names: the prediction study's), each found through the recorded
    equivalences (:mod:`kmpc.study.code_keys`). A stage newer than seed 0's records counts as changed.
@@ -20,6 +21,7 @@ import datetime
 import hashlib
 import json
 import shutil
+import sys
 import time
 
 from ..cpu import machine
@@ -86,16 +88,19 @@ MEMO = ROOT / "build" / "regression_chain.json"  # the chain's last pass: what i
 
 
 def chain_conditions():
-    """What the regression chain's numbers depend on: the package's code by meaning (every Python and C file: a
-    comment or a docstring moves nothing), the stored references' bytes, the libraries' versions, the Python and
-    the machine (:func:`kmpc.cpu.machine`: the CPU, its pinned numeric paths, the compiled code's target)."""
-    from .regression import CHAIN, DATA
+    """What the regression chain's numbers depend on: the code it runs by meaning (:data:`kmpc.study.regression.CODE`
+    and the stage functions it calls: a comment or a docstring moves nothing, nor an edit of code it does not run),
+    the stored references' bytes, the libraries' versions, the Python and the machine (:func:`kmpc.cpu.machine`: the
+    CPU, its pinned numeric paths, the compiled code's target)."""
+    from .keys import STAGES_MODULE, _source_files
+    from .regression import CHAIN, CODE, DATA, STAGE_FUNCTIONS
     package = ROOT / "kmpc"
-    files = sorted(p for p in package.rglob("*") if p.suffix in (".py", ".c", ".h") and "__pycache__" not in p.parts)
+    functions = code_keys.function_meanings(STAGES_MODULE)
+    code = code_keys.digest([p for m in CODE for p in _source_files(m) if p.suffix in (".py", ".c", ".h")], package,
+                            [functions.get(f) for f in STAGE_FUNCTIONS])
     references = {n: hashlib.sha256((DATA / f"regression_{n}.json").read_bytes()).hexdigest()
                   if (DATA / f"regression_{n}.json").exists() else None for n in CHAIN}
-    return dict(code=code_keys.digest(files, package, []), references=references, libraries=versions(),
-                machine=machine())
+    return dict(code=code, references=references, libraries=versions(), machine=machine())
 
 
 def regression():
@@ -108,6 +113,7 @@ def regression():
         return True, [f"regression chain, {name}: bitwise the stored references (an earlier verify ran it on "
                       f"{memo['date']} under the same code, references, libraries and machine: not re-run)"
                       for name in CHAIN]
+    before = set(sys.modules)
     from .regression import compare
     ok, lines, bitwise_all = True, [], True
     for name in CHAIN:
@@ -122,7 +128,9 @@ def regression():
     MEMO.unlink(missing_ok=True)
     if bitwise_all:
         MEMO.parent.mkdir(parents=True, exist_ok=True)
-        MEMO.write_text(json.dumps(dict(conditions=conditions, date=datetime.datetime.now().isoformat(
+        # the kmpc modules the chain loaded (beside verify's own): tests/test_verify.py checks them against its CODE
+        loaded = sorted(m for m in set(sys.modules) - before if m.startswith("kmpc."))
+        MEMO.write_text(json.dumps(dict(conditions=conditions, loaded=loaded, date=datetime.datetime.now().isoformat(
             timespec="seconds")), indent=1, sort_keys=True) + "\n")
     return ok, lines
 
