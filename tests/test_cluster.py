@@ -1,4 +1,5 @@
-"""Closed-loop runs on a Dask cluster give the same numbers as on local processes; local workers run one BLAS thread."""
+"""Closed-loop runs on a Dask cluster give the same numbers as on local processes; local workers run one BLAS thread;
+a worker that dies or a task that fails stops the run with its error, the other tasks stopped, never waited for."""
 import os
 
 import numpy as np
@@ -45,3 +46,53 @@ def test_local_workers_run_one_blas_thread_and_the_parent_keeps_its_environment(
     monkeypatch.delenv(SCHEDULER_VAR, raising=False)
     assert run_tasks(_blas_threads, [0, 1], processes=2) == ["1", "1"]
     assert "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+def _dies_fails_or_hangs(args):
+    import os
+    import signal
+    import time
+
+    what, folder = args
+    while what != "hangs" and not any(folder.glob("*.pid")):  # the hanging task first, so that it has a worker
+        time.sleep(0.05)
+    if what == "dies":
+        os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer would
+    if what == "fails":
+        raise ValueError("this task failed")
+    (folder / f"{os.getpid()}.pid").write_text("")  # a task that would run for an hour
+    time.sleep(3600)
+
+
+@pytest.fixture
+def hang_guard():
+    """A test that would otherwise wait forever fails after five minutes (the old pool waited for a dead worker)."""
+    import signal
+
+    def stuck(*_):
+        raise AssertionError("run_tasks still waits after 300 s")
+
+    old = signal.signal(signal.SIGALRM, stuck)
+    signal.alarm(300)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)
+
+
+@pytest.mark.parametrize("what, error", [("dies", "worker process of the tasks died .*run the command again"),
+                                         ("fails", "this task failed")])
+def test_a_worker_that_dies_or_a_task_that_fails_stops_the_run_and_says_so(what, error, tmp_path, monkeypatch,
+                                                                           hang_guard):
+    import os
+
+    monkeypatch.delenv(SCHEDULER_VAR, raising=False)
+    exc = RuntimeError if what == "dies" else ValueError
+
+    tasks = [("hangs", tmp_path), (what, tmp_path), ("hangs", tmp_path)]
+    with pytest.raises(exc, match=error):
+        run_tasks(_dies_fails_or_hangs, tasks, processes=2)
+    pids = [int(p.stem) for p in tmp_path.glob("*.pid")]
+    assert pids, "the hanging task ran"
+    for pid in pids:  # its worker was stopped and reaped, not waited for
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)

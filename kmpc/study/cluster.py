@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 
 from ..progress import progress
@@ -39,22 +41,36 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None, each=None):
     tasks = list(tasks)
     scheduler = scheduler_address() if scheduler is None else scheduler
     if scheduler is None:
-        out = [None] * len(tasks)
-        with environment(ONE_THREAD), mp.get_context("spawn").Pool(processes) as pool:
-            for i, value in progress(pool.imap_unordered(_indexed, [(fn, i, t) for i, t in enumerate(tasks)]),
-                                     total=len(tasks), desc=desc):
-                out[i] = value
-                if each is not None:
-                    each(value)
+        out, ended = [None] * len(tasks), 0
+        with environment(ONE_THREAD):  # the workers start as the tasks are submitted
+            pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"))
+            try:
+                futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
+                for fut in progress(as_completed(futures), total=len(tasks), desc=desc):
+                    out[futures[fut]] = value = fut.result()
+                    ended += 1
+                    if each is not None:
+                        each(value)
+            except BrokenProcessPool as err:  # a worker killed (a signal, the out-of-memory killer): never wait
+                _stop(pool)
+                raise RuntimeError(
+                    f"a worker process of {desc or 'the tasks'} died before its task ended (killed by a signal or "
+                    f"the out-of-memory killer?), after {ended} of {len(tasks)} tasks had ended. Free memory or run "
+                    "fewer processes, then run the command again (what it stored is kept)") from err
+            except BaseException:  # a task's error or an interrupt: stop the other tasks instead of waiting for them
+                _stop(pool)
+                raise
+            pool.shutdown()
         return out
-    from distributed import Client, as_completed
+    from distributed import Client
+    from distributed import as_completed as dask_completed
 
     client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
     try:
         futures = client.map(fn, tasks, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
         out = [None] * len(tasks)
-        for fut in progress(as_completed(futures), total=len(tasks), desc=desc + " (dask)"):
+        for fut in progress(dask_completed(futures), total=len(tasks), desc=desc + " (dask)"):
             out[index[fut.key]] = value = fut.result()
             if each is not None:
                 each(value)
@@ -79,6 +95,12 @@ def environment(values):
                 os.environ[k] = v
 
 
-def _indexed(args):
-    fn, i, task = args
-    return i, fn(task)
+def _stop(pool):
+    """Stop the executor ``pool`` now: its pending tasks cancelled, its worker processes terminated."""
+    workers = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for w in workers:
+        if w.is_alive():
+            w.terminate()
+    for w in workers:
+        w.join()
