@@ -60,27 +60,31 @@ def _dies_fails_or_hangs(args):
         os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer would
     if what == "fails":
         raise ValueError("this task failed")
-    (folder / f"{os.getpid()}.pid").write_text("")  # a task that would run for an hour
-    time.sleep(3600)
+    (folder / f"{os.getpid()}.pid").write_text("")  # a task that never ends
+    while True:
+        time.sleep(1)
 
 
 @pytest.fixture
 def hang_guard():
-    """A test that would otherwise wait forever fails after five minutes (the old pool waited for a dead worker)."""
+    """Not a bound on the outcome (a run_tasks that waits never ends: the hanging task never does), a guard for CI: a
+    test that would wait forever fails after ten minutes instead (the old pool waited for a dead worker)."""
     import signal
 
     def stuck(*_):
-        raise AssertionError("run_tasks still waits after 300 s")
+        raise AssertionError("run_tasks still waits after 600 s: it waits for a task that never ends")
 
     old = signal.signal(signal.SIGALRM, stuck)
-    signal.alarm(300)
+    signal.alarm(600)
     yield
     signal.alarm(0)
     signal.signal(signal.SIGALRM, old)
 
 
-@pytest.mark.parametrize("what, error", [("dies", "worker process of the tasks died .*run the command again"),
-                                         ("fails", "this task failed")])
+@pytest.mark.parametrize("what, error", [
+    ("dies", r"worker process of the tasks died before its task ended, after 0 of 3 tasks had ended \(the workers' "
+             r"exit codes .*run the command again"),
+    ("fails", "this task failed")])
 def test_a_worker_that_dies_or_a_task_that_fails_stops_the_run_and_says_so(what, error, tmp_path, monkeypatch,
                                                                            hang_guard):
     import os

@@ -139,3 +139,34 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     assert run.returncode != 0 and "verify: the regression chain moved" in run.stderr, run.stdout + run.stderr
     assert "moved beyond its tolerance" in run.stdout and "re-making seed 0" not in run.stdout
     assert not (repo / "build" / "regression_chain.json").exists(), "a chain that moved leaves no pass behind"
+
+
+CONDITIONS = "from kmpc.study.verify import chain_conditions; print(chain_conditions()['code'])"
+
+
+def test_the_chains_pass_follows_the_code_it_runs_and_only_that(repo):
+    """What the chain's pass is kept by (no chain run): the stage functions it calls and what they call, stages.py's
+    statements outside its functions; not a stage function it never reaches."""
+    import ast
+
+    from kmpc.study.regression import STAGE_FUNCTIONS
+    tree = ast.parse((REPO / "kmpc" / "study" / "regression.py").read_text())
+    (chain,) = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "chain"]
+    imported = {a.name for n in ast.walk(chain) if isinstance(n, ast.ImportFrom) and n.module == "stages"
+                for a in n.names}
+    assert imported == set(STAGE_FUNCTIONS), "chain() imports from kmpc.study.stages what STAGE_FUNCTIONS names"
+
+    def code():
+        return subprocess.run([sys.executable, "-c", CONDITIONS], cwd=repo, env=dict(os.environ, PYTHONPATH=str(repo)),
+                              capture_output=True, text=True, check=True).stdout
+    stages_py = repo / "kmpc" / "study" / "stages.py"
+    first = code()
+    edit(stages_py, "duration = c.duration * prof.data_duration_scale / c.runs",
+         "duration = 0.9 * c.duration * prof.data_duration_scale / c.runs")
+    assert code() == first, "training_data: a stage function the chain does not reach"
+    edit(stages_py, "        return one_step(system, ens, x, u, system.dt).numpy(), xn.numpy()",
+         "        return one_step(system, ens, x, u, 0.5 * system.dt).numpy(), xn.numpy()")
+    second = code()
+    assert second != first, "holdout_predictions: the chain calls it"
+    edit(stages_py, "\nCOMPUTED = []\n", "\nCOMPUTED = []\ntorch.set_default_dtype(torch.float64)\n")
+    assert code() != second, "a statement outside the functions runs when the chain imports stages.py"

@@ -51,16 +51,18 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None, each=None):
                     ended += 1
                     if each is not None:
                         each(value)
+                pool.shutdown()
             except BrokenProcessPool as err:  # a worker killed (a signal, the out-of-memory killer): never wait
-                _stop(pool)
+                codes = _stop(pool)
                 raise RuntimeError(
-                    f"a worker process of {desc or 'the tasks'} died before its task ended (killed by a signal or "
-                    f"the out-of-memory killer?), after {ended} of {len(tasks)} tasks had ended. Free memory or run "
-                    "fewer processes, then run the command again (what it stored is kept)") from err
+                    f"a worker process of {desc or 'the tasks'} died before its task ended, after {ended} of "
+                    f"{len(tasks)} tasks had ended (the workers' exit codes {', '.join(codes)}: a negative code is the "
+                    "signal that ended a worker, -9 the SIGKILL that the out-of-memory killer sends, -15 the SIGTERM "
+                    "that stops the others). Free memory or run fewer processes, then run the command again (what "
+                    "it stored is kept)") from err
             except BaseException:  # a task's error or an interrupt: stop the other tasks instead of waiting for them
                 _stop(pool)
                 raise
-            pool.shutdown()
         return out
     from distributed import Client
     from distributed import as_completed as dask_completed
@@ -96,11 +98,16 @@ def environment(values):
 
 
 def _stop(pool):
-    """Stop the executor ``pool`` now: its pending tasks cancelled, its worker processes terminated."""
-    workers = list((getattr(pool, "_processes", None) or {}).values())
+    """Stop the executor ``pool`` now: its pending tasks cancelled, its worker processes terminated (killed if they
+    outlive the request); returns the workers' exit codes as text ("?" where the pool's own thread reaped it first)."""
+    workers = list(pool._processes.values())  # a private attribute: on a Python that renames it this fails loudly
     pool.shutdown(wait=False, cancel_futures=True)
     for w in workers:
         if w.is_alive():
             w.terminate()
     for w in workers:
-        w.join()
+        w.join(5)
+        if w.is_alive():  # a task that ignores SIGTERM
+            w.kill()
+            w.join()
+    return ["?" if w.exitcode is None else str(w.exitcode) for w in workers]

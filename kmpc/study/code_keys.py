@@ -109,6 +109,32 @@ def function_meanings(path):
     return dict(_MEANINGS[memo])
 
 
+def module_level_meaning(path):
+    """The meaning of the Python file at ``path`` without its top-level functions: its imports, assignments and other
+    statements, which run whenever it is imported (``None`` if it does not parse)."""
+    try:
+        tree = ast.parse(path.read_text())
+    except SyntaxError:
+        return None
+    tree.body = [n for n in tree.body if not isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]
+    return python_meaning(ast.unparse(tree))
+
+
+def reached_functions(path, names):
+    """``names`` and, transitively, every top-level function of the Python file at ``path`` that their bodies name,
+    in sorted order (the functions a call of ``names`` can run in that file)."""
+    tree = ast.parse(path.read_text())
+    defs = {n.name: n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    todo, seen = list(names), set()
+    while todo:
+        name = todo.pop()
+        if name in seen or name not in defs:
+            continue
+        seen.add(name)
+        todo.extend(n.id for n in ast.walk(defs[name]) if isinstance(n, ast.Name) and n.id in defs)
+    return sorted(seen)
+
+
 def digest(files, package, functions):
     """The digest of ``files`` (paths under ``package``, each with its path) and of ``functions`` (their
     meanings, in order)."""

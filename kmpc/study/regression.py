@@ -19,9 +19,9 @@ CHAIN = dict(pendulum=dict(duration=1.0, widths=(8, 16, 24), epochs=3, weight_ep
 # the code the chain runs (verify keeps its pass while this code is the same by meaning): kmpc modules and
 # sub-packages, and the functions of kmpc.study.stages it calls; tests/test_verify.py checks that every kmpc module
 # the chain loads is one of these or computes nothing of its numbers (progress bars, the stages' key machinery)
-CODE = ("systems", "cases", "params", "profiles", "plant", "native", "simulation", "nmpc", "stability",
+CODE = ("__init__", "systems", "cases", "params", "profiles", "plant", "native", "simulation", "nmpc", "stability",
         "casadi_bridge", "cpu", "knode", "ensemble", "metrics", "stats", "study/regression")
-STAGE_FUNCTIONS = ("holdout_predictions",)
+STAGE_FUNCTIONS = ("holdout_predictions",)  # chain() imports these from kmpc.study.stages (a test checks it)
 
 
 def chain(system_name, seed=0):

@@ -88,16 +88,18 @@ MEMO = ROOT / "build" / "regression_chain.json"  # the chain's last pass: what i
 
 
 def chain_conditions():
-    """What the regression chain's numbers depend on: the code it runs by meaning (:data:`kmpc.study.regression.CODE`
-    and the stage functions it calls: a comment or a docstring moves nothing, nor an edit of code it does not run),
+    """What the regression chain's numbers depend on: the code it runs by meaning (:data:`kmpc.study.regression.CODE`,
+    the stage functions it calls with those they call, and :mod:`kmpc.study.stages`' statements outside its functions,
+    which run when the chain imports it: a comment or a docstring moves nothing, nor an edit of code it does not run),
     the stored references' bytes, the libraries' versions, the Python and the machine (:func:`kmpc.cpu.machine`: the
     CPU, its pinned numeric paths, the compiled code's target)."""
     from .keys import STAGES_MODULE, _source_files
     from .regression import CHAIN, CODE, DATA, STAGE_FUNCTIONS
     package = ROOT / "kmpc"
     functions = code_keys.function_meanings(STAGES_MODULE)
-    code = code_keys.digest([p for m in CODE for p in _source_files(m) if p.suffix in (".py", ".c", ".h")], package,
-                            [functions.get(f) for f in STAGE_FUNCTIONS])
+    called = code_keys.reached_functions(STAGES_MODULE, STAGE_FUNCTIONS)  # and what those call in stages.py
+    code = code_keys.digest([p for m in CODE for p in _source_files(m) if "__pycache__" not in p.parts], package,
+                            [functions.get(f) for f in called] + [code_keys.module_level_meaning(STAGES_MODULE)])
     references = {n: hashlib.sha256((DATA / f"regression_{n}.json").read_bytes()).hexdigest()
                   if (DATA / f"regression_{n}.json").exists() else None for n in CHAIN}
     return dict(code=code, references=references, libraries=versions(), machine=machine())
