@@ -93,13 +93,13 @@ def chain_conditions():
     which run when the chain imports it: a comment or a docstring moves nothing, nor an edit of code it does not run),
     the stored references' bytes, the libraries' versions, the Python and the machine (:func:`kmpc.cpu.machine`: the
     CPU, its pinned numeric paths, the compiled code's target)."""
-    from .keys import STAGES_MODULE, _source_files
+    from .keys import STAGES_MODULE, StageSpec, _source_digest
     from .regression import CHAIN, CODE, DATA, STAGE_FUNCTIONS
-    package = ROOT / "kmpc"
-    functions = code_keys.function_meanings(STAGES_MODULE)
-    called = code_keys.reached_functions(STAGES_MODULE, STAGE_FUNCTIONS)  # and what those call in stages.py
-    code = code_keys.digest([p for m in CODE for p in _source_files(m) if "__pycache__" not in p.parts], package,
-                            [functions.get(f) for f in called] + [code_keys.module_level_meaning(STAGES_MODULE)])
+    # digested as a stage's code is (the chain as a stage that reads no settings), and stages.py's statements outside
+    # its functions besides (no stage key reads them)
+    chain = StageSpec(CODE, tuple(code_keys.reached_functions(STAGES_MODULE, STAGE_FUNCTIONS)), (), ())
+    code = code_keys.digest([], ROOT / "kmpc", [_source_digest(chain, now=True),
+                                                code_keys.module_level_meaning(STAGES_MODULE)])
     references = {n: hashlib.sha256((DATA / f"regression_{n}.json").read_bytes()).hexdigest()
                   if (DATA / f"regression_{n}.json").exists() else None for n in CHAIN}
     return dict(code=code, references=references, libraries=versions(), machine=machine())
