@@ -100,3 +100,84 @@ def test_a_worker_that_dies_or_a_task_that_fails_stops_the_run_and_says_so(what,
     for pid in pids:  # its worker was stopped and reaped, not waited for
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+
+
+def _counted(args):
+    """``i * i``, a file for each time it ran; fails while a file ``fail_<i>`` exists (the task's arguments stay the
+    same)."""
+    i, tag, folder = args
+    (folder / f"ran_{i}_{len(list(folder.glob(f'ran_{i}_*')))}").write_text("")
+    if (folder / f"fail_{i}").exists():
+        raise ValueError(f"task {i} failed")
+    return i * i
+
+
+def test_in_a_journal_an_interrupted_run_resumes_with_the_tasks_it_had_ended(tmp_path, monkeypatch):
+    from kmpc.study.cluster import journal
+
+    monkeypatch.delenv(SCHEDULER_VAR, raising=False)
+    runs, book = tmp_path / "runs", tmp_path / "book"
+    runs.mkdir()
+    ran = lambda: sorted(p.name for p in runs.iterdir())
+    (runs / "fail_2").write_text("")
+    with journal(book), pytest.raises(ValueError, match="task 2 failed"):  # one worker: tasks 0 and 1 end first
+        run_tasks(_counted, [(i, None, runs) for i in range(4)], processes=1)
+    (runs / "fail_2").unlink()
+    assert len(list(book.glob("0_*.pkl"))) >= 2
+    before = set(ran())
+    seen = []
+    with journal(book):
+        out = run_tasks(_counted, [(i, None, runs) for i in range(4)], processes=1)
+        # a later call in the same journal has its own files
+        assert run_tasks(_counted, [(5, None, runs)], processes=1) == [25]
+    assert out == [0, 1, 4, 9]
+    assert "ran_0_1" not in ran() and "ran_1_1" not in ran()  # tasks 0 and 1 were taken from the journal
+    assert "ran_2_1" in ran()  # the failed task ran again
+    # the journal keys the tasks' arguments: other arguments run again, and so does a damaged file
+    with journal(book):
+        assert run_tasks(_counted, [(0, "other", runs)], processes=1) == [0]
+    assert "ran_0_1" in ran()
+    for p in book.glob("0_*.pkl"):
+        p.write_bytes(b"not a pickle")
+    with journal(book):
+        assert run_tasks(_counted, [(i, None, runs) for i in range(4)], each=seen.append, processes=1) == [0, 1, 4, 9]
+    assert sorted(seen) == [0, 1, 4, 9] and "ran_3_2" in ran()
+    assert before <= set(ran())
+    # outside a journal nothing is kept or taken
+    n = len(list(book.iterdir()))
+    assert run_tasks(_counted, [(i, None, runs) for i in range(2)], processes=1) == [0, 1]
+    assert len(list(book.iterdir())) == n
+
+
+def _task_names(_):
+    from kmpc.study.cluster import _Book, journal
+
+    with journal("unused"):
+        return _Book.open(stages._worker, tasks()).names
+
+
+def test_a_journal_names_the_closed_loop_tasks_the_same_in_every_process(monkeypatch):
+    """The names digest the pickled tasks: a process with another hash seed must find an earlier process's files."""
+    monkeypatch.delenv(SCHEDULER_VAR, raising=False)
+    here = _task_names(None)
+    monkeypatch.setenv("PYTHONHASHSEED", "12345")
+    assert run_tasks(_task_names, [0], processes=1) == [here]
+
+
+def test_a_stage_journals_its_tasks_and_removes_the_journal_once_it_is_stored(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    monkeypatch.delenv(SCHEDULER_VAR, raising=False)
+    runs, path = tmp_path / "runs", tmp_path / "cache" / "toy_stage.key.pkl"
+    runs.mkdir()
+    monkeypatch.setattr(stages, "cache_path", lambda *a: path)
+    system = SimpleNamespace(name="toy")
+    make = lambda: run_tasks(_counted, [(i, None, runs) for i in range(3)], processes=1)
+    (runs / "fail_1").write_text("")
+    with pytest.raises(ValueError, match="task 1 failed"):
+        stages._cached(None, system, "stage", make)
+    assert any(path.with_suffix(".partial").glob("0_0_*.pkl")) and not path.exists()
+    (runs / "fail_1").unlink()
+    assert stages._cached(None, system, "stage", make) == [0, 1, 4]
+    assert not (runs / "ran_0_1").exists()  # taken from the journal
+    assert path.exists() and not path.with_suffix(".partial").exists()

@@ -2,6 +2,8 @@
 that no current key names: those of code, parameters, profiles or seeds that changed."""
 from __future__ import annotations
 
+import shutil
+
 from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, STUDY_DEFAULT, get_profile, study_profile
 from ..systems import SYSTEMS, make_system
 from .keys import STAGES, stage_key
@@ -18,11 +20,13 @@ def clean_stale(profile, dry_run=False):
     if not folder.exists():
         return []
     keep = current_cache_keys(profile)
-    name_key = lambda p: p.name.split(".")[:2] if p.name.endswith(".pkl") else [None, None]
-    stale = sorted(p for p in folder.iterdir() if p.is_file() and keep.get(name_key(p)[0]) != name_key(p)[1])
+    # a stage's file (.pkl) and the journal of its interrupted run (.partial, kmpc.study.cluster.journal)
+    entry = lambda p: (p.is_file() and p.name.endswith(".pkl")) or (p.is_dir() and p.name.endswith(".partial"))
+    name_key = lambda p: p.name.split(".")[:2]
+    stale = sorted(p for p in folder.iterdir() if entry(p) and keep.get(name_key(p)[0]) != name_key(p)[1])
     if not dry_run:
         for p in stale:
-            p.unlink()
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
     return stale
 
 

@@ -7,8 +7,12 @@ same either way; only the wall time differs.
 """
 from __future__ import annotations
 
+import hashlib
 import multiprocessing as mp
 import os
+import pathlib
+import pickle
+import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
@@ -19,6 +23,7 @@ SCHEDULER_VAR = "KMPC_SCHEDULER"
 # one BLAS/OpenMP thread per worker: two workers with the default two threads each oversubscribe two
 # cores (measured: closed-loop runs 10 % faster in wall time, bitwise the same)
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+_JOURNALS = []  # the open journals (:func:`journal`), innermost last: [folder, run_tasks calls so far]
 
 
 def scheduler_address():
@@ -35,48 +40,70 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None, each=None):
     ``each``: called with each value as soon as its task ends (e.g. to store it), so that what is done
     survives a later task's failure or an interrupt.
 
+    Inside :func:`journal`, each task's value is also kept on disk as it ends, and a call that finds the values of
+    an earlier, interrupted call with the same tasks takes them instead of running those tasks again.
+
     ``scheduler``: a Dask scheduler address or a ``distributed.Client`` (default: ``$KMPC_SCHEDULER``,
     else ``processes`` local spawned processes; fork can deadlock on BLAS/torch threads).
     """
     tasks = list(tasks)
+    out = [None] * len(tasks)
+    book = _Book.open(fn, tasks)
+    kept = book.kept if book is not None else {}
+    for i, value in sorted(kept.items()):
+        out[i] = value
+        if each is not None:
+            each(value)
+    todo = [i for i in range(len(tasks)) if i not in kept]
+
+    def ended(i, value):
+        out[i] = value
+        if book is not None:
+            book.keep(i, value)
+        if each is not None:
+            each(value)
     scheduler = scheduler_address() if scheduler is None else scheduler
-    if scheduler is None:
-        out, ended = [None] * len(tasks), 0
-        with environment(ONE_THREAD):  # the workers start as the tasks are submitted
-            pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"))
-            try:
-                futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
-                for fut in progress(as_completed(futures), total=len(tasks), desc=desc):
-                    out[futures[fut]] = value = fut.result()
-                    ended += 1
-                    if each is not None:
-                        each(value)
-                pool.shutdown()
-            except BrokenProcessPool as err:  # a worker killed (a signal, the out-of-memory killer): never wait
-                codes = _stop(pool)
-                raise RuntimeError(
-                    f"a worker process of {desc or 'the tasks'} died before its task ended, after {ended} of "
-                    f"{len(tasks)} tasks had ended (the workers' exit codes {', '.join(codes)}: a negative code is the "
-                    "signal that ended a worker, -9 the SIGKILL that the out-of-memory killer sends, -15 the SIGTERM "
-                    "that stops the others). Free memory or run fewer processes, then run the command again (what "
-                    "it stored is kept)") from err
-            except BaseException:  # a task's error or an interrupt: stop the other tasks instead of waiting for them
-                _stop(pool)
-                raise
-        return out
+    if todo:
+        (_local if scheduler is None else _dask)(fn, tasks, todo, processes, desc, scheduler, ended)
+    return out
+
+
+def _local(fn, tasks, todo, processes, desc, scheduler, ended):
+    """Run ``tasks[i]`` for ``i`` in ``todo`` in ``processes`` local spawned processes, ``ended(i, value)`` as each
+    ends."""
+    count = 0
+    with environment(ONE_THREAD):  # the workers start as the tasks are submitted
+        pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"))
+        try:
+            futures = {pool.submit(fn, tasks[i]): i for i in todo}
+            for fut in progress(as_completed(futures), total=len(todo), desc=desc):
+                ended(futures[fut], fut.result())
+                count += 1
+            pool.shutdown()
+        except BrokenProcessPool as err:  # a worker killed (a signal, the out-of-memory killer): never wait
+            codes = _stop(pool)
+            raise RuntimeError(
+                f"a worker process of {desc or 'the tasks'} died before its task ended, after {count} of "
+                f"{len(todo)} tasks had ended (the workers' exit codes {', '.join(codes)}: a negative code is the "
+                "signal that ended a worker, -9 the SIGKILL that the out-of-memory killer sends, -15 the SIGTERM "
+                "that stops the others). Free memory or run fewer processes, then run the command again (what "
+                "it stored is kept)") from err
+        except BaseException:  # a task's error or an interrupt: stop the other tasks instead of waiting for them
+            _stop(pool)
+            raise
+
+
+def _dask(fn, tasks, todo, processes, desc, scheduler, ended):
+    """Run ``tasks[i]`` for ``i`` in ``todo`` on the Dask cluster ``scheduler``, ``ended(i, value)`` as each ends."""
     from distributed import Client
     from distributed import as_completed as dask_completed
 
     client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
     try:
-        futures = client.map(fn, tasks, pure=False)
-        index = {f.key: i for i, f in enumerate(futures)}
-        out = [None] * len(tasks)
-        for fut in progress(dask_completed(futures), total=len(tasks), desc=desc + " (dask)"):
-            out[index[fut.key]] = value = fut.result()
-            if each is not None:
-                each(value)
-        return out
+        futures = client.map(fn, [tasks[i] for i in todo], pure=False)
+        index = {f.key: i for i, f in zip(todo, futures)}
+        for fut in progress(dask_completed(futures), total=len(todo), desc=desc + " (dask)"):
+            ended(index[fut.key], fut.result())
     finally:
         if client is not scheduler:
             client.close()
@@ -111,3 +138,57 @@ def _stop(pool):
             w.kill()
             w.join()
     return ["?" if w.exitcode is None else str(w.exitcode) for w in workers]
+
+
+@contextmanager
+def journal(folder):
+    """Meanwhile, :func:`run_tasks` keeps each ended task's value in a file under ``folder`` and takes the values it
+    finds there instead of running those tasks again, so that a long computation that is interrupted resumes where it
+    stopped. A file is named by the call's place among the journal's calls, the task's place in the call and a
+    digest of the function's name and the task's arguments. The caller names ``folder`` by everything else that
+    decides the values (a stage's cache key: its code, parameters, profile and seed) and removes it once the whole
+    result is stored."""
+    _JOURNALS.append([pathlib.Path(folder), 0])
+    try:
+        yield
+    finally:
+        _JOURNALS.pop()
+
+
+class _Book:
+    """One :func:`run_tasks` call's part of the innermost open :func:`journal`: the values kept, by task."""
+
+    def __init__(self, folder, names):
+        self.folder, self.names, self.kept = folder, names, {}
+        for i, name in enumerate(names):
+            path = folder / name
+            if path.exists():
+                try:
+                    self.kept[i] = pickle.loads(path.read_bytes())
+                except Exception as err:  # a damaged file: run that task again
+                    print(f"kmpc: journal file {path} is unreadable ({type(err).__name__}: {err}); running its task "
+                          "again", file=sys.stderr)
+
+    @classmethod
+    def open(cls, fn, tasks):
+        """The book of this call (``None`` outside a journal)."""
+        if not _JOURNALS:
+            return None
+        top = _JOURNALS[-1]
+        call, top[1] = top[1], top[1] + 1
+        what = f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', repr(fn))}"
+        names = [f"{call}_{i}_{hashlib.sha256(pickle.dumps((what, t))).hexdigest()[:16]}.pkl"
+                 for i, t in enumerate(tasks)]
+        book = cls(top[0], names)
+        if book.kept:
+            print(f"kmpc: {len(book.kept)} of {len(tasks)} tasks had ended in an earlier, interrupted run; their "
+                  f"values are taken from its journal {top[0].name}", file=sys.stderr)
+        return book
+
+    def keep(self, i, value):
+        """Keep task ``i``'s ``value`` (written whole or not at all)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / self.names[i]
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_bytes(pickle.dumps(value))
+        os.replace(tmp, path)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import shutil
 import sys
 from dataclasses import replace
 
@@ -31,7 +32,7 @@ from ..systems import make_system
 # the keys (kmpc.study.keys), under the names the package and its tests reach them by here
 from .keys import (PACKAGE, STAGE, STAGES, _canon, _source_files, cache_path, code_changed,  # noqa: F401
                    provenance, stage_key)
-from .cluster import run_tasks
+from .cluster import journal, run_tasks
 
 # stages computed in this process, in order: (system name, stage) (the cache tests read it)
 COMPUTED = []
@@ -48,7 +49,9 @@ def scaled(n, scale):
 
 def _cached(profile, system, stage, make, extra=()):
     """``make()``'s value, from ``<cache_dir>/<system>_<stage>.<key>[.<extra>].pkl`` when that exists
-    (``extra``: arguments that change the result, e.g. a subset of controllers)."""
+    (``extra``: arguments that change the result, e.g. a subset of controllers). The tasks ``make()`` runs through
+    :func:`kmpc.study.cluster.run_tasks` are journaled under the same name with ``.partial``: an interrupted stage
+    resumes with the tasks it had ended."""
     path = cache_path(system, stage, profile, extra)
     if path.exists():
         try:
@@ -57,11 +60,14 @@ def _cached(profile, system, stage, make, extra=()):
             print(f"kmpc: cache file {path} is unreadable ({type(err).__name__}: {err}); recomputing it",
                   file=sys.stderr)
     COMPUTED.append((system.name, stage))
-    value = make()
+    partial = path.with_suffix(".partial")  # the tasks an interrupted make() had ended (kmpc.study.cluster.journal)
+    with journal(partial):
+        value = make()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
     tmp.write_bytes(pickle.dumps(value))
     os.replace(tmp, path)  # an interrupted write never leaves a half file under the real name
+    shutil.rmtree(partial, ignore_errors=True)
     return value
 
 
