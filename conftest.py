@@ -9,6 +9,11 @@ import pytest
 os.environ["KMPC_PROFILE"] = "quick"
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("KMPC_PROGRESS", "0")
+# one BLAS/OpenMP thread in every process of the suite (as in the study's workers, kmpc.study.cluster): three
+# pytest workers with two threads each on two cores oversubscribe them, and spinning BLAS threads burn the CPU the
+# others need (measured beside a long run: the regression chain took 25 s of CPU with two threads, 11.5 s with one,
+# bitwise the same numbers)
+os.environ.update({"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
 
 # each pytest-xdist worker (and every process it starts) gets a temporary folder of its own: the grader's tests
 # check that a grading leaves nothing behind there, which another worker's grading in progress would break

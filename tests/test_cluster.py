@@ -139,9 +139,11 @@ def test_in_a_journal_an_interrupted_run_resumes_with_the_tasks_it_had_ended(tmp
     assert "ran_0_1" in ran()
     for p in book.glob("0_*.pkl"):
         p.write_bytes(b"not a pickle")
+    count = lambda: [len(list(runs.glob(f"ran_{i}_*"))) for i in range(4)]
+    counts = count()
     with journal(book):
         assert run_tasks(_counted, [(i, None, runs) for i in range(4)], each=seen.append, processes=1) == [0, 1, 4, 9]
-    assert sorted(seen) == [0, 1, 4, 9] and "ran_3_2" in ran()
+    assert sorted(seen) == [0, 1, 4, 9] and count() == [n + 1 for n in counts], "every damaged task ran again"
     assert before <= set(ran())
     # outside a journal nothing is kept or taken
     n = len(list(book.iterdir()))
