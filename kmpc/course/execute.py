@@ -48,7 +48,9 @@ RERUN_SHARE = 0.5     # of those, the share the notebook's re-runs may use (afte
 SLACK = INTERRUPT_GRACE + REAP_TIMEOUT
 
 
-KEPT_ENV = ("PATH", "LANG", "LC_ALL", "LC_CTYPE", "VIRTUAL_ENV", "KMPC_PROFILE", "KMPC_SEED")
+# the thread counts too: a grader that runs many kernels side by side (and the test suite) sets one thread each
+KEPT_ENV = ("PATH", "LANG", "LC_ALL", "LC_CTYPE", "VIRTUAL_ENV", "KMPC_PROFILE", "KMPC_SEED",
+            "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _kernel_env(home, tmp, package, data):
