@@ -6,9 +6,14 @@ is the inner loop (the unit tests, a few minutes); the whole suite adds what sta
 browser: every notebook under nbval, the grader's sandboxed kernels, ``reproduce`` and ``verify`` on package
 copies, the book.
 """
+import pathlib
+import shutil
+
 import pytest
 
 from kmpc.systems import make_system
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
 
 # the test modules that run kernels, subprocesses of python -m kmpc or a browser: each a minute or more, in the order
 # the workers take them up (the longest first, as measured on two cores: the workers share out the long work at the
@@ -37,3 +42,19 @@ def pytest_collection_modifyitems(config, items):
 def pendulum():
     """The pendulum case study with the paper's parameters."""
     return make_system("pendulum")
+
+
+@pytest.fixture(scope="session")
+def copy_package():
+    """``copy_package(root)``: the package copied to ``root/kmpc`` (without bytecode) for a test that edits it or runs
+    commands in it; the copy's compiled libraries (``root/build/casadi``) are this checkout's, so that it compiles
+    only what its own code makes differently (a library is named by a digest of all it is compiled from)."""
+    def copy(root):
+        shutil.copytree(REPO / "kmpc", root / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+        shared, link = REPO / "build" / "casadi", root / "build" / "casadi"
+        shared.mkdir(parents=True, exist_ok=True)
+        link.parent.mkdir(parents=True, exist_ok=True)
+        if not link.is_symlink():
+            link.symlink_to(shared, target_is_directory=True)
+        return root
+    return copy

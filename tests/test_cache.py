@@ -46,10 +46,9 @@ ALL = ["data", "ensemble", "weights", "test", "closed_loop"]
 
 
 @pytest.fixture(scope="module")
-def copy(tmp_path_factory):
+def copy(tmp_path_factory, copy_package):
     """A copy of the package whose pendulum ensemble is tiny (two models of 3 and 4 units)."""
-    root = tmp_path_factory.mktemp("kmpc_copy")
-    shutil.copytree(ROOT / "kmpc", root / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    root = copy_package(tmp_path_factory.mktemp("kmpc_copy"))
     edit_parameter(root, "widths=(64, 128, 192, 256, 320)", "widths=(3, 4)")
     return root
 
@@ -203,11 +202,11 @@ print(json.dumps(out))
 """
 
 
-def test_a_running_process_keys_the_code_it_loaded_and_names_an_edit_since(tmp_path):
+def test_a_running_process_keys_the_code_it_loaded_and_names_an_edit_since(tmp_path, copy_package):
     """A long command (a sensitivity study, a seed) keeps keying and recording the code it loaded while the files
     are edited, and ``code_changed`` names the stages whose code on disk is no longer that code: lines inserted
     above the stage functions move nothing (``inspect.getsource`` alone would read shifted lines)."""
-    shutil.copytree(ROOT / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    copy_package(tmp_path)
     r, _ = run(tmp_path, LOADED)
     assert r["lines above every function"] == dict(moved=[], changed=[])
     assert r["rng"] == dict(moved=[], changed=["data", "test"])
@@ -276,11 +275,11 @@ def _comment_and_docstring(text, suffix):
     return "# a comment at the top\n" + "".join(lines)
 
 
-def test_comments_and_docstrings_move_no_key_a_constant_moves_exactly_its_readers(tmp_path):
+def test_comments_and_docstrings_move_no_key_a_constant_moves_exactly_its_readers(tmp_path, copy_package):
     """Keys by meaning: a comment and a docstring in every digested module (Python and C) move no stage key of any
     system; a changed constant of the NMPC moves exactly the stages that run the NMPC, and one of the weights'
     code exactly the weights stage and what reads it."""
-    shutil.copytree(ROOT / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    copy_package(tmp_path)
     before, _ = run(tmp_path, KEYS)
     edited = 0
     for rel in before["files"] + ["study/stages.py"]:
@@ -305,7 +304,7 @@ def test_comments_and_docstrings_move_no_key_a_constant_moves_exactly_its_reader
     assert moved(nmpc["keys"]) == {"data", "ensemble", "weights", "test", "closed_loop", "prediction"}
 
     shutil.rmtree(tmp_path / "kmpc")
-    shutil.copytree(ROOT / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    copy_package(tmp_path)
     edit(tmp_path / "kmpc" / "ensemble.py", "\nimport", "\nA_NEW_CONSTANT = 2\nimport")
     weights, _ = run(tmp_path, KEYS)
     assert moved(weights["keys"]) == {"weights", "closed_loop", "prediction"}

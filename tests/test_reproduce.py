@@ -6,7 +6,6 @@ import contextlib
 import json
 import os
 import pathlib
-import shutil
 import signal
 import subprocess
 import sys
@@ -47,9 +46,9 @@ def write_notebook(repo, name, *cells, metadata=None):
 
 
 @pytest.fixture
-def repo(tmp_path):
+def repo(tmp_path, copy_package):
     """A copy of the package with two tiny notebooks and committed outputs of known content (quick and paper)."""
-    shutil.copytree(REPO / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    copy_package(tmp_path)
     (tmp_path / "notebooks").mkdir()
     write_notebook(tmp_path, "01_figure", FIGURE, RECORD_A)
     write_notebook(tmp_path, "02_record", RECORD_B)

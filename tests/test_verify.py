@@ -29,8 +29,8 @@ NOT_COMPUTING = {"kmpc.progress", "kmpc.study.cluster", "kmpc.study.code_keys", 
 
 
 @pytest.fixture
-def repo(tmp_path):
-    shutil.copytree(REPO / "kmpc", tmp_path / "kmpc", ignore=shutil.ignore_patterns("__pycache__"))
+def repo(tmp_path, copy_package):
+    copy_package(tmp_path)
     shutil.copytree(REPO / "tests" / "data", tmp_path / "tests" / "data")  # the regression chain's references
     (tmp_path / "notebooks").mkdir()
     nb = new_notebook(cells=[new_code_cell(DATA_NOTEBOOK)], metadata={"kmpc": {"study_part": "prediction"}})
