@@ -1,17 +1,22 @@
 """Closed-loop runs on a Dask cluster give the same numbers as on local processes; local workers run one BLAS thread;
-a worker that dies or a task that fails stops the run with its error, the other tasks stopped, never waited for."""
+a worker that dies or a task that fails stops the run with its error, the other tasks stopped, never waited for; an
+interrupted run resumes from its journal.
+
+The stages and the models are imported where a test needs them: the spawned workers of the other tests import this
+module to find their task functions, and so load no torch or python-control (3-4 s of CPU each)."""
 import os
 
 import numpy as np
 import pytest
 
-from kmpc.nmpc import PredictionModel
-from kmpc.study import stages
 from kmpc.study.cluster import SCHEDULER_VAR, run_tasks, scheduler_address
-from kmpc.systems import make_system
 
 
 def tasks():
+    from kmpc.nmpc import PredictionModel
+    from kmpc.study import stages
+    from kmpc.systems import make_system
+
     system = make_system("pendulum")
     models = {n: PredictionModel(n, n) for n in ("nominal", "true")}
     return [("pendulum", system.config, n, m, [0, stages.STAGE["closed_loop"], i], 0.3)
@@ -19,6 +24,8 @@ def tasks():
 
 
 def test_a_local_dask_cluster_and_the_local_pool_agree():
+    from kmpc.study import stages
+
     distributed = pytest.importorskip("distributed")
     local = run_tasks(stages._worker, tasks(), processes=2)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl, \
@@ -152,6 +159,7 @@ def test_in_a_journal_an_interrupted_run_resumes_with_the_tasks_it_had_ended(tmp
 
 
 def _task_names(_):
+    from kmpc.study import stages
     from kmpc.study.cluster import _Book, journal
 
     with journal("unused"):
@@ -168,6 +176,8 @@ def test_a_journal_names_the_closed_loop_tasks_the_same_in_every_process(monkeyp
 
 def test_a_stage_journals_its_tasks_and_removes_the_journal_once_it_is_stored(tmp_path, monkeypatch):
     from types import SimpleNamespace
+
+    from kmpc.study import stages
 
     monkeypatch.delenv(SCHEDULER_VAR, raising=False)
     runs, path = tmp_path / "runs", tmp_path / "cache" / "toy_stage.key.pkl"
