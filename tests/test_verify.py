@@ -23,9 +23,15 @@ from kmpc.profiles import get_profile
 from kmpc.study import keys
 from kmpc.systems import make_system
 print(json.dumps({st: keys.stage_key(make_system("pendulum"), st, get_profile("quick"), "code") for st in keys.STAGES}))"""
-# kmpc modules that compute none of the regression chain's numbers: the command's and the stages' machinery (the
-# chain calls kmpc.study.stages' functions regression.STAGE_FUNCTIONS alone), progress bars, result files
-NOT_COMPUTING = {"kmpc.progress", "kmpc.study.cluster", "kmpc.study.code_keys", "kmpc.study.keys", "kmpc.study.stages"}
+# kmpc modules that compute none of the regression chain's numbers: the stages' machinery (the chain calls
+# kmpc.study.stages' functions regression.STAGE_FUNCTIONS alone), progress bars, and what verify loads for itself
+# before the chain runs (the command, the study's records, seeds and report, result files); a package's __init__
+# that holds only its docstring
+NOT_COMPUTING = {"kmpc.progress", "kmpc.study.cluster", "kmpc.study.code_keys", "kmpc.study.keys", "kmpc.study.stages",
+                 "kmpc.__main__", "kmpc.results", "kmpc.study", "kmpc.study.claims", "kmpc.study.provenance",
+                 "kmpc.study.report", "kmpc.study.reproduce", "kmpc.study.runner", "kmpc.study.seeds",
+                 "kmpc.study.sensitivity", "kmpc.study.sensitivity.report", "kmpc.study.sensitivity.variants",
+                 "kmpc.study.verdicts", "kmpc.study.verify"}
 
 
 @pytest.fixture
@@ -67,10 +73,12 @@ def test_verify_records_code_that_computes_the_same_and_names_what_moved(repo):
     assert "regression chain, pendulum: bitwise the stored references\n" in run.stdout
     assert (repo / "build" / "regression_chain.json").exists(), "the chain's pass is kept with what it ran on"
     from kmpc.study.regression import CODE
-    loaded = json.loads((repo / "build" / "regression_chain.json").read_text())["loaded"]
+    present = json.loads((repo / "build" / "regression_chain.json").read_text())["present"]
+    assert "kmpc.simulation" in present and "kmpc.study.verify" in present, "the chain's modules and verify's own"
     runs = lambda m: any(f"{m}/".replace(".", "/").startswith(f"kmpc/{c}/") for c in CODE)
-    assert not [m for m in loaded if not runs(m) and m not in NOT_COMPUTING], \
-        "the chain loads kmpc code its pass is not kept by: add it to kmpc.study.regression.CODE"
+    assert not [m for m in present if not runs(m) and m not in NOT_COMPUTING], \
+        "kmpc code was loaded while the chain ran that its pass is not kept by: add it to " \
+        "kmpc.study.regression.CODE, or to NOT_COMPUTING here if it computes none of the chain's numbers"
 
     # a seed whose records predate a stage (the prediction study's, which no provenance names): that stage is re-made
     # and compared, and its code recorded as the study's first code for it; then nothing is left to re-make

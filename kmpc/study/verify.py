@@ -115,7 +115,6 @@ def regression():
         return True, [f"regression chain, {name}: bitwise the stored references (an earlier verify ran it on "
                       f"{memo['date']} under the same code, references, libraries and machine: not re-run)"
                       for name in CHAIN]
-    before = set(sys.modules)
     from .regression import compare
     ok, lines, bitwise_all = True, [], True
     for name in CHAIN:
@@ -130,9 +129,10 @@ def regression():
     MEMO.unlink(missing_ok=True)
     if bitwise_all:
         MEMO.parent.mkdir(parents=True, exist_ok=True)
-        # the kmpc modules the chain loaded (beside verify's own): tests/test_verify.py checks them against its CODE
-        loaded = sorted(m for m in set(sys.modules) - before if m.startswith("kmpc."))
-        MEMO.write_text(json.dumps(dict(conditions=conditions, loaded=loaded, date=datetime.datetime.now().isoformat(
+        # every kmpc module present while the chain ran, those verify had loaded before it too (the chain may use
+        # them): tests/test_verify.py checks each is in the chain's CODE or is declared to compute none of its numbers
+        present = sorted(m for m in sys.modules if m.startswith("kmpc."))
+        MEMO.write_text(json.dumps(dict(conditions=conditions, present=present, date=datetime.datetime.now().isoformat(
             timespec="seconds")), indent=1, sort_keys=True) + "\n")
     return ok, lines
 
