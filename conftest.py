@@ -13,7 +13,9 @@ os.environ.setdefault("KMPC_PROGRESS", "0")
 # pytest workers with two threads each on two cores oversubscribe them, and spinning BLAS threads burn the CPU the
 # others need (measured beside a long run: the regression chain took 25 s of CPU with two threads, 11.5 s with one,
 # bitwise the same numbers)
-os.environ.update({"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
+from kmpc.study.cluster import ONE_THREAD  # noqa: E402 (light: no numeric library)
+
+os.environ.update(ONE_THREAD)
 
 # each pytest-xdist worker (and every process it starts) gets a temporary folder of its own: the grader's tests
 # check that a grading leaves nothing behind there, which another worker's grading in progress would break

@@ -18,6 +18,7 @@ import tempfile
 import time
 
 from ..profiles import ROOT
+from ..study.cluster import ONE_THREAD
 from . import problems, sandbox
 from .grader import max_points, run_tests, zero_results
 from .kernel import INTERRUPT_GRACE, REAP_TIMEOUT, START_TIMEOUT, Kernel
@@ -49,8 +50,7 @@ SLACK = INTERRUPT_GRACE + REAP_TIMEOUT
 
 
 # the thread counts too: a grader that runs many kernels side by side (and the test suite) sets one thread each
-KEPT_ENV = ("PATH", "LANG", "LC_ALL", "LC_CTYPE", "VIRTUAL_ENV", "KMPC_PROFILE", "KMPC_SEED",
-            "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+KEPT_ENV = ("PATH", "LANG", "LC_ALL", "LC_CTYPE", "VIRTUAL_ENV", "KMPC_PROFILE", "KMPC_SEED", *ONE_THREAD)
 
 
 def _kernel_env(home, tmp, package, data):
