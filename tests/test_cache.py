@@ -122,9 +122,12 @@ def test_clean_removes_stale_entries_only(copy):
     journal = stale.with_name("pendulum_closed_loop.0000000000deadbeef00.partial")  # an interrupted run's tasks
     journal.mkdir()
     (journal / "0_0_0123456789abcdef.pkl").write_bytes(b"old")
+    lock = stale.with_suffix(".lock")  # the file its makers locked (kmpc.study.cluster.alone)
+    lock.write_text("12345")
     r, _ = run(copy, CLEAN)
     assert stale.name in r["removed"] and not stale.exists()
     assert journal.name in r["removed"] and not journal.exists()
+    assert lock.name in r["removed"] and not lock.exists()
     current = lambda name: r["keys"].get(name.split(".")[0]) == name.split(".")[1]
     assert not any(map(current, r["removed"])), "an entry the current code points to was removed"
     assert all(map(current, r["kept"])), "a stale entry was kept"

@@ -193,3 +193,70 @@ def test_a_stage_journals_its_tasks_and_removes_the_journal_once_it_is_stored(tm
     assert stages._cached(None, system, "stage", make) == [0, 1, 4]
     assert not (runs / "ran_0_1").exists()  # taken from the journal
     assert path.exists() and not path.with_suffix(".partial").exists()
+
+
+LOCKED = """import sys
+from kmpc.study.cluster import alone
+with alone(sys.argv[1]):
+    print("inside", flush=True)
+"""
+
+
+def test_alone_holds_a_second_process_until_the_first_has_left(tmp_path):
+    """A process that enters ``alone`` with a file another holds says so, and waits: it gets in only once the holder
+    has left (no clock decides: it cannot get in while the lock is held)."""
+    import subprocess
+    import sys
+
+    from kmpc.study.cluster import alone
+
+    lock = tmp_path / "cache" / "toy_stage.key.lock"
+    with alone(lock):
+        child = subprocess.Popen([sys.executable, "-c", LOCKED, str(lock)], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True)
+        said = child.stderr.readline()  # blocks until the child has found the lock held
+        assert f"another process (pid {os.getpid()}) is making toy_stage.key; waiting for it" in said, said
+        assert child.poll() is None, "the child went on while the lock was held"
+    out, err = child.communicate(timeout=60)
+    assert child.returncode == 0 and out == "inside\n", err
+    with alone(lock):  # a holder that ended left no lock behind
+        pass
+    (tmp_path / "a file").write_text("")
+    with alone(tmp_path / "a file" / "x.lock"):  # a folder it cannot make or write: nothing is locked, nothing raised
+        pass
+
+
+def test_two_makers_of_one_stage_entry_compute_it_once(tmp_path, monkeypatch, capsys):
+    """Two threads (as two processes: each opens the lock file itself) ask for one stage entry at once: the one that
+    came second waits for the first and is served its value; make() runs once."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from kmpc.study import stages
+
+    path = tmp_path / "cache" / "toy_stage.key.pkl"
+    monkeypatch.setattr(stages, "cache_path", lambda *a: path)
+    started, release, calls, values = threading.Event(), threading.Event(), [], []
+
+    def make():
+        calls.append(threading.current_thread().name)
+        started.set()
+        release.wait(60)
+        return 42
+
+    ask = lambda: values.append(stages._cached(None, SimpleNamespace(name="toy"), "stage", make))
+    first = threading.Thread(target=ask, name="first")
+    first.start()
+    started.wait(60)
+    second = threading.Thread(target=ask, name="second")
+    second.start()
+    said = ""
+    for _ in range(600):  # until the second says it waits (or, were nothing locked, has entered make itself)
+        said += capsys.readouterr().err
+        if "is making toy_stage.key; waiting for it" in said or len(calls) > 1:
+            break
+        time.sleep(0.1)
+    release.set()
+    first.join(60), second.join(60)
+    assert values == [42, 42] and calls == ["first"], (calls, said)

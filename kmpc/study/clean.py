@@ -20,8 +20,9 @@ def clean_stale(profile, dry_run=False):
     if not folder.exists():
         return []
     keep = current_cache_keys(profile)
-    # a stage's file (.pkl) and the journal of its interrupted run (.partial, kmpc.study.cluster.journal)
-    entry = lambda p: (p.is_file() and p.name.endswith(".pkl")) or (p.is_dir() and p.name.endswith(".partial"))
+    # a stage's file (.pkl), the journal of its interrupted run (.partial, kmpc.study.cluster.journal) and the file
+    # its makers lock (.lock, kmpc.study.cluster.alone)
+    entry = lambda p: p.name.endswith((".pkl", ".lock")) if p.is_file() else p.name.endswith(".partial")
     name_key = lambda p: p.name.split(".")[:2]
     stale = sorted(p for p in folder.iterdir() if entry(p) and keep.get(name_key(p)[0]) != name_key(p)[1])
     if not dry_run:

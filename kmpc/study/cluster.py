@@ -7,6 +7,7 @@ same either way; only the wall time differs.
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import multiprocessing as mp
 import os
@@ -107,6 +108,34 @@ def _dask(fn, tasks, todo, processes, desc, scheduler, ended):
     finally:
         if client is not scheduler:
             client.close()
+
+
+@contextmanager
+def alone(lock):
+    """Held while this process makes what the file ``lock`` names: another process (or thread) entering ``alone``
+    with the same file waits until this one has left, saying so on stderr, so that two notebooks or tests that ask
+    for one stage at once compute it once. An advisory ``flock``: the system releases it when its holder ends,
+    however it ends, so an interrupted run leaves no lock behind (the file stays; ``python -m kmpc clean`` removes
+    it with its stale entry). Where the folder cannot be written (a read-only cache), nothing is locked."""
+    lock = pathlib.Path(lock)
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        yield
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            print(f"kmpc: another process (pid {holder}) is making {lock.stem}; waiting for it", file=sys.stderr)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 @contextmanager

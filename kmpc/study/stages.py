@@ -32,7 +32,7 @@ from ..systems import make_system
 # the keys (kmpc.study.keys), under the names the package and its tests reach them by here
 from .keys import (PACKAGE, STAGE, STAGES, _canon, _source_files, cache_path, code_changed,  # noqa: F401
                    provenance, stage_key)
-from .cluster import journal, run_tasks
+from .cluster import alone, journal, run_tasks
 
 # stages computed in this process, in order: (system name, stage) (the cache tests read it)
 COMPUTED = []
@@ -51,24 +51,26 @@ def _cached(profile, system, stage, make, extra=()):
     """``make()``'s value, from ``<cache_dir>/<system>_<stage>.<key>[.<extra>].pkl`` when that exists
     (``extra``: arguments that change the result, e.g. a subset of controllers). The tasks ``make()`` runs through
     :func:`kmpc.study.cluster.run_tasks` are journaled under the same name with ``.partial``: an interrupted stage
-    resumes with the tasks it had ended."""
+    resumes with the tasks it had ended. One process at a time makes an entry (its ``.lock``,
+    :func:`kmpc.study.cluster.alone`): a second that asks for it meanwhile waits and is served the first one's value."""
     path = cache_path(system, stage, profile, extra)
-    if path.exists():
-        try:
-            return pickle.loads(path.read_bytes())
-        except Exception as err:  # a truncated or foreign file: say so and recompute
-            print(f"kmpc: cache file {path} is unreadable ({type(err).__name__}: {err}); recomputing it",
-                  file=sys.stderr)
-    COMPUTED.append((system.name, stage))
-    partial = path.with_suffix(".partial")  # the tasks an interrupted make() had ended (kmpc.study.cluster.journal)
-    with journal(partial):
-        value = make()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_bytes(pickle.dumps(value))
-    os.replace(tmp, path)  # an interrupted write never leaves a half file under the real name
-    shutil.rmtree(partial, ignore_errors=True)
-    return value
+    with alone(path.with_suffix(".lock")):  # another process making this entry: wait for it, then read its value
+        if path.exists():
+            try:
+                return pickle.loads(path.read_bytes())
+            except Exception as err:  # a truncated or foreign file: say so and recompute
+                print(f"kmpc: cache file {path} is unreadable ({type(err).__name__}: {err}); recomputing it",
+                      file=sys.stderr)
+        COMPUTED.append((system.name, stage))
+        partial = path.with_suffix(".partial")  # the tasks an interrupted make() had ended (cluster.journal)
+        with journal(partial):
+            value = make()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_bytes(pickle.dumps(value))
+        os.replace(tmp, path)  # an interrupted write never leaves a half file under the real name
+        shutil.rmtree(partial, ignore_errors=True)
+        return value
 
 
 def training_data(system, profile=None):
