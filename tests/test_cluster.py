@@ -219,8 +219,9 @@ def test_alone_holds_a_second_process_until_the_first_has_left(tmp_path):
         assert child.poll() is None, "the child went on while the lock was held"
     out, err = child.communicate(timeout=60)
     assert child.returncode == 0 and out == "inside\n", err
+    assert not lock.exists(), "the holder removes its lock file as it leaves"
     with alone(lock):  # a holder that ended left no lock behind
-        pass
+        assert lock.read_text() == str(os.getpid())
     (tmp_path / "a file").write_text("")
     with alone(tmp_path / "a file" / "x.lock"):  # a folder it cannot make or write: nothing is locked, nothing raised
         pass

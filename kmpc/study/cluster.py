@@ -114,9 +114,10 @@ def _dask(fn, tasks, todo, processes, desc, scheduler, ended):
 def alone(lock):
     """Held while this process makes what the file ``lock`` names: another process (or thread) entering ``alone``
     with the same file waits until this one has left, saying so on stderr, so that two notebooks or tests that ask
-    for one stage at once compute it once. An advisory ``flock``: the system releases it when its holder ends,
-    however it ends, so an interrupted run leaves no lock behind (the file stays; ``python -m kmpc clean`` removes
-    it with its stale entry). Where the folder cannot be written (a read-only cache), nothing is locked."""
+    for one stage at once compute it once. An advisory ``flock``, its file removed as its holder leaves; the system
+    releases it when its holder ends, however it ends, so a killed run leaves no lock held (only its file, which the
+    next holder removes, or ``python -m kmpc clean`` with its stale entry). Where the folder cannot be written (a
+    read-only cache), nothing is locked."""
     lock = pathlib.Path(lock)
     try:
         lock.parent.mkdir(parents=True, exist_ok=True)
@@ -135,6 +136,11 @@ def alone(lock):
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         yield
     finally:
+        try:
+            if os.stat(lock).st_ino == os.fstat(fd).st_ino:  # still the file this process locked
+                lock.unlink()  # a process waiting on it meanwhile is let in next and finds what this one stored
+        except OSError:
+            pass
         os.close(fd)  # releases the lock
 
 
