@@ -16,8 +16,9 @@ from kmpc.systems import make_system
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
 # the test modules that run kernels, subprocesses of python -m kmpc or a browser: each a minute or more, in the order
-# the workers take them up (the longest first, as measured on two cores: the workers share out the long work at the
-# start and fill the end with short tests)
+# the workers take them up (pytest-xdist's --no-loadscope-reorder keeps it): first the grader's time-out tests, which
+# mostly wait (their waits overlap the others' work), then the longest first, as measured on two cores (the workers
+# share out the long work at the start and fill the end with short tests)
 SLOW_MODULES = ("test_grading_timeouts", "test_verify", "test_exercises", "test_reproduce", "test_grading_release",
                 "test_cache", "test_grading_adversarial", "test_book", "test_grading_isolation", "test_exercises_e4_e6",
                 "test_grading_feedback", "test_grading_reports", "test_cluster", "test_stored_outputs")
