@@ -261,3 +261,18 @@ def test_two_makers_of_one_stage_entry_compute_it_once(tmp_path, monkeypatch, ca
     release.set()
     first.join(60), second.join(60)
     assert values == [42, 42] and calls == ["first"], (calls, said)
+
+
+def test_alone_goes_on_unlocked_where_the_file_system_has_no_locks(tmp_path, monkeypatch):
+    """A file system without locks (flock fails with ENOLCK): the body runs, nothing raised, the file left alone."""
+    import errno
+
+    from kmpc.study import cluster
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+    monkeypatch.setattr(cluster.fcntl, "flock", no_locks)
+    lock, ran = tmp_path / "toy_stage.key.lock", []
+    with cluster.alone(lock):
+        ran.append(True)
+    assert ran == [True] and lock.exists(), "not locked, so not its file to remove"

@@ -117,7 +117,8 @@ def alone(lock):
     for one stage at once compute it once. An advisory ``flock``, its file removed as its holder leaves; the system
     releases it when its holder ends, however it ends, so a killed run leaves no lock held (only its file, which the
     next holder removes, or ``python -m kmpc clean`` with its stale entry). Where the folder cannot be written (a
-    read-only cache), nothing is locked."""
+    read-only cache) or its file system has no locks, nothing is locked: the worst that can happen then is what
+    happened before there was a lock, two processes computing the same entry and storing the same value."""
     lock = pathlib.Path(lock)
     try:
         lock.parent.mkdir(parents=True, exist_ok=True)
@@ -125,19 +126,24 @@ def alone(lock):
     except OSError:
         yield
         return
+    locked = False
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-            print(f"kmpc: another process (pid {holder}) is making {lock.stem}; waiting for it", file=sys.stderr)
-            fcntl.flock(fd, fcntl.LOCK_EX)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, str(os.getpid()).encode(), 0)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                print(f"kmpc: another process (pid {holder}) is making {lock.stem}; waiting for it", file=sys.stderr)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            locked = True
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
+        except OSError:  # no locks on this file system (ENOLCK), or the file not writable: go on unlocked
+            pass
         yield
     finally:
         try:
-            if os.stat(lock).st_ino == os.fstat(fd).st_ino:  # still the file this process locked
+            if locked and os.stat(lock).st_ino == os.fstat(fd).st_ino:  # still the file this process locked
                 lock.unlink()  # a process waiting on it meanwhile is let in next and finds what this one stored
         except OSError:
             pass
