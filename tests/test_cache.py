@@ -124,13 +124,17 @@ def test_clean_removes_stale_entries_only(copy):
     (journal / "0_0_0123456789abcdef.pkl").write_bytes(b"old")
     lock = stale.with_suffix(".lock")  # the file its makers locked (kmpc.study.cluster.alone)
     lock.write_text("12345")
-    r, _ = run(copy, CLEAN)
+    from kmpc.study.cluster import alone
+    held = stale.with_name("pendulum_test.0000000000deadbeef00.lock")  # a process of other code making it now
+    with alone(held):
+        r, _ = run(copy, CLEAN)
+        assert held.name not in r["removed"] and held.exists(), "clean removed a lock a process holds"
     assert stale.name in r["removed"] and not stale.exists()
     assert journal.name in r["removed"] and not journal.exists()
     assert lock.name in r["removed"] and not lock.exists()
     current = lambda name: r["keys"].get(name.split(".")[0]) == name.split(".")[1]
     assert not any(map(current, r["removed"])), "an entry the current code points to was removed"
-    assert all(map(current, r["kept"])), "a stale entry was kept"
+    assert all(current(n) for n in r["kept"] if n != held.name), "a stale entry was kept"
     assert {f"pendulum_{stage}" for stage in ALL} <= {n.split(".")[0] for n in r["kept"]}
 
 

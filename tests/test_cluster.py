@@ -228,8 +228,9 @@ def test_alone_holds_a_second_process_until_the_first_has_left(tmp_path):
 
 
 def test_two_makers_of_one_stage_entry_compute_it_once(tmp_path, monkeypatch, capsys):
-    """Two threads (as two processes: each opens the lock file itself) ask for one stage entry at once: the one that
-    came second waits for the first and is served its value; make() runs once."""
+    """Two threads ask for one stage entry at once (an flock belongs to an open file, and each thread opens the lock
+    file itself, so they exclude each other as two processes do): the one that came second waits for the first and is
+    served its value; make() runs once."""
     import threading
     import time
     from types import SimpleNamespace
@@ -276,3 +277,71 @@ def test_alone_goes_on_unlocked_where_the_file_system_has_no_locks(tmp_path, mon
     with cluster.alone(lock):
         ran.append(True)
     assert ran == [True] and lock.exists(), "not locked, so not its file to remove"
+
+
+def test_after_a_holder_that_failed_one_maker_at_a_time_still(tmp_path, capsys):
+    """A holder whose make() raises removes its lock file as it leaves; the waiter it lets in must lock the file
+    under that name, so that a newcomer waits for it instead of making the same entry beside it."""
+    import threading
+    import time
+
+    from kmpc.study.cluster import alone
+
+    lock = tmp_path / "toy_stage.key.lock"
+    inside, most, said = set(), [0], [""]
+    held, fail, w_in, w_go = (threading.Event() for _ in range(4))
+
+    def until(what):
+        for _ in range(600):
+            said[0] += capsys.readouterr().err
+            if what():
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"timed out; stderr: {said[0]!r}")
+
+    def holder():
+        try:
+            with alone(lock):
+                held.set()
+                fail.wait(60)
+                raise RuntimeError("make() failed")
+        except RuntimeError:
+            pass
+
+    def maker(name, entered, go):
+        with alone(lock):
+            inside.add(name)
+            most[0] = max(most[0], len(inside))
+            entered.set()
+            go.wait(60)
+            inside.discard(name)
+
+    a = threading.Thread(target=holder)
+    a.start()
+    held.wait(60)
+    w = threading.Thread(target=maker, args=("W", w_in, w_go))
+    w.start()
+    until(lambda: said[0].count("waiting for it") == 1)  # W waits on the holder's file
+    fail.set()
+    a.join(60)
+    w_in.wait(60)  # W is in, on a file its holder removed
+    n_in, n_go = threading.Event(), threading.Event()
+    n = threading.Thread(target=maker, args=("N", n_in, n_go))
+    n.start()
+    until(lambda: said[0].count("waiting for it") == 2 or n_in.is_set())
+    assert not n_in.is_set() and most[0] == 1, "a newcomer got in beside the waiter the failed holder let in"
+    w_go.set(), n_go.set()
+    w.join(60), n.join(60)
+    assert most[0] == 1 and n_in.is_set() and not lock.exists()
+
+
+def test_a_thread_that_asks_for_the_entry_it_is_making_is_told_so(tmp_path):
+    from kmpc.study.cluster import alone
+
+    lock = tmp_path / "toy_stage.key.lock"
+    with alone(lock):
+        with pytest.raises(RuntimeError, match="asks for the entry it is making"):
+            with alone(lock):
+                pass
+    with alone(lock):  # and the lock is free again
+        pass

@@ -14,6 +14,7 @@ import os
 import pathlib
 import pickle
 import sys
+import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
@@ -24,6 +25,7 @@ SCHEDULER_VAR = "KMPC_SCHEDULER"
 # one BLAS/OpenMP thread per worker: two workers with the default two threads each oversubscribe two
 # cores (measured: closed-loop runs 10 % faster in wall time, bitwise the same)
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+_HELD = set()  # the locks (:func:`alone`) this process holds: (path, thread)
 _JOURNALS = []  # the open journals (:func:`journal`), innermost last: [folder, run_tasks calls so far]
 
 
@@ -120,14 +122,33 @@ def alone(lock):
     read-only cache) or its file system has no locks, nothing is locked: the worst that can happen then is what
     happened before there was a lock, two processes computing the same entry and storing the same value."""
     lock = pathlib.Path(lock)
+    me = (str(lock.absolute()), threading.get_ident())
+    if me in _HELD:  # it would wait for itself for ever
+        raise RuntimeError(f"{lock.name}: this thread asks for the entry it is making (a stage that needs itself)")
+    fd = _locked(lock)
+    _HELD.add(me)
     try:
-        lock.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError:
         yield
-        return
-    locked = False
-    try:
+    finally:
+        _HELD.discard(me)
+        if fd is not None:
+            try:
+                if os.stat(lock).st_ino == os.fstat(fd).st_ino:  # still the file this process locked
+                    lock.unlink()  # whoever waits on it is let in next; a newcomer makes and locks a new file
+            except OSError:
+                pass
+            os.close(fd)  # releases the lock
+
+
+def _locked(lock):
+    """An open descriptor of ``lock`` that holds its ``flock`` and is the file under that name now (``None``: nothing
+    could be locked). A waiter let in on a file its holder had removed meanwhile locks the one that name holds now."""
+    while True:
+        try:
+            lock.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError:  # a read-only folder
+            return None
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -135,19 +156,21 @@ def alone(lock):
                 holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
                 print(f"kmpc: another process (pid {holder}) is making {lock.stem}; waiting for it", file=sys.stderr)
                 fcntl.flock(fd, fcntl.LOCK_EX)
-            locked = True
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, str(os.getpid()).encode(), 0)
-        except OSError:  # no locks on this file system (ENOLCK), or the file not writable: go on unlocked
-            pass
-        yield
-    finally:
+        except OSError:  # no locks on this file system (ENOLCK)
+            os.close(fd)
+            return None
         try:
-            if locked and os.stat(lock).st_ino == os.fstat(fd).st_ino:  # still the file this process locked
-                lock.unlink()  # a process waiting on it meanwhile is let in next and finds what this one stored
-        except OSError:
-            pass
-        os.close(fd)  # releases the lock
+            current = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, str(os.getpid()).encode(), 0)
+            except OSError:
+                pass
+            return fd
+        os.close(fd)  # its holder removed it as it left (its make() failed): take the lock under that name now
 
 
 @contextmanager
@@ -230,6 +253,6 @@ class _Book:
         """Keep task ``i``'s ``value`` (written whole or not at all)."""
         self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / self.names[i]
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp = path.with_suffix(f".tmp{os.getpid()}.{threading.get_ident()}")
         tmp.write_bytes(pickle.dumps(value))
         os.replace(tmp, path)

@@ -15,6 +15,7 @@ import os
 import pickle
 import shutil
 import sys
+import threading
 from dataclasses import replace
 
 import numpy as np
@@ -66,7 +67,7 @@ def _cached(profile, system, stage, make, extra=()):
         with journal(partial):
             value = make()
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp = path.with_suffix(f".tmp{os.getpid()}.{threading.get_ident()}")
         tmp.write_bytes(pickle.dumps(value))
         os.replace(tmp, path)  # an interrupted write never leaves a half file under the real name
         shutil.rmtree(partial, ignore_errors=True)
