@@ -345,3 +345,15 @@ def test_a_thread_that_asks_for_the_entry_it_is_making_is_told_so(tmp_path):
                 pass
     with alone(lock):  # and the lock is free again
         pass
+
+
+def test_a_killed_holders_lock_file_is_taken_over_without_waiting(tmp_path, capsys):
+    """A run killed while it made an entry leaves its lock file but no lock (the system released it): the next maker
+    gets in at once, with no word of waiting, and removes the file as it leaves."""
+    from kmpc.study.cluster import alone
+
+    lock = tmp_path / "toy_stage.key.lock"
+    lock.write_text("999999")  # what a killed holder leaves
+    with alone(lock):
+        assert lock.read_text() == str(os.getpid())
+    assert "waiting" not in capsys.readouterr().err and not lock.exists()
