@@ -5,6 +5,7 @@ import fcntl
 import json
 import os
 import platform
+import threading
 
 from .cpu import machine
 from .profiles import get_profile
@@ -33,11 +34,11 @@ def clean(v):
     return v
 
 
-def write_atomic(path, text):
-    """Write ``text`` to ``path`` through a temporary file and a rename: an interrupted write leaves the
-    old file whole."""
-    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
+def write_atomic(path, data):
+    """Write ``data`` (text or bytes) to ``path`` through a temporary file of this process and thread and a rename:
+    an interrupted write leaves the old file whole, and two writers never share a temporary file."""
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
+    tmp.write_bytes(data) if isinstance(data, bytes) else tmp.write_text(data)
     os.replace(tmp, path)
 
 

@@ -2,12 +2,11 @@
 that no current key names: those of code, parameters, profiles or seeds that changed."""
 from __future__ import annotations
 
-import fcntl
-import os
 import shutil
 
 from ..profiles import ENV_VAR, PROFILES, ROOT, SEED_VAR, STUDY_DEFAULT, get_profile, study_profile
 from ..systems import SYSTEMS, make_system
+from .cluster import held
 from .keys import STAGES, stage_key
 
 
@@ -27,26 +26,11 @@ def clean_stale(profile, dry_run=False):
     entry = lambda p: p.name.endswith((".pkl", ".lock")) if p.is_file() else p.name.endswith(".partial")
     name_key = lambda p: p.name.split(".")[:2]
     stale = sorted(p for p in folder.iterdir() if entry(p) and keep.get(name_key(p)[0]) != name_key(p)[1]
-                   and not (p.name.endswith(".lock") and _held(p)))  # a process of other code making it now
+                   and not (p.name.endswith(".lock") and held(p)))  # a process of other code making it now
     if not dry_run:
         for p in stale:
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
     return stale
-
-
-def _held(lock):
-    """Whether a process holds the lock file ``lock`` (:func:`kmpc.study.cluster.alone`) now."""
-    try:
-        fd = os.open(lock, os.O_RDONLY)
-    except OSError:  # gone meanwhile
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        return False
-    except OSError:
-        return True
-    finally:
-        os.close(fd)
 
 
 def cached_seeds(name):

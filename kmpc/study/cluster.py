@@ -20,6 +20,7 @@ from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 
 from ..progress import progress
+from ..results import write_atomic
 
 SCHEDULER_VAR = "KMPC_SCHEDULER"
 # one BLAS/OpenMP thread per worker: two workers with the default two threads each oversubscribe two
@@ -140,6 +141,21 @@ def alone(lock):
             os.close(fd)  # releases the lock
 
 
+def held(lock):
+    """Whether a process holds the lock file ``lock`` (:func:`alone`) now."""
+    try:
+        fd = os.open(lock, os.O_RDONLY)
+    except OSError:  # gone meanwhile
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
+    except OSError:
+        return True
+    finally:
+        os.close(fd)
+
+
 def _locked(lock):
     """An open descriptor of ``lock`` that holds its ``flock`` and is the file under that name now (``None``: nothing
     could be locked). A waiter let in on a file its holder had removed meanwhile locks the one that name holds now."""
@@ -252,7 +268,4 @@ class _Book:
     def keep(self, i, value):
         """Keep task ``i``'s ``value`` (written whole or not at all)."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        path = self.folder / self.names[i]
-        tmp = path.with_suffix(f".tmp{os.getpid()}.{threading.get_ident()}")
-        tmp.write_bytes(pickle.dumps(value))
-        os.replace(tmp, path)
+        write_atomic(self.folder / self.names[i], pickle.dumps(value))

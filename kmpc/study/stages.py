@@ -11,11 +11,9 @@ and its upstream's keys: an edit recomputes exactly what depends on it; new code
 """
 from __future__ import annotations
 
-import os
 import pickle
 import shutil
 import sys
-import threading
 from dataclasses import replace
 
 import numpy as np
@@ -28,6 +26,7 @@ from ..metrics import prediction_mse, single_names
 from ..nmpc import PredictionModel
 from ..profiles import get_profile
 from ..progress import progress
+from ..results import write_atomic
 from ..simulation import controller, run_task
 from ..systems import make_system
 # the keys (kmpc.study.keys), under the names the package and its tests reach them by here
@@ -67,9 +66,7 @@ def _cached(profile, system, stage, make, extra=()):
         with journal(partial):
             value = make()
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}.{threading.get_ident()}")
-        tmp.write_bytes(pickle.dumps(value))
-        os.replace(tmp, path)  # an interrupted write never leaves a half file under the real name
+        write_atomic(path, pickle.dumps(value))  # an interrupted write never leaves a half file under the real name
         shutil.rmtree(partial, ignore_errors=True)
         return value
 
