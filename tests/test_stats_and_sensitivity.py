@@ -123,7 +123,17 @@ def test_closed_loop_claims_are_computed_as_the_notebooks_compute_them():
     assert out["position_reduction_equal_pct"] == pytest.approx(75.0)
     assert out["position_reduction_different_pct"] == pytest.approx(0.0)
     assert out["velocity_reduction_equal_pct"] == pytest.approx(75.0)
-    assert out["fallbacks"] == 0
+    assert out["fallbacks"] == 0 and out["median_solve_ms"] == pytest.approx(1.0)
+    assert "second_opinions" not in out                                 # the runs do not record the handoffs
+    # the handoffs to IPOPT and the tail of the solve times: one step of one run handed over, and slow
+    for r in (r for rs in runs.values() for r in rs):
+        r["second_opinion"] = np.zeros(K, bool)
+    slow = run(1.0) | dict(second_opinion=np.zeros(K, bool))
+    slow["second_opinion"][3], slow["solve_time"][3] = True, 0.25
+    runs["KNODE 1"] = [slow, runs["KNODE 1"][1]]
+    out = closed_loop_summary(quad, runs)
+    assert out["second_opinions"] == 1 and out["worst_solve_ms"] == pytest.approx(250.0)
+    assert out["median_solve_ms"] == pytest.approx(1.0) and 1.0 <= out["p99_solve_ms"] <= 250.0
 
 
 def test_the_pendulum_closed_loop_claims_read_the_steady_state_windows():

@@ -133,11 +133,17 @@ def run(variants, seeds, profile_name="paper", processes=2, scheduler=None, path
 def closed_loop_summary(system, runs):
     """The closed-loop claims' numbers from ``runs`` (:func:`kmpc.study.stages.closed_loop_runs` on
     ``system``), computed as notebooks 04 (F3) and 06 (F4) compute them (the case's ``closed_loop_measures``), with
-    the room each measure leaves (:func:`room`) and the solver's failed steps."""
+    the room each measure leaves (:func:`room`) and the solver's record: failed steps, steps handed to IPOPT (where
+    the runs record them), the median over controllers of each one's median solve time, the slowest controller's
+    p99 and the worst solve."""
     singles = metrics.single_names(runs)
     solver = metrics.solver_summary(runs, system.mpc_dt)
     out = dict(fallbacks=sum(v["fallbacks"] for v in solver.values()),
-               median_solve_ms=float(np.median([v["median_solve_ms"] for v in solver.values()])))
+               median_solve_ms=float(np.median([v["median_solve_ms"] for v in solver.values()])),
+               p99_solve_ms=max(v["p99_solve_ms"] for v in solver.values()),
+               worst_solve_ms=max(v["worst_solve_ms"] for v in solver.values()))
+    if all("second_opinions" in v for v in solver.values()):
+        out["second_opinions"] = sum(v["second_opinions"] for v in solver.values())
     measured, numbers = case(system.name).closed_loop_measures(system, runs, singles)
     out.update(numbers)
     for kind, values in measured.items():
