@@ -357,3 +357,30 @@ def test_a_killed_holders_lock_file_is_taken_over_without_waiting(tmp_path, caps
     with alone(lock):
         assert lock.read_text() == str(os.getpid())
     assert "waiting" not in capsys.readouterr().err and not lock.exists()
+
+
+# a script without `if __name__ == "__main__":` that makes a stage entry whose make() runs tasks in local workers:
+# each spawned worker imports the script again before it takes a task, and asks for the entry its parent is making
+UNGUARDED = """
+import math, pathlib, sys
+from kmpc.study.cluster import alone, run_tasks
+with alone(pathlib.Path(sys.argv[1])):
+    print(run_tasks(math.sqrt, [4.0, 9.0], processes=1))
+"""
+
+
+def test_a_script_that_makes_a_stage_at_its_top_level_is_told_so_and_never_waits_for_ever(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text(UNGUARDED)
+    env = dict(os.environ, KMPC_PROGRESS="0")
+    try:
+        out = subprocess.run([sys.executable, str(script), str(tmp_path / "toy_stage.key.lock")], cwd=tmp_path,
+                             env=env, capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the script's worker waited for the lock its parent holds")
+    assert out.returncode != 0, out.stdout
+    assert 'if __name__ == "__main__":' in out.stderr and "asks for a stage while it starts" in out.stderr, out.stderr
+    assert "died before its task ended" in out.stderr, "the parent says that its worker failed"

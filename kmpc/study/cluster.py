@@ -123,6 +123,12 @@ def alone(lock):
     read-only cache) or its file system has no locks, nothing is locked: the worst that can happen then is what
     happened before there was a lock, two processes computing the same entry and storing the same value."""
     lock = pathlib.Path(lock)
+    if getattr(mp.current_process(), "_inheriting", False):
+        # a spawned worker re-runs its parent's main module before it takes a task (as multiprocessing's own check
+        # of the same case reads it): the parent holds this lock, so the worker would wait for it for ever
+        raise RuntimeError(
+            f"{lock.stem}: a worker process asks for a stage while it starts: the main module, which the workers "
+            "import, computes stages at its top level. Put the script's code under `if __name__ == \"__main__\":`")
     me = (str(lock.absolute()), threading.get_ident())
     if me in _HELD:  # it would wait for itself for ever
         raise RuntimeError(f"{lock.name}: this thread asks for the entry it is making (a stage that needs itself)")
