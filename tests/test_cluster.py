@@ -384,3 +384,40 @@ def test_a_script_that_makes_a_stage_at_its_top_level_is_told_so_and_never_waits
     assert out.returncode != 0, out.stdout
     assert 'if __name__ == "__main__":' in out.stderr and "asks for a stage while it starts" in out.stderr, out.stderr
     assert "died before its task ended" in out.stderr, "the parent says that its worker failed"
+
+
+def _pid(what):
+    """The worker's process id (fails for ``"fail"``)."""
+    if what == "fail":
+        raise ValueError("this task failed")
+    return os.getpid()
+
+
+def _running(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return not open(f"/proc/{pid}/stat").read().rsplit(")", 1)[-1].split()[0] == "Z"
+
+
+def test_a_journals_calls_share_their_workers_which_end_with_it_and_a_failed_call_leaves_none(tmp_path, monkeypatch):
+    """A stage's calls of run_tasks (the closed loop's compile, then its runs) share their workers: each worker imports
+    the stages once, not once a call; the workers end with the journal. Outside a journal each call has its own; a
+    call whose task fails stops its workers, and the journal's next call starts new ones."""
+    from kmpc.study.cluster import journal
+
+    monkeypatch.delenv(SCHEDULER_VAR, raising=False)
+    apart = [run_tasks(_pid, [0], processes=1)[0] for _ in range(2)]
+    assert apart[0] != apart[1] and not any(map(_running, apart)), "outside a journal: a worker per call, gone after"
+    with journal(tmp_path / "j"):
+        first = run_tasks(_pid, [0, 1, 2], processes=2)
+        second = run_tasks(_pid, [3, 4, 5], processes=2)
+        assert len(set(first + second)) <= 2, "the second call ran in the first call's workers"
+        assert all(map(_running, set(first))), "the journal keeps its workers while it is open"
+        with pytest.raises(ValueError, match="this task failed"):
+            run_tasks(_pid, ["fail"], processes=2)
+        assert not any(map(_running, set(first))), "a failed call stops its workers"
+        third = run_tasks(_pid, [6], processes=2)
+        assert not set(third) & set(first), "the journal's next call starts new workers"
+    assert not any(map(_running, set(first + third))), "the workers end with the journal"

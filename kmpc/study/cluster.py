@@ -28,6 +28,7 @@ SCHEDULER_VAR = "KMPC_SCHEDULER"
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 _HELD = set()  # the locks (:func:`alone`) this process holds: (path, thread)
 _JOURNALS = []  # the open journals (:func:`journal`), innermost last: [folder, run_tasks calls so far]
+_SHARED = []  # the outermost open journal's worker pools (:func:`_workers`): [{processes: executor}]
 
 
 def scheduler_address():
@@ -74,18 +75,20 @@ def run_tasks(fn, tasks, processes=2, desc="", scheduler=None, each=None):
 
 def _local(fn, tasks, todo, processes, desc, scheduler, ended):
     """Run ``tasks[i]`` for ``i`` in ``todo`` in ``processes`` local spawned processes, ``ended(i, value)`` as each
-    ends."""
+    ends. Inside a :func:`journal` the processes are the journal's (:func:`_workers`)."""
     count = 0
     with environment(ONE_THREAD):  # the workers start as the tasks are submitted
-        pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"))
+        shared = _SHARED[-1] if _SHARED else None
+        pool = _workers(shared, processes)
         try:
             futures = {pool.submit(fn, tasks[i]): i for i in todo}
             for fut in progress(as_completed(futures), total=len(todo), desc=desc):
                 ended(futures[fut], fut.result())
                 count += 1
-            pool.shutdown()
+            if shared is None:
+                pool.shutdown()
         except BrokenProcessPool as err:  # a worker killed (a signal, the out-of-memory killer): never wait
-            codes = _stop(pool)
+            codes = _stop(pool, shared)
             raise RuntimeError(
                 f"a worker process of {desc or 'the tasks'} died before its task ended, after {count} of "
                 f"{len(todo)} tasks had ended (the workers' exit codes {', '.join(codes)}: a negative code is the "
@@ -93,8 +96,21 @@ def _local(fn, tasks, todo, processes, desc, scheduler, ended):
                 "that stops the others). Free memory or run fewer processes, then run the command again (what "
                 "it stored is kept)") from err
         except BaseException:  # a task's error or an interrupt: stop the other tasks instead of waiting for them
-            _stop(pool)
+            _stop(pool, shared)
             raise
+
+
+def _workers(shared, processes):
+    """``processes`` spawned worker processes: new ones, or (``shared``, the outermost open journal's) the ones an
+    earlier call of the same journal started. A stage's calls (e.g. the closed loop's compile, then its runs) so
+    share their workers, each of which imports the stages once (torch and python-control: 3.5-4 s of CPU) instead of
+    once a call. The tasks are deterministic in their arguments, so a task's value does not depend on the worker."""
+    if shared is not None and processes in shared:
+        return shared[processes]
+    pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"))
+    if shared is not None:
+        shared[processes] = pool
+    return pool
 
 
 def _dask(fn, tasks, todo, processes, desc, scheduler, ended):
@@ -210,9 +226,12 @@ def environment(values):
                 os.environ[k] = v
 
 
-def _stop(pool):
-    """Stop the executor ``pool`` now: its pending tasks cancelled, its worker processes terminated (killed if they
-    outlive the request); returns the workers' exit codes as text ("?" where the pool's own thread reaped it first)."""
+def _stop(pool, shared=None):
+    """Stop the executor ``pool`` now (and drop it from ``shared``, the journal's workers): its pending tasks
+    cancelled, its worker processes terminated (killed if they outlive the request); returns the workers' exit codes
+    as text ("?" where the pool's own thread reaped it first)."""
+    for key in [k for k, v in (shared or {}).items() if v is pool]:
+        del shared[key]
     workers = list(pool._processes.values())  # a private attribute: on a Python that renames it this fails loudly
     pool.shutdown(wait=False, cancel_futures=True)
     for w in workers:
@@ -233,12 +252,20 @@ def journal(folder):
     stopped. A file is named by the call's place among the journal's calls, the task's place in the call and a
     digest of the function's name and the task's arguments. The caller names ``folder`` by everything else that
     decides the values (a stage's cache key: its code, parameters, profile and seed) and removes it once the whole
-    result is stored."""
+    result is stored.
+
+    The outermost journal also keeps the worker processes its calls start (:func:`_workers`) until it ends."""
     _JOURNALS.append([pathlib.Path(folder), 0])
+    outermost = len(_JOURNALS) == 1
+    if outermost:
+        _SHARED.append({})
     try:
         yield
     finally:
         _JOURNALS.pop()
+        if outermost:
+            for pool in _SHARED.pop().values():
+                pool.shutdown()
 
 
 class _Book:
