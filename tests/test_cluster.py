@@ -367,23 +367,41 @@ from kmpc.study.cluster import alone, run_tasks
 with alone(pathlib.Path(sys.argv[1])):
     print(run_tasks(math.sqrt, [4.0, 9.0], processes=1))
 """
+# the same with the work under the main guard, and at the top level only what a worker may do while it starts: enter
+# (and leave) another entry's lock, as reading a stored stage does
+GUARDED = """
+import math, pathlib, sys
+from kmpc.study.cluster import alone, run_tasks
+with alone(pathlib.Path(sys.argv[1]).with_name("other_stage.key.lock")):
+    pass
+if __name__ == "__main__":
+    with alone(pathlib.Path(sys.argv[1])):
+        print(run_tasks(math.sqrt, [4.0, 9.0], processes=1))
+"""
 
 
-def test_a_script_that_makes_a_stage_at_its_top_level_is_told_so_and_never_waits_for_ever(tmp_path):
+def _script(tmp_path, text):
     import subprocess
     import sys
 
-    script = tmp_path / "unguarded.py"
-    script.write_text(UNGUARDED)
-    env = dict(os.environ, KMPC_PROGRESS="0")
+    script = tmp_path / "script.py"
+    script.write_text(text)
+    env = {k: v for k, v in os.environ.items() if k != SCHEDULER_VAR} | dict(KMPC_PROGRESS="0")
     try:
-        out = subprocess.run([sys.executable, str(script), str(tmp_path / "toy_stage.key.lock")], cwd=tmp_path,
-                             env=env, capture_output=True, text=True, timeout=120)
+        return subprocess.run([sys.executable, str(script), str(tmp_path / "toy_stage.key.lock")], cwd=tmp_path,
+                              env=env, capture_output=True, text=True, timeout=120)
     except subprocess.TimeoutExpired:
         pytest.fail("the script's worker waited for the lock its parent holds")
+
+
+def test_a_script_that_makes_a_stage_at_its_top_level_is_told_so_and_never_waits_for_ever(tmp_path):
+    out = _script(tmp_path, UNGUARDED)
     assert out.returncode != 0, out.stdout
-    assert 'if __name__ == "__main__":' in out.stderr and "asks for a stage while it starts" in out.stderr, out.stderr
-    assert "died before its task ended" in out.stderr, "the parent says that its worker failed"
+    assert 'if __name__ == "__main__":' in out.stderr and "while it starts, would wait" in out.stderr, out.stderr
+    assert "died before its task ended" in out.stderr and "No worker was killed: one ended with an error" \
+        in out.stderr, "the parent says that its worker failed, and that it was not killed"
+    out = _script(tmp_path, GUARDED)
+    assert out.returncode == 0 and out.stdout.strip() == "[2.0, 3.0]", out.stderr
 
 
 def _pid(what):
@@ -421,3 +439,71 @@ def test_a_journals_calls_share_their_workers_which_end_with_it_and_a_failed_cal
         third = run_tasks(_pid, [6], processes=2)
         assert not set(third) & set(first), "the journal's next call starts new workers"
     assert not any(map(_running, set(first + third))), "the workers end with the journal"
+
+
+def _nested(folder):
+    """Pids of a journal's calls around a nested journal's call (a stage made inside another's make())."""
+    from kmpc.study.cluster import journal
+
+    with journal(folder / "outer"):
+        before = run_tasks(_pid, [0], processes=1)
+        with journal(folder / "inner"):
+            inner = run_tasks(_pid, [1], processes=1)
+        after = run_tasks(_pid, [2], processes=1)
+    return before + inner + after
+
+
+def test_a_nested_journal_uses_the_outer_ones_workers_and_threads_have_their_own(tmp_path, monkeypatch):
+    """A stage made inside another's make() runs in the outer stage's workers and leaves them running; two threads
+    that make stages at once have their own journals and workers: one's failure stops none of the other's."""
+    import threading
+
+    from kmpc.study.cluster import journal
+
+    monkeypatch.delenv(SCHEDULER_VAR, raising=False)
+    pids = _nested(tmp_path)
+    assert len(set(pids)) == 1, "the inner journal ran in the outer one's worker and did not stop it"
+    assert not _running(pids[0])
+
+    failing_started, other = threading.Event(), {}
+
+    def fails():
+        with journal(tmp_path / "a"):
+            run_tasks(_pid, [0], processes=1)
+            failing_started.set()
+            with pytest.raises(ValueError):
+                run_tasks(_pid, ["fail"], processes=1)
+
+    def works():
+        with journal(tmp_path / "b"):
+            failing_started.wait(60)
+            other["pids"] = run_tasks(_pid, [0, 1], processes=1) + run_tasks(_pid, [2], processes=1)
+    threads = [threading.Thread(target=fails), threading.Thread(target=works)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert len(set(other["pids"])) == 1, "the other thread's stage kept its own worker"
+    calls = lambda folder: sorted(f.name.split("_")[:2] for f in (tmp_path / folder).glob("*.pkl"))
+    assert calls("a") == [["0", "0"]] and calls("b") == [["0", "0"], ["0", "1"], ["1", "0"]], \
+        "each thread's tasks are kept in its own journal"
+
+
+def test_a_shared_worker_that_dies_while_idle_is_replaced(tmp_path, monkeypatch):
+    """A journal's worker killed between two calls (a signal, the out-of-memory killer): the next call starts new
+    workers instead of failing at once."""
+    import signal
+
+    from kmpc.study.cluster import journal
+
+    monkeypatch.delenv(SCHEDULER_VAR, raising=False)
+    with journal(tmp_path / "j"):
+        (first,) = run_tasks(_pid, [0], processes=1)
+        os.kill(first, signal.SIGKILL)
+        import time
+        for _ in range(200):  # the executor's own thread notices the dead worker
+            if not _running(first):
+                break
+            time.sleep(0.05)
+        (second,) = run_tasks(_pid, [1], processes=1)
+    assert second != first

@@ -27,8 +27,15 @@ SCHEDULER_VAR = "KMPC_SCHEDULER"
 # cores (measured: closed-loop runs 10 % faster in wall time, bitwise the same)
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 _HELD = set()  # the locks (:func:`alone`) this process holds: (path, thread)
-_JOURNALS = []  # the open journals (:func:`journal`), innermost last: [folder, run_tasks calls so far]
-_SHARED = []  # the outermost open journal's worker pools (:func:`_workers`): [{processes: executor}]
+_OPEN = threading.local()  # per thread: .journals, the open journals (:func:`journal`), innermost last: [folder,
+# run_tasks calls so far]; .pools, the outermost journal's worker pools (:func:`_workers`), {processes: executor}
+
+
+def _journals():
+    """This thread's open journals (another thread's stage has its own)."""
+    if not hasattr(_OPEN, "journals"):
+        _OPEN.journals, _OPEN.pools = [], None
+    return _OPEN.journals
 
 
 def scheduler_address():
@@ -78,7 +85,7 @@ def _local(fn, tasks, todo, processes, desc, scheduler, ended):
     ends. Inside a :func:`journal` the processes are the journal's (:func:`_workers`)."""
     count = 0
     with environment(ONE_THREAD):  # the workers start as the tasks are submitted
-        shared = _SHARED[-1] if _SHARED else None
+        shared = _OPEN.pools if _journals() else None
         pool = _workers(shared, processes)
         try:
             futures = {pool.submit(fn, tasks[i]): i for i in todo}
@@ -89,12 +96,15 @@ def _local(fn, tasks, todo, processes, desc, scheduler, ended):
                 pool.shutdown()
         except BrokenProcessPool as err:  # a worker killed (a signal, the out-of-memory killer): never wait
             codes = _stop(pool, shared)
+            killed = any(c.startswith("-") and c != "-15" for c in codes)  # -15: the SIGTERM of _stop
+            failed = any(c not in ("?", "0") and not c.startswith("-") for c in codes)
+            what = "No worker was killed: one ended with an error, its traceback is above" if failed and not killed \
+                else "Free memory or run fewer processes"
             raise RuntimeError(
                 f"a worker process of {desc or 'the tasks'} died before its task ended, after {count} of "
                 f"{len(todo)} tasks had ended (the workers' exit codes {', '.join(codes)}: a negative code is the "
                 "signal that ended a worker, -9 the SIGKILL that the out-of-memory killer sends, -15 the SIGTERM "
-                "that stops the others). Free memory or run fewer processes, then run the command again (what "
-                "it stored is kept)") from err
+                f"that stops the others). {what}; then run the command again (what it stored is kept)") from err
         except BaseException:  # a task's error or an interrupt: stop the other tasks instead of waiting for them
             _stop(pool, shared)
             raise
@@ -105,8 +115,11 @@ def _workers(shared, processes):
     earlier call of the same journal started. A stage's calls (e.g. the closed loop's compile, then its runs) so
     share their workers, each of which imports the stages once (torch and python-control: 3.5-4 s of CPU) instead of
     once a call. The tasks are deterministic in their arguments, so a task's value does not depend on the worker."""
-    if shared is not None and processes in shared:
-        return shared[processes]
+    pool = (shared or {}).get(processes)
+    if pool is not None and not (pool._broken or pool._shutdown_thread):  # private: a worker died while idle
+        return pool
+    if pool is not None:
+        _stop(pool, shared)
     pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"))
     if shared is not None:
         shared[processes] = pool
@@ -139,12 +152,6 @@ def alone(lock):
     read-only cache) or its file system has no locks, nothing is locked: the worst that can happen then is what
     happened before there was a lock, two processes computing the same entry and storing the same value."""
     lock = pathlib.Path(lock)
-    if getattr(mp.current_process(), "_inheriting", False):
-        # a spawned worker re-runs its parent's main module before it takes a task (as multiprocessing's own check
-        # of the same case reads it): the parent holds this lock, so the worker would wait for it for ever
-        raise RuntimeError(
-            f"{lock.stem}: a worker process asks for a stage while it starts: the main module, which the workers "
-            "import, computes stages at its top level. Put the script's code under `if __name__ == \"__main__\":`")
     me = (str(lock.absolute()), threading.get_ident())
     if me in _HELD:  # it would wait for itself for ever
         raise RuntimeError(f"{lock.name}: this thread asks for the entry it is making (a stage that needs itself)")
@@ -192,6 +199,15 @@ def _locked(lock):
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                if getattr(mp.current_process(), "_inheriting", False):
+                    # a spawned worker re-runs its parent's main module before it takes a task (multiprocessing's
+                    # own check of this case reads the same flag); its parent, which waits for it, may be the holder
+                    os.close(fd)
+                    raise RuntimeError(
+                        f"{lock.stem}: a worker process, while it starts, would wait for the process making this stage "
+                        f"(pid {holder}), which may be its parent waiting for it: the main module, which the workers "
+                        "import, computes stages at its top level. Put the script's code under "
+                        "`if __name__ == \"__main__\":`")
                 print(f"kmpc: another process (pid {holder}) is making {lock.stem}; waiting for it", file=sys.stderr)
                 fcntl.flock(fd, fcntl.LOCK_EX)
         except OSError:  # no locks on this file system (ENOLCK)
@@ -255,17 +271,30 @@ def journal(folder):
     result is stored.
 
     The outermost journal also keeps the worker processes its calls start (:func:`_workers`) until it ends."""
-    _JOURNALS.append([pathlib.Path(folder), 0])
-    outermost = len(_JOURNALS) == 1
+    journals = _journals()
+    journals.append([pathlib.Path(folder), 0])
+    outermost = len(journals) == 1
     if outermost:
-        _SHARED.append({})
+        _OPEN.pools = {}
     try:
         yield
     finally:
-        _JOURNALS.pop()
+        journals.pop()
         if outermost:
-            for pool in _SHARED.pop().values():
-                pool.shutdown()
+            pools, _OPEN.pools = list(_OPEN.pools.values()), None
+            _close(pools)
+
+
+def _close(pools):
+    """Shut the executors ``pools`` down (their workers are idle: they end at once); an interrupt meanwhile stops the
+    rest without waiting."""
+    for i, pool in enumerate(pools):
+        try:
+            pool.shutdown()
+        except BaseException:
+            for rest in pools[i:]:
+                _stop(rest)
+            raise
 
 
 class _Book:
@@ -285,9 +314,9 @@ class _Book:
     @classmethod
     def open(cls, fn, tasks):
         """The book of this call (``None`` outside a journal)."""
-        if not _JOURNALS:
+        if not _journals():
             return None
-        top = _JOURNALS[-1]
+        top = _journals()[-1]
         call, top[1] = top[1], top[1] + 1
         what = f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', repr(fn))}"
         names = [f"{call}_{i}_{hashlib.sha256(pickle.dumps((what, t))).hexdigest()[:16]}.pkl"
