@@ -411,18 +411,11 @@ def _pid(what):
     return os.getpid()
 
 
-def _running(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return not open(f"/proc/{pid}/stat").read().rsplit(")", 1)[-1].split()[0] == "Z"
-
-
 def test_a_journals_calls_share_their_workers_which_end_with_it_and_a_failed_call_leaves_none(tmp_path, monkeypatch):
     """A stage's calls of run_tasks (the closed loop's compile, then its runs) share their workers: each worker imports
     the stages once, not once a call; the workers end with the journal. Outside a journal each call has its own; a
     call whose task fails stops its workers, and the journal's next call starts new ones."""
+    from kmpc.course.kernel import _running
     from kmpc.study.cluster import journal
 
     monkeypatch.delenv(SCHEDULER_VAR, raising=False)
@@ -458,6 +451,7 @@ def test_a_nested_journal_uses_the_outer_ones_workers_and_threads_have_their_own
     that make stages at once have their own journals and workers: one's failure stops none of the other's."""
     import threading
 
+    from kmpc.course.kernel import _running
     from kmpc.study.cluster import journal
 
     monkeypatch.delenv(SCHEDULER_VAR, raising=False)
@@ -493,14 +487,15 @@ def test_a_shared_worker_that_dies_while_idle_is_replaced(tmp_path, monkeypatch)
     """A journal's worker killed between two calls (a signal, the out-of-memory killer): the next call starts new
     workers instead of failing at once."""
     import signal
+    import time
 
+    from kmpc.course.kernel import _running
     from kmpc.study.cluster import journal
 
     monkeypatch.delenv(SCHEDULER_VAR, raising=False)
     with journal(tmp_path / "j"):
         (first,) = run_tasks(_pid, [0], processes=1)
         os.kill(first, signal.SIGKILL)
-        import time
         for _ in range(200):  # the executor's own thread notices the dead worker
             if not _running(first):
                 break
