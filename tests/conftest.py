@@ -23,7 +23,8 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 SLOW_MODULES = ("test_grading_timeouts", "test_verify", "test_exercises", "06_quadrotor_closed_loop",
                 "04_closed_loop_pendulum", "test_reproduce", "09_your_own_system", "test_grading_release",
                 "test_cache", "test_grading_adversarial", "test_book", "test_grading_isolation", "test_exercises_e4_e6",
-                "test_grading_feedback", "test_grading_reports", "test_cluster", "test_stored_outputs")
+                "test_grading_feedback", "test_grading_reports", "test_cluster", "test_stored_outputs",
+                "test_warm_python")
 # modules whose tests mostly wait (on a time-out): kept on one worker (an xdist group), so that at most one worker
 # waits and the others have the two cores
 WAITING = ("test_grading_timeouts",)

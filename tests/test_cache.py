@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import warm_python
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -68,9 +69,15 @@ def edit_parameter(root, old, new):
     edit(holders[0], old, new)
 
 
-def run(root, script=SCRIPT):
+def run(root, script=SCRIPT, fresh=False):
+    """``python -c script`` in the package copy at ``root``: its last line of output (JSON) and its stderr. In a
+    process forked with the numeric libraries loaded (:mod:`warm_python`), or in a new interpreter (``fresh``)."""
     env = dict(os.environ, PYTHONPATH=str(root), KMPC_PROGRESS="0")
-    out = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    if fresh:
+        out = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True, text=True,
+                             timeout=600)
+    else:
+        out = warm_python.run(["-c", script], cwd=root, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 
@@ -245,7 +252,7 @@ def test_naming_the_stages_and_recording_load_no_numeric_library():
     """``reproduce`` decides which seeds this code made, and every notebook records its results, without loading
     torch, CasADi, python-control, matplotlib or scipy (seconds a process); the keys are those of the stages
     themselves, and the recorded versions those of the libraries the stages run."""
-    r, _ = run(ROOT, LIGHT)
+    r, _ = run(ROOT, LIGHT, fresh=True)  # what a new interpreter loads
     assert r == dict(loaded=[], same_keys=True, same_versions=True), r
 
 

@@ -10,6 +10,7 @@ import sys
 
 import nbformat
 import pytest
+import warm_python
 from nbformat.v4 import new_code_cell, new_notebook
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -47,8 +48,7 @@ def repo(tmp_path, copy_package):
 def kmpc(repo, *args):
     env = {k: v for k, v in os.environ.items() if not k.startswith("KMPC_")} | dict(PYTHONPATH=str(repo))
     env["PATH"] = f"{pathlib.Path(sys.executable).parent}{os.pathsep}{env['PATH']}"
-    return subprocess.run([sys.executable, "-m", "kmpc", *args], cwd=repo, env=env, capture_output=True, text=True,
-                          timeout=600)
+    return warm_python.run(["-m", "kmpc", *args], cwd=repo, env=env, timeout=600)
 
 
 def code_keys(repo):
