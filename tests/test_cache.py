@@ -85,7 +85,7 @@ def run(root, script=SCRIPT, fresh=False):
 def test_an_edit_recomputes_exactly_the_stages_that_depend_on_it(copy):
     first, _ = run(copy)
     assert first["computed"] == ALL
-    again, _ = run(copy)
+    again, _ = run(copy, fresh=True)  # a new interpreter: another string-hash seed than the forked runs share
     assert again["computed"] == [], "nothing changed, so nothing may be recomputed"
 
     # a parameter of the weight problem: the weights and what uses them

@@ -63,11 +63,30 @@ def test_a_run_over_its_time_is_stopped_and_said_so(copy):
                         env=dict(os.environ), timeout=2)
 
 
+def test_what_a_new_interpreter_gives_a_script_a_forked_one_gives_too(copy, tmp_path):
+    """A ``__main__`` module of its own (what it defines pickles), fresh seeds for numpy's and torch's global
+    generators, its exit handlers run, and the output of a process it left running read to the end."""
+    env = dict(os.environ, PYTHONPATH=str(copy))
+    code = ("import atexit, pickle, subprocess, sys, numpy, torch\n"
+            "def f():\n    pass\n"
+            "assert pickle.loads(pickle.dumps(f)) is f\n"
+            f"atexit.register(lambda: open({str(tmp_path / 'exited')!r}, 'w').write('yes'))\n"
+            "subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(1); print(\"late\")'])\n"
+            "print(numpy.random.random(), torch.rand(1).item())\n")
+    first, second = (warm_python.run(["-c", code], cwd=copy, env=env, timeout=60) for _ in range(2))
+    assert (first.returncode, second.returncode) == (0, 0), (first.stderr, second.stderr)
+    assert first.stdout.split()[-1] == "late" == second.stdout.split()[-1], "read until the last holder closed it"
+    assert first.stdout.split()[:2] != second.stdout.split()[:2], "the global generators are seeded afresh"
+    assert (tmp_path / "exited").read_text() == "yes"
+
+
 def test_an_environment_the_libraries_load_otherwise_gets_a_new_interpreter(copy):
-    """A thread count or a pinned instruction set is read when torch or OpenBLAS load: the server's libraries
-    were loaded with this process's values, so a run that asks for others starts a real interpreter."""
+    """A thread count or a pinned instruction set is read when torch or OpenBLAS load, a ``PYTHON*`` variable when
+    the interpreter starts: the server was started with this process's values, so a run that asks for others starts
+    a real interpreter."""
     code = "import sys; print('torch' in sys.modules)"  # loaded before the run starts: a forked one
     same = warm_python.run(["-c", code], cwd=copy, env=dict(os.environ))
     others = [warm_python.run(["-c", code], cwd=copy, env=dict(os.environ, **{var: "2"}))
-              for var in ("OMP_NUM_THREADS", "ATEN_CPU_CAPABILITY")]
-    assert [r.stdout.strip() for r in (same, *others)] == ["True", "False", "False"], [r.stderr for r in others]
+              for var in ("OMP_NUM_THREADS", "ATEN_CPU_CAPABILITY", "PYTHONHASHSEED")]
+    loaded = [r.stdout.strip() for r in (same, *others)]
+    assert loaded == ["True", "False", "False", "False"], [r.stderr for r in others]
