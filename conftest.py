@@ -1,3 +1,4 @@
+import multiprocessing.util
 import os
 import shutil
 import tempfile
@@ -21,6 +22,9 @@ os.environ.update(ONE_THREAD)
 # check that a grading leaves nothing behind there, which another worker's grading in progress would break
 WORKER_TMP = None
 if os.environ.get("PYTEST_XDIST_WORKER"):
+    # multiprocessing's own folder (a forkserver's socket: tests/warm_python.py) stays outside it: the worker's folder
+    # is removed before multiprocessing removes its own at exit
+    multiprocessing.util.get_temp_dir()
     WORKER_TMP = tempfile.mkdtemp(prefix=f"kmpc_tests_{os.environ['PYTEST_XDIST_WORKER']}_")
     os.environ["TMPDIR"] = WORKER_TMP
     tempfile.tempdir = None

@@ -28,9 +28,16 @@ def test_a_local_dask_cluster_and_the_local_pool_agree():
 
     distributed = pytest.importorskip("distributed")
     local = run_tasks(stages._worker, tasks(), processes=2)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl, \
-            distributed.Client(cl) as client:
-        remote = run_tasks(stages._worker, tasks(), scheduler=client)
+    hash_seed = os.environ.get("PYTHONHASHSEED")  # distributed sets it for its workers, and leaves it set here
+    try:
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                      dashboard_address=None) as cl, distributed.Client(cl) as client:
+            remote = run_tasks(stages._worker, tasks(), scheduler=client)
+    finally:
+        if hash_seed is None:  # as before: the later processes of this worker start with their own hash seeds
+            os.environ.pop("PYTHONHASHSEED", None)
+        else:
+            os.environ["PYTHONHASHSEED"] = hash_seed
     assert [(n, i) for n, i, _ in local] == [(n, i) for n, i, _ in remote]
     for (_, _, a), (_, _, b) in zip(local, remote):
         assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["u"], b["u"])

@@ -89,4 +89,5 @@ def test_an_environment_the_libraries_load_otherwise_gets_a_new_interpreter(copy
     others = [warm_python.run(["-c", code], cwd=copy, env=dict(os.environ, **{var: "2"}))
               for var in ("OMP_NUM_THREADS", "ATEN_CPU_CAPABILITY", "PYTHONHASHSEED")]
     loaded = [r.stdout.strip() for r in (same, *others)]
-    assert loaded == ["True", "False", "False", "False"], [r.stderr for r in others]
+    assert loaded == ["True", "False", "False", "False"], (warm_python.differs(dict(os.environ)), same.stderr,
+                                                          [r.stderr for r in others])

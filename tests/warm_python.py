@@ -57,8 +57,15 @@ def _context(env):
                                          env=plain, capture_output=True, text=True, check=True).stdout)
         _server = context, _loaded(os.environ), path[1:]  # without the script's folder ('' for -c)
         atexit.register(_stop)
-    context, loaded, _ = _server
-    return context if _loaded(env) == loaded else None
+    return None if differs(env) else _server[0]
+
+
+def differs(env):
+    """The variables read at start-up or load that ``env`` sets otherwise than the server was started with."""
+    if _server is None:
+        return []
+    loaded, asked = _server[1], _loaded(env)
+    return sorted(k for k in loaded.keys() | asked.keys() if loaded.get(k) != asked.get(k))
 
 
 def _stop():
