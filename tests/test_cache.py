@@ -4,8 +4,6 @@ import json
 import os
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -73,11 +71,7 @@ def run(root, script=SCRIPT, fresh=False):
     """``python -c script`` in the package copy at ``root``: its last line of output (JSON) and its stderr. In a
     process forked with the numeric libraries loaded (:mod:`warm_python`), or in a new interpreter (``fresh``)."""
     env = dict(os.environ, PYTHONPATH=str(root), KMPC_PROGRESS="0")
-    if fresh:
-        out = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True, text=True,
-                             timeout=600)
-    else:
-        out = warm_python.run(["-c", script], cwd=root, env=env, timeout=600)
+    out = warm_python.run(["-c", script], cwd=root, env=env, timeout=600, fresh=fresh)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 

@@ -23,10 +23,14 @@ import json
 import multiprocessing
 import multiprocessing.forkserver
 import os
+import runpy
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+import traceback
+import types
 
 # imported once by the server: what every stage, kernel build and command of the package loads (none of kmpc)
 PRELOAD = ["numpy", "scipy.integrate", "scipy.signal", "casadi", "torch", "torchdiffeq", "control", "matplotlib.pyplot"]
@@ -79,13 +83,7 @@ def _stop():
 
 def _child(argv, cwd, env, default_path, out, err):
     """In the forked process: this run's environment, folder, output pipes and import path, then the command."""
-    import atexit
-    import runpy
-    import tempfile
-    import traceback
-    import types
-
-    import numpy
+    import numpy  # loaded already: the server's preload
     import torch
     for conn, fd in ((out, 1), (err, 2)):
         os.dup2(conn.fileno(), fd)
@@ -137,12 +135,14 @@ def _drain(conn, into):
     into.append(b"".join(chunks))
 
 
-def run(argv, cwd, env, timeout=None):
-    """``python *argv`` (``-c SCRIPT ...`` or ``-m MODULE ...``) in folder ``cwd`` with environment ``env``."""
+def run(argv, cwd, env, timeout=None, fresh=False):
+    """``python *argv`` (``-c SCRIPT ...`` or ``-m MODULE ...``) in folder ``cwd`` with environment ``env``; in a new
+    interpreter where ``fresh`` (a test of what a new interpreter loads, or of what must not depend on the hash
+    seed)."""
     argv = list(argv)
     if len(argv) < 2 or argv[0] not in ("-c", "-m"):
         raise ValueError(f"warm_python.run takes ['-c', script, ...] or ['-m', module, ...], not {argv[:2]}")
-    context = _context(env)
+    context = None if fresh else _context(env)
     if context is None:
         return subprocess.run([sys.executable, *argv], cwd=cwd, env=env, capture_output=True, text=True,
                               timeout=timeout)
